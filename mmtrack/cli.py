@@ -1,0 +1,149 @@
+"""The ``mmtrack`` command line: parse, call the library, print.
+
+User errors (bad flags, bad files, mismatched inputs) print one line on stderr
+and exit with status 2; no traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from mmtrack.errors import MmtrackError
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse, but a usage error is one line (argparse prints the usage block too)."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        raise SystemExit(EXIT_USAGE)
+
+
+def _stereo_input_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--rig", required=True, help="rig.yaml, an OpenCV FileStorage stereo file, or a ROS camera_info folder")
+    parser.add_argument("--left", required=True, help="left video, image folder or quoted glob")
+    parser.add_argument("--right", required=True, help="right video, image folder or quoted glob")
+    parser.add_argument("--stamps", help="CSV with columns frame,t (mid-exposure seconds)")
+    parser.add_argument("--fps", type=float, help="frame rate when there are no stamps and the input has none")
+    parser.add_argument("--config", help="tracker.yaml with settings (see tracker.yaml in the repository)")
+
+
+# --------------------------------------------------------------------------
+# commands
+# --------------------------------------------------------------------------
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from mmtrack.calibrate import Board, calibrate_stereo
+    from mmtrack.io.sources import list_images
+    from mmtrack.rig import save_rig
+
+    cols, rows = Board.parse_size(args.board)
+    kind = "charuco" if args.charuco else "chessboard"
+    board = Board(kind, cols, rows, args.square, marker=args.marker or 0.0, dictionary=args.dictionary)
+    lefts, rights = list_images(args.left), list_images(args.right)
+    if len(lefts) != len(rights):
+        raise MmtrackError(f"{args.left} has {len(lefts)} images but {args.right} has {len(rights)}")
+    result = calibrate_stereo(list(zip(lefts, rights, strict=True)), board)
+    print(result.summary())
+    comment = (
+        f"mmtrack calibrate: {len(result.used)} of {len(result.pairs)} pairs, {kind} {args.board}, "
+        f"square {args.square} m\nstereo RMS {result.rms:.4f} px, baseline {result.rig.baseline:.5f} m"
+    )
+    save_rig(result.rig, args.out, comment=comment)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_board(args: argparse.Namespace) -> int:
+    import cv2
+
+    from mmtrack.calibrate import Board, render_board
+
+    cols, rows = Board.parse_size(args.board)
+    kind = "charuco" if args.charuco else "chessboard"
+    board = Board(kind, cols, rows, args.square, marker=args.marker or 0.0, dictionary=args.dictionary)
+    image = render_board(board, dpi=args.dpi, margin_m=args.margin)
+    if not cv2.imwrite(args.out, image):
+        raise MmtrackError(f"{args.out}: cannot write the image (is the folder there and the suffix .png?)")
+    width_mm = image.shape[1] / args.dpi * 25.4
+    height_mm = image.shape[0] / args.dpi * 25.4
+    print(f"wrote {args.out}: {image.shape[1]}x{image.shape[0]} px, print at {args.dpi:g} dpi = "
+          f"{width_mm:.1f} x {height_mm:.1f} mm (check one square measures {args.square * 1000:g} mm)")
+    return 0
+
+
+def _not_built(name: str) -> Callable[[argparse.Namespace], int]:
+    def run(args: argparse.Namespace) -> int:
+        raise MmtrackError(f"'mmtrack {name}' is not built yet")
+
+    return run
+
+
+def _board_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--board", required=True, metavar="COLSxROWS",
+                        help="chessboard: inner corners (e.g. 9x6); with --charuco: squares (e.g. 7x5)")
+    parser.add_argument("--square", required=True, type=float, help="square side, metres")
+    parser.add_argument("--charuco", action="store_true", help="a ChArUco board instead of a chessboard")
+    parser.add_argument("--dictionary", default="4X4_50", help="ChArUco ArUco dictionary (default 4X4_50)")
+    parser.add_argument("--marker", type=float, help="ChArUco marker side, metres")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="mmtrack", description="Mobile motion capture with a near-infrared stereo pair.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+
+    p = sub.add_parser("track", help="track rigid bodies in a recorded stereo sequence")
+    _stereo_input_args(p)
+    p.add_argument("--bodies", required=True, help="bodies.yaml")
+    p.add_argument("--out", required=True, help="poses: FILE.csv (default) or FILE.tum")
+    p.add_argument("--format", choices=["csv", "tum"], help="output format (default: by the ending of --out)")
+    p.set_defaults(run=_not_built("track"))
+
+    p = sub.add_parser("markers", help="triangulate individual retroreflectors, no bodies needed")
+    _stereo_input_args(p)
+    p.add_argument("--out", required=True, help="MARKERS.csv")
+    p.set_defaults(run=_not_built("markers"))
+
+    p = sub.add_parser("calibrate", help="stereo calibration from chessboard or ChArUco image pairs")
+    p.add_argument("--left", required=True, help="left images: folder or quoted glob")
+    p.add_argument("--right", required=True, help="right images: folder or quoted glob")
+    _board_args(p)
+    p.add_argument("--out", required=True, help="rig.yaml to write")
+    p.set_defaults(run=cmd_calibrate)
+
+    p = sub.add_parser("board", help="write a printable calibration board as a PNG")
+    _board_args(p)
+    p.add_argument("--dpi", type=float, default=300.0, help="printer resolution (default 300)")
+    p.add_argument("--margin", type=float, default=0.01, help="white margin, metres (default 0.01)")
+    p.add_argument("--out", required=True, help="PNG to write")
+    p.set_defaults(run=cmd_board)
+
+    p = sub.add_parser("demo", help="render the paper's testbed, track it, print accuracy and speed")
+    p.set_defaults(run=_not_built("demo"))
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "command", None) is None:
+        parser.print_help()
+        return EXIT_USAGE
+    try:
+        return int(args.run(args) or 0)
+    except MmtrackError as exc:
+        sys.stderr.write(f"mmtrack {args.command}: error: {exc}\n")
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        sys.stderr.write("interrupted\n")
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+
+
+

@@ -1,0 +1,470 @@
+"""Cameras and the calibrated stereo rig.
+
+Conventions (``contracts.md``): metres; OpenCV pixels, pixel (0, 0)'s centre at
+(0, 0); camera frame x right, y down, z forward; the **left camera is the
+reference frame**. Extrinsics follow ``cv2.stereoCalibrate``::
+
+    x_right = R @ x_left + T
+
+so for a side-by-side pair ``T[0]`` is about ``-baseline``.
+
+Only *points* are undistorted and rectified here: whole images are never
+remapped on the hot path. Everything the later stages need (rectification,
+projection matrices, fundamental matrix, baseline) is derived once from K, D,
+R, T and cached.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+
+from mmtrack.errors import InputFileError
+
+#: distortion vector lengths OpenCV's plumb-bob/rational/thin-prism models use
+DISTORTION_LENGTHS = (4, 5, 8, 12)
+
+# Undistortion is a fixed-point iteration inside OpenCV; the default 5 steps
+# leave ~1e-4 px of error for wide-angle lenses, so iterate to convergence.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-15)
+
+
+def _points2(points: np.ndarray) -> np.ndarray:
+    return np.asarray(points, dtype=np.float64).reshape(-1, 1, 2)
+
+
+@dataclass(frozen=True)
+class Camera:
+    """A pinhole camera with OpenCV distortion.
+
+    Attributes:
+        K: (3, 3) intrinsic matrix ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``.
+        D: (n,) distortion coefficients, n in 4, 5, 8, 12 (OpenCV order).
+    """
+
+    K: np.ndarray
+    D: np.ndarray
+
+    def project(self, points_cam: np.ndarray) -> np.ndarray:
+        """Project (N, 3) points given in this camera's frame to (N, 2) distorted pixels."""
+        points_cam = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        if len(points_cam) == 0:
+            return np.zeros((0, 2))
+        uv, _ = cv2.projectPoints(points_cam, np.zeros(3), np.zeros(3), self.K, self.D)
+        return uv.reshape(-1, 2)
+
+    def normalize(self, uv: np.ndarray) -> np.ndarray:
+        """Undistort (N, 2) pixels to (N, 2) normalised image coordinates (x/z, y/z)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        return cv2.undistortPoints(_points2(uv), self.K, self.D, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+
+    def undistort(self, uv: np.ndarray) -> np.ndarray:
+        """Undistort (N, 2) pixels to (N, 2) ideal pinhole pixels of the same K."""
+        xy = self.normalize(uv)
+        return xy @ self.K[:2, :2].T + self.K[:2, 2]
+
+    @property
+    def focal(self) -> float:
+        """Mean focal length in pixels."""
+        return float(0.5 * (self.K[0, 0] + self.K[1, 1]))
+
+
+@dataclass(frozen=True)
+class Rectification:
+    """Output of ``cv2.stereoRectify`` (zero disparity at infinity).
+
+    ``R1``/``R2`` rotate the left/right camera frame into its rectified frame;
+    ``P1``/``P2`` project rectified-frame points into rectified pixels, so a point
+    has the same row in both and disparity ``d = u_l - u_r = fx * baseline / Z``.
+    """
+
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+
+    @property
+    def fx(self) -> float:
+        return float(self.P1[0, 0])
+
+    @property
+    def baseline(self) -> float:
+        """Baseline in metres from P2 (``P2[0, 3] = -fx * b``)."""
+        return float(-self.P2[0, 3] / self.P2[0, 0])
+
+
+@dataclass(frozen=True, eq=False)
+class StereoRig:
+    """A calibrated stereo pair; the left camera is the reference frame.
+
+    Attributes:
+        image_size: (width, height) in pixels, the same for both cameras.
+        left, right: the two cameras.
+        R: (3, 3) rotation, ``x_right = R @ x_left + T``.
+        T: (3,) translation in metres.
+    """
+
+    image_size: tuple[int, int]
+    left: Camera
+    right: Camera
+    R: np.ndarray
+    T: np.ndarray
+    source: str = field(default="", compare=False)
+
+    # --- derived geometry -------------------------------------------------
+    @property
+    def baseline(self) -> float:
+        """Distance between the optical centres, metres."""
+        return float(np.linalg.norm(self.T))
+
+    @cached_property
+    def projection_left(self) -> np.ndarray:
+        """(3, 4) ``K_l [I | 0]``: left-frame points to undistorted left pixels."""
+        return self.left.K @ np.hstack([np.eye(3), np.zeros((3, 1))])
+
+    @cached_property
+    def projection_right(self) -> np.ndarray:
+        """(3, 4) ``K_r [R | T]``: left-frame points to undistorted right pixels."""
+        return self.right.K @ np.hstack([self.R, self.T.reshape(3, 1)])
+
+    @cached_property
+    def essential(self) -> np.ndarray:
+        """E = [T]x R, so that ``x_r^T E x_l = 0`` for normalised coordinates."""
+        tx, ty, tz = self.T
+        skew = np.array([[0.0, -tz, ty], [tz, 0.0, -tx], [-ty, tx, 0.0]])
+        return skew @ self.R
+
+    @cached_property
+    def fundamental(self) -> np.ndarray:
+        """F = K_r^-T E K_l^-1 on *undistorted* pixels: ``u_r^T F u_l = 0``."""
+        F = np.linalg.inv(self.right.K).T @ self.essential @ np.linalg.inv(self.left.K)
+        return F / np.linalg.norm(F)
+
+    @cached_property
+    def rectification(self) -> Rectification:
+        R1, R2, P1, P2, Q, _, _ = cv2.stereoRectify(
+            self.left.K, self.left.D, self.right.K, self.right.D, tuple(self.image_size),
+            self.R, self.T.reshape(3, 1), flags=cv2.CALIB_ZERO_DISPARITY, alpha=0,
+        )
+        return Rectification(R1=R1, R2=R2, P1=P1, P2=P2, Q=Q)
+
+    # --- points -------------------------------------------------------------
+    def camera(self, side: str) -> Camera:
+        if side == "left":
+            return self.left
+        if side == "right":
+            return self.right
+        raise ValueError(f"side must be 'left' or 'right', got {side!r}")
+
+    def project(self, points_left: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Project (N, 3) left-frame points into both cameras: (N, 2) distorted pixels each."""
+        points_left = np.asarray(points_left, dtype=np.float64).reshape(-1, 3)
+        points_right = points_left @ self.R.T + self.T
+        return self.left.project(points_left), self.right.project(points_right)
+
+    def rectify_points(self, uv: np.ndarray, side: str) -> np.ndarray:
+        """Distorted pixels of one camera → (N, 2) rectified pixels (rows agree across cameras)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        rect = self.rectification
+        R_rect, P_rect = (rect.R1, rect.P1) if side == "left" else (rect.R2, rect.P2)
+        cam = self.camera(side)
+        out = cv2.undistortPoints(_points2(uv), cam.K, cam.D, R=R_rect, P=P_rect, criteria=_UNDISTORT_CRITERIA)
+        return out.reshape(-1, 2)
+
+    def to_right_frame(self, points_left: np.ndarray) -> np.ndarray:
+        return np.asarray(points_left, dtype=np.float64).reshape(-1, 3) @ self.R.T + self.T
+
+
+# --------------------------------------------------------------------------
+# validation
+# --------------------------------------------------------------------------
+def _as_matrix(path: Path, name: str, value: object, shape: tuple[int, ...]) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputFileError(path, f"{name} must be numbers of shape {shape}, got {value!r}") from None
+    if array.size == int(np.prod(shape)) and array.shape != shape:
+        array = array.reshape(shape)  # accept flat row-major lists, as ROS and FileStorage give them
+    if array.shape != shape:
+        raise InputFileError(path, f"{name} must have shape {shape}, got {array.shape}")
+    if not np.all(np.isfinite(array)):
+        raise InputFileError(path, f"{name} has non-finite values")
+    return array
+
+
+def _as_distortion(path: Path, name: str, value: object) -> np.ndarray:
+    try:
+        array = np.asarray(value, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise InputFileError(path, f"{name} must be a list of numbers, got {value!r}") from None
+    if array.size not in DISTORTION_LENGTHS:
+        raise InputFileError(path, f"{name} must have 4, 5, 8 or 12 values, got {array.size}")
+    if not np.all(np.isfinite(array)):
+        raise InputFileError(path, f"{name} has non-finite values")
+    return array
+
+
+def _as_intrinsics(path: Path, name: str, value: object) -> np.ndarray:
+    K = _as_matrix(path, name, value, (3, 3))
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
+        raise InputFileError(path, f"{name} is not an intrinsic matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+    return K
+
+
+def _as_rotation(path: Path, name: str, value: object) -> np.ndarray:
+    R = _as_matrix(path, name, value, (3, 3))
+    # Files carry ~6 decimals, so allow rounding, then snap to the nearest rotation.
+    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+        raise InputFileError(path, f"{name} is not a rotation matrix (R^T R != I or det(R) != +1)")
+    u, _, vt = np.linalg.svd(R)
+    return u @ vt
+
+
+def _as_image_size(path: Path, value: object) -> tuple[int, int]:
+    try:
+        width, height = (int(v) for v in value)  # type: ignore[union-attr]
+        exact = all(float(v) == int(v) for v in value)  # type: ignore[union-attr]
+    except (TypeError, ValueError):
+        raise InputFileError(path, f"image_size must be [width, height], got {value!r}") from None
+    if not exact or width <= 0 or height <= 0:
+        raise InputFileError(path, f"image_size must be two positive integers, got {value!r}")
+    return width, height
+
+
+def rig_from_arrays(
+    path: str | Path, image_size: object, K1: object, D1: object, K2: object, D2: object, R: object, T: object
+) -> StereoRig:
+    """Validate raw arrays (as read from any file format) and build a :class:`StereoRig`."""
+    path = Path(path)
+    translation = _as_matrix(path, "T", T, (3,))
+    if np.linalg.norm(translation) < 1e-6:
+        raise InputFileError(path, "T is zero: the two cameras have no baseline")
+    return StereoRig(
+        image_size=_as_image_size(path, image_size),
+        left=Camera(K=_as_intrinsics(path, "left.K", K1), D=_as_distortion(path, "left.D", D1)),
+        right=Camera(K=_as_intrinsics(path, "right.K", K2), D=_as_distortion(path, "right.D", D2)),
+        R=_as_rotation(path, "R", R),
+        T=translation,
+        source=str(path),
+    )
+
+
+# --------------------------------------------------------------------------
+# files
+# --------------------------------------------------------------------------
+def _read_yaml(path: Path) -> object:
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise InputFileError(path, "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read: {exc}") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise InputFileError(path, f"not valid YAML{where}") from None
+
+
+def _require(path: Path, mapping: dict, key: str, within: str = "") -> object:
+    if key not in mapping:
+        raise InputFileError(path, f"missing key '{within}{key}'")
+    return mapping[key]
+
+
+def _is_opencv_storage(path: Path) -> bool:
+    if path.suffix.lower() in (".xml", ".json"):
+        return True
+    try:
+        with path.open("rb") as handle:
+            head = handle.read(65536)
+    except OSError:
+        return False
+    # OpenCV tags its matrices; older versions also write a "%YAML:1.0" header pyyaml rejects.
+    return head.startswith(b"%YAML:") or b"!!opencv-matrix" in head
+
+
+def load_rig(path: str | Path) -> StereoRig:
+    """Load a stereo rig from any of the contract's formats.
+
+    * ``rig.yaml`` (the contract's own format);
+    * an OpenCV ``FileStorage`` file with ``M1 D1 M2 D2 R T`` and the image size;
+    * a folder holding ROS ``camera_info`` files ``left.yaml`` and ``right.yaml``.
+    """
+    path = Path(path)
+    if path.is_dir():
+        return load_ros_camera_info_pair(path)
+    if not path.exists():
+        raise InputFileError(path, "no such file or folder")
+    if _is_opencv_storage(path):
+        return load_opencv_storage(path)
+    data = _read_yaml(path)
+    if not isinstance(data, dict):
+        raise InputFileError(path, "expected a mapping with image_size, left, right, R, T")
+    for side in ("left", "right"):
+        if not isinstance(_require(path, data, side), dict):
+            raise InputFileError(path, f"'{side}' must be a mapping with K and D")
+    return rig_from_arrays(
+        path,
+        _require(path, data, "image_size"),
+        _require(path, data["left"], "K", "left."),
+        _require(path, data["left"], "D", "left."),
+        _require(path, data["right"], "K", "right."),
+        _require(path, data["right"], "D", "right."),
+        _require(path, data, "R"),
+        _require(path, data, "T"),
+    )
+
+
+def _fs_matrix(storage: cv2.FileStorage, key: str) -> np.ndarray | None:
+    node = storage.getNode(key)
+    if node.empty():
+        return None
+    if node.isSeq() or node.isMap() and node.mat() is None:
+        return np.array([node.at(i).real() for i in range(node.size())])
+    mat = node.mat()
+    if mat is None:
+        return np.array([node.real()])
+    return mat
+
+
+def load_opencv_storage(path: str | Path) -> StereoRig:
+    """Load an OpenCV FileStorage stereo file (``M1 D1 M2 D2 R T`` and image size)."""
+    path = Path(path)
+    try:
+        storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except cv2.error:
+        raise InputFileError(path, "not a readable OpenCV FileStorage file") from None
+    if not storage.isOpened():
+        raise InputFileError(path, "not a readable OpenCV FileStorage file")
+    try:
+        values = {key: _fs_matrix(storage, key) for key in ("M1", "D1", "M2", "D2", "R", "T")}
+        for key, value in values.items():
+            if value is None:
+                raise InputFileError(path, f"missing key '{key}'")
+        size = None
+        for key in ("image_size", "imageSize", "size"):
+            candidate = _fs_matrix(storage, key)
+            if candidate is not None:
+                size = candidate.ravel()
+                break
+        if size is None:
+            width, height = storage.getNode("image_width"), storage.getNode("image_height")
+            if width.empty() or height.empty():
+                raise InputFileError(path, "missing image size (image_width/image_height or image_size)")
+            size = [width.real(), height.real()]
+    finally:
+        storage.release()
+    return rig_from_arrays(
+        path, size, values["M1"], values["D1"], values["M2"], values["D2"], values["R"], values["T"].ravel()
+    )
+
+
+def _ros_matrix(path: Path, info: dict, key: str) -> np.ndarray:
+    node = _require(path, info, key)
+    data = node.get("data") if isinstance(node, dict) else node
+    if data is None:
+        raise InputFileError(path, f"'{key}' has no data")
+    return np.asarray(data, dtype=np.float64)
+
+
+def load_ros_camera_info_pair(folder: str | Path) -> StereoRig:
+    """Load a folder holding ROS ``camera_info`` files ``left.yaml`` and ``right.yaml``.
+
+    ROS stores, per camera, the rectifying rotation ``R_i`` and the rectified
+    projection ``P_i = K'_i [I | t_i]``. In rectified frames the right camera is
+    the left one shifted by ``t_r`` (``t_l = 0``), so with ``x_rect_i = R_i x_i``::
+
+        x_r = R_r^T (R_l x_l + t_r)   =>   R = R_r^T R_l,  T = R_r^T t_r,
+        t_r = P_r[:, :3]^-1 P_r[:, 3].
+    """
+    folder = Path(folder)
+    infos = {}
+    for side in ("left", "right"):
+        path = folder / f"{side}.yaml"
+        if not path.exists():
+            raise InputFileError(path, "no such file (a ROS camera_info folder needs left.yaml and right.yaml)")
+        info = _read_yaml(path)
+        if not isinstance(info, dict):
+            raise InputFileError(path, "expected a ROS camera_info mapping")
+        infos[side] = (path, info)
+    arrays = {}
+    for side, (path, info) in infos.items():
+        size = [_require(path, info, "image_width"), _require(path, info, "image_height")]
+        K = _as_intrinsics(path, "camera_matrix", _ros_matrix(path, info, "camera_matrix"))
+        D = _as_distortion(path, "distortion_coefficients", _ros_matrix(path, info, "distortion_coefficients"))
+        R_rect = _as_rotation(path, "rectification_matrix", _ros_matrix(path, info, "rectification_matrix"))
+        P = _as_matrix(path, "projection_matrix", _ros_matrix(path, info, "projection_matrix"), (3, 4))
+        arrays[side] = (path, _as_image_size(path, size), K, D, R_rect, P)
+    left_path, size_l, K1, D1, R_l, _ = arrays["left"]
+    right_path, size_r, K2, D2, R_r, P_r = arrays["right"]
+    if size_l != size_r:
+        raise InputFileError(right_path, f"image size {size_r} differs from left.yaml's {size_l}")
+    t_r = np.linalg.solve(P_r[:, :3], P_r[:, 3])
+    return rig_from_arrays(folder, size_l, K1, D1, K2, D2, R_r.T @ R_l, R_r.T @ t_r)
+
+
+def _floats(array: np.ndarray) -> list:
+    return np.asarray(array, dtype=np.float64).tolist()
+
+
+def rig_to_dict(rig: StereoRig) -> dict:
+    return {
+        "image_size": [int(rig.image_size[0]), int(rig.image_size[1])],
+        "left": {"K": _floats(rig.left.K), "D": _floats(rig.left.D)},
+        "right": {"K": _floats(rig.right.K), "D": _floats(rig.right.D)},
+        "R": _floats(rig.R),
+        "T": _floats(rig.T),
+    }
+
+
+def save_rig(rig: StereoRig, path: str | Path, comment: str = "") -> None:
+    """Write the contract's ``rig.yaml`` (full double precision, so files round-trip exactly)."""
+    text = yaml.safe_dump(rig_to_dict(rig), default_flow_style=None, sort_keys=False, width=200)
+    header = "".join(f"# {line}\n" for line in comment.splitlines())
+    Path(path).write_text(header + text, encoding="utf-8")
+
+
+def save_opencv_storage(rig: StereoRig, path: str | Path) -> None:
+    """Write an OpenCV FileStorage stereo file (``M1 D1 M2 D2 R T``, image size)."""
+    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    storage.write("image_width", int(rig.image_size[0]))
+    storage.write("image_height", int(rig.image_size[1]))
+    storage.write("M1", rig.left.K)
+    storage.write("D1", rig.left.D.reshape(1, -1))
+    storage.write("M2", rig.right.K)
+    storage.write("D2", rig.right.D.reshape(1, -1))
+    storage.write("R", rig.R)
+    storage.write("T", rig.T.reshape(3, 1))
+    storage.release()
+
+
+def save_ros_camera_info_pair(rig: StereoRig, folder: str | Path) -> None:
+    """Write ``left.yaml``/``right.yaml`` as ROS ``camera_calibration`` does."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    rect = rig.rectification
+    width, height = rig.image_size
+    for side, cam, R_rect, P in (("left", rig.left, rect.R1, rect.P1), ("right", rig.right, rect.R2, rect.P2)):
+        info = {
+            "image_width": int(width),
+            "image_height": int(height),
+            "camera_name": side,
+            "camera_matrix": {"rows": 3, "cols": 3, "data": _floats(cam.K.ravel())},
+            "distortion_model": "plumb_bob" if cam.D.size == 5 else "rational_polynomial",
+            "distortion_coefficients": {"rows": 1, "cols": int(cam.D.size), "data": _floats(cam.D)},
+            "rectification_matrix": {"rows": 3, "cols": 3, "data": _floats(R_rect.ravel())},
+            "projection_matrix": {"rows": 3, "cols": 4, "data": _floats(P.ravel())},
+        }
+        (folder / f"{side}.yaml").write_text(yaml.safe_dump(info, sort_keys=False), encoding="utf-8")

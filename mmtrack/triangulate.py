@@ -1,0 +1,123 @@
+"""Stereo pairs → 3-D points, by Hartley & Sturm's iterative linear least squares.
+
+For a point X (homogeneous) seen at normalised coordinates (x, y) by a camera
+with projection rows p1, p2, p3, each view gives two linear equations
+``x p3·X - p1·X = 0`` and ``y p3·X - p2·X = 0``. Plain DLT minimises these
+algebraic residuals, which are the image residuals scaled by the unknown depth
+``w = p3·X``. Iterative-LS (Hartley & Sturm 1997, "Iterative-LS", as the paper
+uses) re-weights each view's rows by ``1 / w`` from the previous solution and
+solves again, converging to (nearly) the reprojection-error minimiser. It is
+written here, vectorised over all points, because OpenCV's
+``triangulatePoints`` is the unweighted DLT.
+
+Points whose reprojection error exceeds a gate are outliers (a wrong stereo
+pair cannot satisfy the epipolar constraint) and are dropped.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from mmtrack.match import StereoMatches
+from mmtrack.rig import StereoRig
+
+MAX_ITERATIONS = 10  # Hartley & Sturm found convergence well within 10 steps
+
+
+def iterative_ls(
+    P_left: np.ndarray, P_right: np.ndarray, xy_left: np.ndarray, xy_right: np.ndarray
+) -> np.ndarray:
+    """Triangulate (N, 2) image points under (3, 4) projections: (N, 3) points.
+
+    The projections map the points' frame to the coordinates in ``xy_*``
+    (normalised coordinates with ``[I|0]``/``[R|T]`` give the best conditioning).
+    """
+    xy_left = np.asarray(xy_left, dtype=np.float64).reshape(-1, 2)
+    xy_right = np.asarray(xy_right, dtype=np.float64).reshape(-1, 2)
+    n = len(xy_left)
+    if n == 0:
+        return np.zeros((0, 3))
+    rows = np.empty((n, 4, 4))
+    for view, (P, xy) in enumerate(((P_left, xy_left), (P_right, xy_right))):
+        rows[:, 2 * view] = xy[:, :1] * P[2] - P[0]
+        rows[:, 2 * view + 1] = xy[:, 1:] * P[2] - P[1]
+    weights = np.ones((n, 2))
+    points = np.zeros((n, 3))
+    for _ in range(MAX_ITERATIONS):
+        A = rows * np.repeat(weights, 2, axis=1)[:, :, None]
+        AtA = np.einsum("nki,nkj->nij", A[:, :, :3], A[:, :, :3])
+        Atb = -np.einsum("nki,nk->ni", A[:, :, :3], A[:, :, 3])
+        points = np.linalg.solve(AtA, Atb[:, :, None])[:, :, 0]
+        depth = np.stack([points @ P_left[2, :3] + P_left[2, 3], points @ P_right[2, :3] + P_right[2, 3]], axis=1)
+        new_weights = 1.0 / np.where(np.abs(depth) < 1e-12, 1e-12, depth)
+        if np.allclose(new_weights, weights, rtol=1e-12, atol=0.0):
+            break
+        weights = new_weights
+    return points
+
+
+def triangulate_pixels(rig: StereoRig, uv_left: np.ndarray, uv_right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Triangulate distorted pixel pairs into left-frame points.
+
+    Returns:
+        points: (N, 3) metres in the left camera frame.
+        reprojection_error: (N,) RMS over the two views of the distance, in
+            pixels, between each detection and the point's reprojection.
+    """
+    uv_left = np.asarray(uv_left, dtype=np.float64).reshape(-1, 2)
+    uv_right = np.asarray(uv_right, dtype=np.float64).reshape(-1, 2)
+    xy_left = rig.left.normalize(uv_left)
+    xy_right = rig.right.normalize(uv_right)
+    P_left = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P_right = np.hstack([rig.R, rig.T.reshape(3, 1)])
+    points = iterative_ls(P_left, P_right, xy_left, xy_right)
+    if len(points) == 0:
+        return points, np.zeros(0)
+    proj_left, proj_right = rig.project(points)
+    error = np.sqrt(0.5 * (np.sum((proj_left - uv_left) ** 2, axis=1) + np.sum((proj_right - uv_right) ** 2, axis=1)))
+    return points, error
+
+
+@dataclass(frozen=True)
+class MarkerPoints:
+    """Triangulated markers of one frame (the boundary type of this stage).
+
+    Attributes:
+        points: (N, 3) positions in the left camera frame, metres.
+        reprojection_error: (N,) RMS reprojection error, pixels.
+        uv_left, uv_right: (N, 2) the raw (distorted) detections they came from.
+        left_index, right_index: (N,) indices of those detections in their frame.
+        radius_px: (N,) mean detected blob radius of the two views, pixels.
+    """
+
+    points: np.ndarray
+    reprojection_error: np.ndarray
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    left_index: np.ndarray
+    right_index: np.ndarray
+    radius_px: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.points)
+
+
+def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection_px: float = 2.0) -> MarkerPoints:
+    """Triangulate the matched pairs; drop those behind a camera or beyond the reprojection gate."""
+    points, error = triangulate_pixels(rig, matches.uv_left, matches.uv_right)
+    if len(points):
+        depth_right = rig.to_right_frame(points)[:, 2]
+        keep = (error <= max_reprojection_px) & (points[:, 2] > 0) & (depth_right > 0)
+    else:
+        keep = np.zeros(0, dtype=bool)
+    return MarkerPoints(
+        points=points[keep],
+        reprojection_error=error[keep],
+        uv_left=matches.uv_left[keep],
+        uv_right=matches.uv_right[keep],
+        left_index=matches.left_index[keep],
+        right_index=matches.right_index[keep],
+        radius_px=matches.radius_px[keep],
+    )
