@@ -65,7 +65,9 @@ class Board:
             raise MmtrackError(f"--square must be positive metres, got {self.square}")
         if self.kind == "charuco":
             if self.dictionary not in ARUCO_DICTIONARIES:
-                raise MmtrackError(f"unknown ArUco dictionary {self.dictionary!r}; e.g. 4X4_50, 5X5_100, APRILTAG_36h11")
+                raise MmtrackError(
+                    f"unknown ArUco dictionary {self.dictionary!r}; e.g. 4X4_50, 5X5_100, APRILTAG_36h11"
+                )
             if not 0 < self.marker < self.square:
                 raise MmtrackError(f"--marker must be positive and smaller than --square, got {self.marker}")
 
@@ -171,7 +173,9 @@ def calibrate_stereo(pairs: Sequence[tuple[str | Path, str | Path]], board: Boar
         grey_l, grey_r = _read_grey(Path(left_path)), _read_grey(Path(right_path))
         size = (grey_l.shape[1], grey_l.shape[0])
         if grey_r.shape != grey_l.shape:
-            raise InputFileError(right_path, f"image size {grey_r.shape[::-1]} differs from {Path(left_path).name}'s {size}")
+            raise InputFileError(
+                right_path, f"image size {grey_r.shape[::-1]} differs from {Path(left_path).name}'s {size}"
+            )
         if image_size is None:
             image_size = size
         elif size != image_size:

@@ -24,7 +24,9 @@ class _Parser(argparse.ArgumentParser):
 
 
 def _stereo_input_args(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--rig", required=True, help="rig.yaml, an OpenCV FileStorage stereo file, or a ROS camera_info folder")
+    parser.add_argument(
+        "--rig", required=True, help="rig.yaml, an OpenCV FileStorage stereo file, or a ROS camera_info folder"
+    )
     parser.add_argument("--left", required=True, help="left video, image folder or quoted glob")
     parser.add_argument("--right", required=True, help="right video, image folder or quoted glob")
     parser.add_argument("--stamps", help="CSV with columns frame,t (mid-exposure seconds)")
@@ -75,6 +77,26 @@ def cmd_board(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_sim(args: argparse.Namespace) -> int:
+    from mmtrack.sim.testbed import get_scenario, scenarios
+
+    if args.list:
+        for name, factory in scenarios().items():
+            print(f"{name}  {factory().description}")
+        return 0
+    if not args.scenario or not args.out:
+        raise MmtrackError("give a SCENARIO and --out DIR (or --list)")
+    from mmtrack.sim.record import write_recording
+
+    scenario = get_scenario(args.scenario)
+    out = write_recording(scenario, args.out, seed=args.seed, frames=args.frames, rgb=not args.no_rgb)
+    count = scenario.frames if args.frames is None else min(args.frames, scenario.frames)
+    print(f"wrote {out}: {count} stereo frames of '{scenario.name}' (seed {args.seed})")
+    print(f"track it: mmtrack track --rig {out}/rig.yaml --bodies {out}/bodies.yaml --left {out}/left "
+          f"--right {out}/right --stamps {out}/stamps.csv --out poses.csv")
+    return 0
+
+
 def _not_built(name: str) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
         raise MmtrackError(f"'mmtrack {name}' is not built yet")
@@ -120,6 +142,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--margin", type=float, default=0.01, help="white margin, metres (default 0.01)")
     p.add_argument("--out", required=True, help="PNG to write")
     p.set_defaults(run=cmd_board)
+
+    p = sub.add_parser("sim", help="render a scenario of the paper's testbed into a recording folder")
+    p.add_argument("scenario", nargs="?", help="scenario name (see --list)")
+    p.add_argument("--list", action="store_true", help="print the scenarios, one per line")
+    p.add_argument("--out", help="folder to write")
+    p.add_argument("--seed", type=int, default=0, help="noise seed (default 0); same seed, same bytes")
+    p.add_argument("--frames", type=int, help="render only the first N frames")
+    p.add_argument("--no-rgb", action="store_true", help="skip the RGB camera's frames")
+    p.set_defaults(run=cmd_sim)
 
     p = sub.add_parser("demo", help="render the paper's testbed, track it, print accuracy and speed")
     p.set_defaults(run=_not_built("demo"))

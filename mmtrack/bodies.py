@@ -1,0 +1,172 @@
+"""Rigid bodies made of markers, and identifying triangulated points as their markers.
+
+A body is known only by the distances between its markers: distances do not
+depend on the pose, so a set of triangulated points is assigned to a body's
+markers by finding the subset and ordering whose pairwise distances agree with
+the model within a tolerance. The paper's search (match the longest edge of a
+scalene triangle) is the three-marker case of this.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from mmtrack.errors import InputFileError
+
+#: default tolerance on a pairwise distance when identifying markers, metres
+DEFAULT_DISTANCE_TOLERANCE = 0.006
+
+
+@dataclass(frozen=True)
+class BodyModel:
+    """One rigid body.
+
+    Attributes:
+        name: unique name, used in outputs.
+        id: unique integer id.
+        markers: (M, 3) marker centres in the body frame, metres (M >= 3, not collinear).
+        marker_diameter: metres.
+        marker_type: ``"disc"`` (flat retroreflective sheet) or ``"sphere"``.
+        normal: (3,) body-frame outward normal of flat discs (towards the cameras).
+    """
+
+    name: str
+    id: int
+    markers: np.ndarray
+    marker_diameter: float
+    marker_type: str = "disc"
+    normal: tuple[float, float, float] = (0.0, 0.0, -1.0)
+
+    @property
+    def distances(self) -> np.ndarray:
+        """(M, M) pairwise marker distances."""
+        diff = self.markers[:, None, :] - self.markers[None, :, :]
+        return np.linalg.norm(diff, axis=2)
+
+    def __len__(self) -> int:
+        return len(self.markers)
+
+
+def _congruent_subset(small: np.ndarray, large: np.ndarray, tolerance: float) -> bool:
+    """Whether some ordering of a subset of ``large``'s markers has ``small``'s distances."""
+    d_small = np.linalg.norm(small[:, None] - small[None], axis=2)
+    d_large = np.linalg.norm(large[:, None] - large[None], axis=2)
+    m = len(small)
+    for subset in itertools.permutations(range(len(large)), m):
+        if np.all(np.abs(d_large[np.ix_(subset, subset)] - d_small) <= tolerance):
+            return True
+    return False
+
+
+def check_distinguishable(bodies: Sequence[BodyModel], tolerance: float, source: str | Path = "bodies") -> None:
+    """Refuse bodies whose marker geometry cannot be told apart.
+
+    Two bodies clash when the smaller one is congruent, within ``tolerance``, to
+    the larger one or to a subset of its markers: a view of either would then be
+    identified as both (a body seen with markers missing looks like its subset).
+    """
+    for a, b in itertools.combinations(bodies, 2):
+        small, large = (a, b) if len(a) <= len(b) else (b, a)
+        if _congruent_subset(small.markers, large.markers, tolerance):
+            what = (
+                "the same marker geometry" if len(a) == len(b) else f"'{small.name}' matches markers of '{large.name}'"
+            )
+            raise InputFileError(
+                source, f"bodies '{a.name}' and '{b.name}' cannot be told apart ({what} within {tolerance * 1000:g} mm)"
+            )
+
+
+def _parse_body(path: Path, index: int, entry: object) -> BodyModel:
+    where = f"bodies[{index}]"
+    if not isinstance(entry, dict):
+        raise InputFileError(path, f"{where} must be a mapping with name, id, marker_diameter, markers")
+    known = {"name", "id", "marker_diameter", "markers", "marker_type", "normal"}
+    unknown = sorted(set(entry) - known)
+    if unknown:
+        raise InputFileError(path, f"{where}: unknown key '{unknown[0]}' (known: {', '.join(sorted(known))})")
+    for key in ("name", "id", "marker_diameter", "markers"):
+        if key not in entry:
+            raise InputFileError(path, f"{where}: missing key '{key}'")
+    name = entry["name"]
+    if not isinstance(name, str) or not name or any(ch.isspace() or ch in ",/" for ch in name):
+        raise InputFileError(path, f"{where}.name must be a non-empty word without spaces, commas or slashes")
+    body_id = entry["id"]
+    if not isinstance(body_id, int) or isinstance(body_id, bool):
+        raise InputFileError(path, f"{where}.id must be an integer, got {body_id!r}")
+    diameter = entry["marker_diameter"]
+    if not isinstance(diameter, (int, float)) or isinstance(diameter, bool) or not 0 < diameter < 1:
+        raise InputFileError(
+            path, f"{where}.marker_diameter must be a positive number of metres below 1, got {diameter!r}"
+        )
+    try:
+        markers = np.asarray(entry["markers"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputFileError(path, f"{where}.markers must be a list of [x, y, z]") from None
+    if markers.ndim != 2 or markers.shape[1] != 3:
+        raise InputFileError(path, f"{where}.markers must be a list of [x, y, z], got shape {markers.shape}")
+    if len(markers) < 3:
+        raise InputFileError(path, f"{where} ('{name}') has {len(markers)} markers; at least 3 are needed")
+    if not np.all(np.isfinite(markers)):
+        raise InputFileError(path, f"{where}.markers has non-finite values")
+    centred = markers - markers.mean(axis=0)
+    singular = np.linalg.svd(centred, compute_uv=False)
+    if singular[1] < 1e-3 * max(singular[0], 1e-12) or singular[0] < 1e-6:
+        raise InputFileError(path, f"{where} ('{name}'): markers are collinear; a pose needs a triangle")
+    separation = np.linalg.norm(markers[:, None] - markers[None], axis=2) + np.eye(len(markers))
+    if separation.min() < diameter:
+        raise InputFileError(path, f"{where} ('{name}'): two markers closer than their diameter")
+    marker_type = entry.get("marker_type", "disc")
+    if marker_type not in ("disc", "sphere"):
+        raise InputFileError(path, f"{where}.marker_type must be 'disc' or 'sphere', got {marker_type!r}")
+    normal = np.asarray(entry.get("normal", (0.0, 0.0, -1.0)), dtype=np.float64)
+    if normal.shape != (3,) or not np.isfinite(normal).all() or np.linalg.norm(normal) == 0:
+        raise InputFileError(path, f"{where}.normal must be a non-zero [x, y, z]")
+    normal = normal / np.linalg.norm(normal)
+    return BodyModel(
+        name=name, id=body_id, markers=markers, marker_diameter=float(diameter), marker_type=marker_type,
+        normal=tuple(float(v) for v in normal),
+    )
+
+
+def load_bodies(path: str | Path, tolerance: float = DEFAULT_DISTANCE_TOLERANCE) -> list[BodyModel]:
+    """Load ``bodies.yaml``; refuse malformed bodies and bodies that cannot be told apart."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputFileError(path, "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read: {exc}") from None
+    except yaml.YAMLError:
+        raise InputFileError(path, "not valid YAML") from None
+    if not isinstance(data, dict) or not isinstance(data.get("bodies"), list) or not data["bodies"]:
+        raise InputFileError(path, "expected a mapping with a non-empty list 'bodies'")
+    bodies = [_parse_body(path, i, entry) for i, entry in enumerate(data["bodies"])]
+    for attr in ("name", "id"):
+        values = [getattr(b, attr) for b in bodies]
+        duplicates = sorted({v for v in values if values.count(v) > 1}, key=str)
+        if duplicates:
+            raise InputFileError(path, f"two bodies share the {attr} {duplicates[0]!r}")
+    check_distinguishable(bodies, tolerance, path)
+    return bodies
+
+
+def save_bodies(bodies: Sequence[BodyModel], path: str | Path) -> None:
+    entries = []
+    for body in bodies:
+        entry = {
+            "name": body.name, "id": int(body.id), "marker_diameter": float(body.marker_diameter),
+            "markers": [[float(v) for v in m] for m in body.markers],
+        }
+        if body.marker_type != "disc":
+            entry["marker_type"] = body.marker_type
+        if tuple(body.normal) != (0.0, 0.0, -1.0):
+            entry["normal"] = [float(v) for v in body.normal]
+        entries.append(entry)
+    Path(path).write_text(yaml.safe_dump({"bodies": entries}, default_flow_style=None, sort_keys=False))

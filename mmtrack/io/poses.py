@@ -1,0 +1,209 @@
+"""Pose files in and out: the contract's CSV (with covariance), TUM, and truth CSV.
+
+CSV (``--out FILE.csv``): header, then one row per body per tracked frame::
+
+    t,body,x,y,z,qx,qy,qz,qw,valid,c00,c01,...,c55
+
+covariance row-major in the order (x, y, z, rot_x, rot_y, rot_z), position in
+the left camera frame, rotation as a small left-perturbation rotation vector.
+TUM (``FILE.tum``): ``t x y z qx qy qz qw``, no header, valid poses only, one
+file per body (``FILE.tum`` for one body, else ``FILE.<body>.tum``).
+
+Writers flush every row: a crash loses nothing already tracked.
+"""
+
+from __future__ import annotations
+
+import csv
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Protocol
+
+import numpy as np
+
+from mmtrack.errors import InputFileError, MmtrackError
+
+POSE_COLUMNS = ["t", "body", "x", "y", "z", "qx", "qy", "qz", "qw"]
+COVARIANCE_COLUMNS = [f"c{i}{j}" for i in range(6) for j in range(6)]
+CSV_COLUMNS = [*POSE_COLUMNS, "valid", *COVARIANCE_COLUMNS]
+
+
+class PoseLike(Protocol):
+    body: str
+    t: float
+    position: np.ndarray
+    quaternion: np.ndarray
+    covariance: np.ndarray
+    valid: bool
+
+
+@dataclass
+class PoseTrack:
+    """A time series of one body's poses.
+
+    Attributes:
+        body: body name.
+        t: (N,) seconds.
+        position: (N, 3) metres.
+        quaternion: (N, 4) (qx, qy, qz, qw).
+        valid: (N,) bool.
+        covariance: (N, 6, 6) or None when the file had none.
+    """
+
+    body: str
+    t: np.ndarray
+    position: np.ndarray
+    quaternion: np.ndarray
+    valid: np.ndarray
+    covariance: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.t)
+
+    def select(self, mask: np.ndarray) -> PoseTrack:
+        cov = self.covariance[mask] if self.covariance is not None else None
+        return PoseTrack(self.body, self.t[mask], self.position[mask], self.quaternion[mask], self.valid[mask], cov)
+
+
+def _fmt(value: float) -> str:
+    return repr(float(value))
+
+
+class PoseSink:
+    """Writes estimates to ``path`` in the format its ending (or ``fmt``) names."""
+
+    def __init__(self, path: str | Path, bodies: Sequence[str], fmt: str | None = None) -> None:
+        self.path = Path(path)
+        self.format = fmt or ("tum" if self.path.suffix.lower() == ".tum" else "csv")
+        if self.format not in ("csv", "tum"):
+            raise MmtrackError(f"unknown pose format {self.format!r}; use csv or tum")
+        self.bodies = list(bodies)
+        self._handles: dict[str, IO[str]] = {}
+        try:
+            if self.format == "csv":
+                handle = self.path.open("w", newline="", encoding="utf-8")
+                self._csv = csv.writer(handle)
+                self._csv.writerow(CSV_COLUMNS)
+                handle.flush()
+                self._handles[""] = handle
+            else:
+                for body in self.bodies:
+                    self._handles[body] = self.tum_path(body).open("w", encoding="utf-8")
+        except OSError as exc:
+            self.close()
+            raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}") from None
+
+    def tum_path(self, body: str) -> Path:
+        if len(self.bodies) == 1:
+            return self.path if self.path.suffix else self.path.with_suffix(".tum")
+        stem = self.path.with_suffix("") if self.path.suffix.lower() == ".tum" else self.path
+        return stem.parent / f"{stem.name}.{body}.tum"
+
+    @property
+    def paths(self) -> list[Path]:
+        return [self.path] if self.format == "csv" else [self.tum_path(b) for b in self.bodies]
+
+    def write(self, estimates: Iterable[PoseLike]) -> None:
+        for e in estimates:
+            if self.format == "csv":
+                cov = np.asarray(e.covariance, dtype=np.float64).reshape(36)
+                self._csv.writerow([_fmt(e.t), e.body, *map(_fmt, e.position), *map(_fmt, e.quaternion),
+                                    int(bool(e.valid)), *map(_fmt, cov)])
+            elif e.valid:
+                handle = self._handles.get(e.body)
+                if handle is not None:
+                    handle.write(" ".join(map(_fmt, [e.t, *e.position, *e.quaternion])) + "\n")
+        for handle in self._handles.values():
+            handle.flush()
+
+    def close(self) -> None:
+        for handle in self._handles.values():
+            handle.close()
+        self._handles = {}
+
+    def __enter__(self) -> PoseSink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def write_truth_csv(path: str | Path, rows: Iterable[tuple[float, str, np.ndarray, np.ndarray]]) -> None:
+    """Truth file: ``t,body,x,y,z,qx,qy,qz,qw``, one row per body per frame."""
+    with Path(path).open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(POSE_COLUMNS)
+        for t, body, position, quaternion in rows:
+            writer.writerow([_fmt(t), body, *map(_fmt, position), *map(_fmt, quaternion)])
+
+
+def _float(path: Path, line: int, text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise InputFileError(path, f"line {line}: {text!r} is not a number") from None
+    return value
+
+
+def read_pose_csv(path: str | Path) -> dict[str, PoseTrack]:
+    """Read a pose CSV (ours, or a truth file without valid/covariance) by body."""
+    path = Path(path)
+    try:
+        with path.open(newline="", encoding="utf-8") as handle:
+            rows = list(csv.reader(handle))
+    except FileNotFoundError:
+        raise InputFileError(path, "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read: {exc}") from None
+    if not rows:
+        raise InputFileError(path, "empty file")
+    header = [c.strip() for c in rows[0]]
+    missing = [c for c in POSE_COLUMNS if c not in header]
+    if missing:
+        raise InputFileError(path, f"header lacks column '{missing[0]}' (expected {','.join(POSE_COLUMNS)}...)")
+    index = {name: header.index(name) for name in header}
+    has_cov = all(c in index for c in COVARIANCE_COLUMNS)
+    data: dict[str, list] = {}
+    for line, row in enumerate(rows[1:], start=2):
+        if not row:
+            continue
+        if len(row) < len(header):
+            raise InputFileError(path, f"line {line}: {len(row)} columns, header has {len(header)}")
+        body = row[index["body"]]
+        values = [_float(path, line, row[index[c]]) for c in ("t", "x", "y", "z", "qx", "qy", "qz", "qw")]
+        valid = bool(int(_float(path, line, row[index["valid"]]))) if "valid" in index else True
+        cov = [_float(path, line, row[index[c]]) for c in COVARIANCE_COLUMNS] if has_cov else None
+        data.setdefault(body, []).append((values, valid, cov))
+    tracks = {}
+    for body, entries in data.items():
+        values = np.array([e[0] for e in entries])
+        covariance = np.array([e[2] for e in entries]).reshape(-1, 6, 6) if has_cov else None
+        tracks[body] = PoseTrack(body, values[:, 0], values[:, 1:4], values[:, 4:8],
+                                 np.array([e[1] for e in entries]), covariance)
+    return tracks
+
+
+def read_tum(path: str | Path, body: str | None = None) -> PoseTrack:
+    """Read a TUM trajectory (``t x y z qx qy qz qw``; '#' comments allowed)."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise InputFileError(path, "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputFileError(path, f"cannot read: {exc}") from None
+    values = []
+    for number, line in enumerate(lines, start=1):
+        text = line.strip()
+        if not text or text.startswith("#"):
+            continue
+        parts = text.replace(",", " ").split()
+        if len(parts) != 8:
+            raise InputFileError(path, f"line {number}: expected 8 values 't x y z qx qy qz qw', got {len(parts)}")
+        values.append([_float(path, number, p) for p in parts])
+    if not values:
+        raise InputFileError(path, "no poses")
+    array = np.array(values)
+    name = body or path.stem.split(".")[-1]
+    return PoseTrack(name, array[:, 0], array[:, 1:4], array[:, 4:8], np.ones(len(array), dtype=bool))

@@ -1,0 +1,149 @@
+"""Render a scenario into frames in memory, or into a recording folder.
+
+A recording folder is what ``mmtrack track`` reads per the contract::
+
+    left/ right/ rgb/      PNG frames, 000000.png ...
+    stamps.csv             frame,t (mid-exposure seconds)
+    rig.yaml bodies.yaml   the rig and the bodies
+    truth.csv              t,body,x,y,z,qx,qy,qz,qw: exact T_left_body at each stamp
+    mocap.csv              the 120 Hz ground truth as the paper's OptiTrack gives it (Motive layout)
+    scenario.yaml          what was simulated, the mocap's clock offset and its fixed frames
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+
+from mmtrack.bodies import save_bodies
+from mmtrack.io.motive import write_motive_csv
+from mmtrack.io.poses import write_truth_csv
+from mmtrack.rig import StereoRig, save_rig
+from mmtrack.sim.render import NirRenderer, RgbRenderer
+from mmtrack.sim.testbed import T_A_L, T_A_M, T_B_P, Scenario, invert, paper_rig, rgb_camera
+
+MOCAP_RATE = 120.0
+
+
+@dataclass(frozen=True)
+class SimFrame:
+    index: int
+    t: float
+    left: np.ndarray
+    right: np.ndarray
+    truth: dict[str, np.ndarray]  # body -> T_left_body (4x4) at mid-exposure
+    rgb: np.ndarray | None = None
+
+
+def pose_to_xyzw(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return T[:3, 3].copy(), Rotation.from_matrix(T[:3, :3]).as_quat()
+
+
+def render_frames(scenario: Scenario, rig: StereoRig | None = None, seed: int = 0, frames: int | None = None,
+                  rgb: bool = False) -> Iterator[SimFrame]:
+    """Yield the scenario's frames (NIR pair, optional RGB) with the exact truth."""
+    rig = rig or paper_rig()
+    renderer = NirRenderer(rig, scenario.nir_settings(), seed=seed)
+    scene = scenario.scene()
+    rgb_renderer = None
+    if rgb:
+        camera, T_L_rgb = rgb_camera()
+        rgb_renderer = RgbRenderer(camera, rig.image_size, scenario.tag_plate(), seed=seed)
+        T_rgb_L = invert(T_L_rgb)
+        # the AprilTag sits on the plate (the first body whose name starts with "plate")
+        tag_body = next((b.name for b in scenario.bodies if b.name.startswith("plate")), scenario.bodies[0].name)
+    count = scenario.frames if frames is None else min(frames, scenario.frames)
+    for index, t in enumerate(scenario.times[:count]):
+        left, right = renderer.render(scene, float(t), index)
+        truth = {body.name: scenario.body_pose(body.name, float(t)) for body in scenario.bodies}
+        image = None
+        if rgb_renderer is not None:
+            image = rgb_renderer.render(lambda tk: T_rgb_L @ scenario.body_pose(tag_body, tk), float(t), index)
+        yield SimFrame(index, float(t), left, right, truth, image)
+
+
+MocapStreams = dict[str, tuple[np.ndarray, np.ndarray]]
+
+
+def mocap_stream(scenario: Scenario, seed: int = 0, clock_offset: float = 0.007, position_noise: float = 0.0002,
+                 rotation_noise: float = np.deg2rad(0.05)) -> tuple[np.ndarray, MocapStreams]:
+    """The 120 Hz mocap view of the trial, in the mocap's world frame and clock.
+
+    Rigid bodies: ``assembly`` (frame M on the camera assembly) and one per
+    tracked body (its mocap frame P). ``mocap time = camera time + clock_offset``.
+    """
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 120]))
+    duration = scenario.frames / scenario.fps
+    mocap_t = np.arange(0.0, duration + clock_offset, 1.0 / MOCAP_RATE)
+    camera_t = mocap_t - clock_offset
+    streams: MocapStreams = {}
+    pose_functions = {"assembly": lambda t: scenario.assembly_at(t) @ T_A_M}
+    for body in scenario.bodies:
+        pose_functions[body.name] = lambda t, n=body.name: scenario.world_pose(n, t) @ T_B_P
+    for name, pose_at in pose_functions.items():
+        positions, quaternions = [], []
+        for t in camera_t:
+            T = pose_at(float(t))
+            noise = Rotation.from_rotvec(rng.normal(0.0, rotation_noise, 3))
+            positions.append(T[:3, 3] + rng.normal(0.0, position_noise, 3))
+            quaternions.append((noise * Rotation.from_matrix(T[:3, :3])).as_quat())
+        streams[name] = (np.array(positions), np.array(quaternions))
+    return mocap_t, streams
+
+
+def _as_list(T: np.ndarray) -> list:
+    return [[float(v) for v in row] for row in T]
+
+
+def write_recording(scenario: Scenario, out: str | Path, seed: int = 0, frames: int | None = None,
+                    rgb: bool = True, clock_offset: float = 0.007) -> Path:
+    """Write the scenario as a recording folder; returns the folder."""
+    out = Path(out)
+    for sub in ("left", "right", "rgb") if rgb else ("left", "right"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    rig = paper_rig()
+    save_rig(rig, out / "rig.yaml", comment=f"simulated paper rig (scenario {scenario.name})")
+    save_bodies(scenario.bodies, out / "bodies.yaml")
+    truth_rows, stamps = [], []
+    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    for frame in render_frames(scenario, rig, seed=seed, frames=frames, rgb=rgb):
+        name = f"{frame.index:06d}.png"
+        cv2.imwrite(str(out / "left" / name), frame.left, png)
+        cv2.imwrite(str(out / "right" / name), frame.right, png)
+        if frame.rgb is not None:
+            cv2.imwrite(str(out / "rgb" / name), frame.rgb, png)
+        stamps.append((frame.index, frame.t))
+        for body, T in frame.truth.items():
+            truth_rows.append((frame.t, body, *pose_to_xyzw(T)))
+    (out / "stamps.csv").write_text("frame,t\n" + "".join(f"{i},{t!r}\n" for i, t in stamps))
+    write_truth_csv(out / "truth.csv", truth_rows)
+    mocap_t, streams = mocap_stream(scenario, seed=seed, clock_offset=clock_offset)
+    write_motive_csv(out / "mocap.csv", mocap_t, streams, MOCAP_RATE, take_name=scenario.name)
+    camera, T_L_rgb = rgb_camera()
+    meta = {
+        "scenario": scenario.name,
+        "description": scenario.description,
+        "seed": int(seed),
+        "frames": len(stamps),
+        "fps": float(scenario.fps),
+        "parameters": {k: float(v) for k, v in scenario.parameters.items()},
+        "mocap": {
+            "file": "mocap.csv",
+            "rate": MOCAP_RATE,
+            "clock_offset": float(clock_offset),
+            "note": "mocap time = camera time + clock_offset; rigid body 'assembly' is frame M on the camera "
+                    "assembly, each other rigid body is its body's mocap frame P",
+            "T_M_left": _as_list(invert(T_A_M) @ T_A_L),
+            "T_body_P": _as_list(T_B_P),
+        },
+        "rgb_camera": {"K": _as_list(camera.K), "D": [float(v) for v in camera.D], "T_left_rgb": _as_list(T_L_rgb),
+                       "tag_family": "tag36h11", "tag_size": scenario.tag_plate().tag_size},
+    }
+    (out / "scenario.yaml").write_text(yaml.safe_dump(meta, sort_keys=False, default_flow_style=None))
+    return out
