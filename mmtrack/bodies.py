@@ -170,3 +170,94 @@ def save_bodies(bodies: Sequence[BodyModel], path: str | Path) -> None:
             entry["normal"] = [float(v) for v in body.normal]
         entries.append(entry)
     Path(path).write_text(yaml.safe_dump({"bodies": entries}, default_flow_style=None, sort_keys=False))
+
+
+@dataclass(frozen=True)
+class BodyMatch:
+    """Triangulated points identified as markers of one body.
+
+    Attributes:
+        body: the body model.
+        marker_index: (K,) which of the body's markers were found (K >= 3).
+        point_index: (K,) the index of the point each one is.
+        distance_rms: RMS disagreement of the pairwise distances with the model, metres.
+    """
+
+    body: BodyModel
+    marker_index: np.ndarray
+    point_index: np.ndarray
+    distance_rms: float
+
+
+def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarray, tolerance: float,
+                     min_markers: int) -> tuple[list[int], list[int], float] | None:
+    """Largest, then most consistent, injective map of model markers to points.
+
+    Depth-first over the model's markers: each is either given an unused
+    point whose distances to every point chosen so far agree with the model
+    within ``tolerance``, or skipped while enough markers remain to reach
+    ``min_markers``. Exhaustive, which the handful of markers a body has allows.
+    """
+    m = len(model)
+    best: list = [None]
+
+    def search(k: int, markers: list[int], points: list[int], squared: float) -> None:
+        if k == m:
+            if len(markers) >= min_markers:
+                pairs = len(markers) * (len(markers) - 1) / 2
+                key = (len(markers), -squared / pairs)
+                if best[0] is None or key > best[0][0]:
+                    best[0] = (key, list(markers), list(points), float(np.sqrt(squared / pairs)))
+            return
+        # bound: even assigning every remaining marker cannot beat the best count
+        if best[0] is not None and len(markers) + (m - k) < best[0][0][0]:
+            return
+        for p in np.flatnonzero(allowed):
+            if p in points:
+                continue
+            errors = observed[p, points] - model[k, markers] if markers else np.zeros(0)
+            if np.all(np.abs(errors) <= tolerance):
+                markers.append(k)
+                points.append(int(p))
+                search(k + 1, markers, points, squared + float(errors @ errors))
+                markers.pop()
+                points.pop()
+        if len(markers) + (m - k - 1) >= min_markers:
+            search(k + 1, markers, points, squared)
+
+    search(0, [], [], 0.0)
+    if best[0] is None:
+        return None
+    _, markers, points, rms = best[0]
+    return markers, points, rms
+
+
+def identify_bodies(bodies: Sequence[BodyModel], points: np.ndarray, tolerance: float = DEFAULT_DISTANCE_TOLERANCE,
+                    min_markers: int = 3) -> list[BodyMatch]:
+    """Assign triangulated points to the markers of every body at once.
+
+    Each body's best assignment is found among the points not yet taken; the
+    body whose assignment is best (most markers, then smallest distance
+    error) takes its points first, and the others are searched again without
+    them, so that two bodies never share a point. Extra points (glints) are
+    left over; missing markers are allowed while at least ``min_markers`` of a
+    body are seen.
+    """
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    observed = np.linalg.norm(points[:, None] - points[None], axis=2)
+    free = np.ones(len(points), dtype=bool)
+    remaining = list(bodies)
+    found: list[BodyMatch] = []
+    while remaining and free.sum() >= min_markers:
+        candidates = []
+        for body in remaining:
+            result = _best_assignment(body.distances, observed, free, tolerance, min_markers)
+            if result is not None:
+                candidates.append(((len(result[0]), -result[2]), body, result))
+        if not candidates:
+            break
+        _, body, (markers, chosen, rms) = max(candidates, key=lambda c: c[0])
+        found.append(BodyMatch(body, np.array(markers), np.array(chosen), rms))
+        free[chosen] = False
+        remaining.remove(body)
+    return found

@@ -8,7 +8,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from collections.abc import Callable, Sequence
+
+import numpy as np
 
 from mmtrack.errors import MmtrackError
 
@@ -97,6 +100,113 @@ def cmd_sim(args: argparse.Namespace) -> int:
     return 0
 
 
+class _Progress:
+    """A progress bar on stderr when it is a terminal; silent otherwise."""
+
+    def __init__(self, total: int | None) -> None:
+        self.total = total
+        self.enabled = sys.stderr.isatty()
+        self.start = time.perf_counter()
+
+    def step(self, done: int) -> None:
+        if not self.enabled or done % 10:
+            return
+        rate = done / max(time.perf_counter() - self.start, 1e-9)
+        if self.total:
+            filled = int(30 * done / self.total)
+            bar = "#" * filled + "-" * (30 - filled)
+            sys.stderr.write(f"\r[{bar}] {done}/{self.total} frames  {rate:.0f} fps")
+        else:
+            sys.stderr.write(f"\r{done} frames  {rate:.0f} fps")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+
+
+def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool):
+    from mmtrack.bodies import load_bodies
+    from mmtrack.config import load_config
+    from mmtrack.io.sources import StereoSource
+    from mmtrack.rig import load_rig
+
+    config = load_config(args.config)
+    rig = load_rig(args.rig)
+    bodies = load_bodies(args.bodies, config.identification.distance_tolerance) if with_bodies else []
+    source = StereoSource(args.left, args.right, stamps=args.stamps, fps=args.fps)
+    return config, rig, bodies, source
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from mmtrack.io.poses import PoseSink
+    from mmtrack.tracker import Tracker
+
+    config, rig, bodies, source = _load_tracking_inputs(args, with_bodies=True)
+    if args.estimate is not None:
+        config = dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, estimate=args.estimate))
+    tracker = Tracker(rig, bodies, config)
+    frames = tracked = 0
+    progress = _Progress(source.count)
+    start = time.perf_counter()
+    with PoseSink(args.out, [b.name for b in bodies], fmt=args.format) as sink:
+        try:
+            for index, estimates in tracker.track(source):
+                sink.write(estimates)
+                frames = max(frames, index + 1)
+                tracked += sum(1 for e in estimates if e.valid)
+                progress.step(frames)
+        finally:
+            progress.close()
+    elapsed = time.perf_counter() - start
+    fraction = tracked / max(frames * len(bodies), 1)
+    outputs = ", ".join(str(p) for p in sink.paths)
+    print(f"{frames} frames, {len(bodies)} bodies, tracked {100 * fraction:.1f}% of body-frames, "
+          f"{frames / max(elapsed, 1e-9):.0f} frames/s -> {outputs}")
+    return 0
+
+
+def cmd_markers(args: argparse.Namespace) -> int:
+    import csv
+
+    from mmtrack.marker_tracks import MarkerTracker
+    from mmtrack.pipeline import FramePipeline
+
+    config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
+    pipeline = FramePipeline(rig, [], config)
+    identities = MarkerTracker(config.markers.process_noise, gate_m=config.markers.gate_m) \
+        if config.markers.persistent_ids else None
+    frames = rows = 0
+    progress = _Progress(source.count)
+    start = time.perf_counter()
+    try:
+        handle = open(args.out, "w", newline="", encoding="utf-8")  # noqa: SIM115 - flushed per frame below
+    except OSError as exc:
+        raise MmtrackError(f"{args.out}: cannot write: {exc.strerror}") from None
+    with handle:
+        writer = csv.writer(handle)
+        writer.writerow(["t", "frame", "marker", "x", "y", "z", "u_left", "v_left", "u_right", "v_right"])
+        try:
+            for frame in source:
+                _, _, _, points = pipeline.markers(frame.left, frame.right)
+                ids = identities.update(points.points, frame.t) if identities else np.arange(len(points))
+                for k in range(len(points)):
+                    writer.writerow([repr(frame.t), frame.index, int(ids[k]), *map(repr, points.points[k].tolist()),
+                                     *map(repr, points.uv_left[k].tolist()), *map(repr, points.uv_right[k].tolist())])
+                handle.flush()
+                rows += len(points)
+                frames += 1
+                progress.step(frames)
+        finally:
+            progress.close()
+    elapsed = time.perf_counter() - start
+    print(f"{frames} frames, {rows} markers ({rows / max(frames, 1):.2f} per frame), "
+          f"{frames / max(elapsed, 1e-9):.0f} frames/s -> {args.out}")
+    return 0
+
+
 def _not_built(name: str) -> Callable[[argparse.Namespace], int]:
     def run(args: argparse.Namespace) -> int:
         raise MmtrackError(f"'mmtrack {name}' is not built yet")
@@ -122,12 +232,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bodies", required=True, help="bodies.yaml")
     p.add_argument("--out", required=True, help="poses: FILE.csv (default) or FILE.tum")
     p.add_argument("--format", choices=["csv", "tum"], help="output format (default: by the ending of --out)")
-    p.set_defaults(run=_not_built("track"))
+    p.add_argument("--estimate", choices=["filtered", "smoothed"],
+                   help="the latest (filtered) or lag-delayed smoothed estimate (default: from the config)")
+    p.set_defaults(run=cmd_track)
 
     p = sub.add_parser("markers", help="triangulate individual retroreflectors, no bodies needed")
     _stereo_input_args(p)
     p.add_argument("--out", required=True, help="MARKERS.csv")
-    p.set_defaults(run=_not_built("markers"))
+    p.set_defaults(run=cmd_markers)
 
     p = sub.add_parser("calibrate", help="stereo calibration from chessboard or ChArUco image pairs")
     p.add_argument("--left", required=True, help="left images: folder or quoted glob")

@@ -2,9 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
+from collections import deque
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from mmtrack.detect import Blobs
+from mmtrack.rig import StereoRig
 
 
 @dataclass(frozen=True)
@@ -19,6 +26,9 @@ class StereoMatches:
             Algorithm 1's geometry error).
         unmatched_left, unmatched_right: indices of blobs left without a partner.
         ambiguous: True when the matcher could not decide (Algorithm 1's outcome).
+        epipolar_offset: (N,) rectified-row offset the matcher learned for each
+            pair (the rig's residual rectification error there); triangulation
+            removes it. Zero for a perfectly calibrated rig.
     """
 
     uv_left: np.ndarray
@@ -30,6 +40,251 @@ class StereoMatches:
     unmatched_left: np.ndarray
     unmatched_right: np.ndarray
     ambiguous: bool = False
+    epipolar_offset: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.uv_left)
+
+
+@dataclass(frozen=True)
+class MatcherConfig:
+    """Settings of stereo correspondence (``matching:`` in tracker.yaml)."""
+
+    method: str = "epipolar"  # "epipolar" or "paper" (Algorithm 1)
+    max_epipolar_px: float = 2.0  # gate on the rectified row difference, once the rig's offset is learned
+    rectification_tolerance_px: float = 15.0  # how far off the rig's rectification may be (first frames' gate)
+    learn_rectification: bool = True  # learn the residual row offset from accepted matches
+    learning_window: int = 3000  # matches kept for that fit (long: it must span the image and depths)
+    min_depth: float = 0.1  # m: the working range, as disparity bounds (two markers on one row can
+    max_depth: float = 8.0  # otherwise be paired crosswise, one pair far beyond any marker's reach)
+    radius_weight: float = 0.2  # cost per pixel of radius difference (tie-breaker between candidates)
+    max_geometry_error_px: float = 40.0  # Algorithm 1: the largest relative-geometry error accepted
+    tie_tolerance_px: float = 1e-6  # Algorithm 1: equal errors for competing pairs are ambiguous
+
+
+def _empty(n_left: int, n_right: int, ambiguous: bool = False) -> StereoMatches:
+    return StereoMatches(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int), np.zeros(0, int), np.zeros(0),
+                         np.zeros(0), np.arange(n_left), np.arange(n_right), ambiguous)
+
+
+def _matches(blobs_left: Blobs, blobs_right: Blobs, pairs: list[tuple[int, int]], costs: list[float],
+             ambiguous: bool = False, offsets: np.ndarray | None = None) -> StereoMatches:
+    left_index = np.array([i for i, _ in pairs], dtype=int)
+    right_index = np.array([j for _, j in pairs], dtype=int)
+    return StereoMatches(
+        uv_left=blobs_left.uv[left_index].reshape(-1, 2),
+        uv_right=blobs_right.uv[right_index].reshape(-1, 2),
+        left_index=left_index,
+        right_index=right_index,
+        radius_px=0.5 * (blobs_left.radius[left_index] + blobs_right.radius[right_index]),
+        cost=np.asarray(costs, dtype=np.float64),
+        unmatched_left=np.setdiff1d(np.arange(len(blobs_left)), left_index),
+        unmatched_right=np.setdiff1d(np.arange(len(blobs_right)), right_index),
+        ambiguous=ambiguous,
+        epipolar_offset=np.zeros(len(pairs)) if offsets is None else np.asarray(offsets, dtype=np.float64),
+    )
+
+
+def sampson_distance(F: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
+    """(N_l, N_r) Sampson distances, in pixels, of every left/right pair under ``u_r^T F u_l = 0``.
+
+    The first-order geometric distance of the pair from the epipolar
+    constraint: ``(u_r^T F u_l)^2 / (|F u_l|_12^2 + |F^T u_r|_12^2)``, square-rooted.
+    """
+    ul = np.hstack([uv_left, np.ones((len(uv_left), 1))])
+    ur = np.hstack([uv_right, np.ones((len(uv_right), 1))])
+    Ful = ul @ F.T  # (N_l, 3): epipolar lines in the right image
+    Ftur = ur @ F  # (N_r, 3): epipolar lines in the left image
+    algebraic = ur @ Ful.T  # (N_r, N_l)
+    denominator = (Ful[:, 0] ** 2 + Ful[:, 1] ** 2)[None, :] + (Ftur[:, 0] ** 2 + Ftur[:, 1] ** 2)[:, None]
+    return (np.abs(algebraic) / np.sqrt(denominator)).T
+
+
+class EpipolarMatcher:
+    """Stereo correspondence from the rig's epipolar geometry, robust to imperfect rectification.
+
+    In rectified coordinates a true pair has the same row, ``v_l = v_r``, and a
+    positive disparity ``d = u_l - u_r > 0`` (the point is in front of both
+    cameras). A real calibration leaves a residual row offset ``dy = v_l - v_r``
+    that varies smoothly with position and, through small translation errors,
+    with disparity (several pixels for the PS3 Eye recording's calibration).
+    The matcher therefore learns it: accepted pairs' offsets are fitted by
+    ``dy = a + b u + c v + e d`` (robustly, with a MAD-based scale; a constant
+    while there are few samples). The gate starts at
+    ``rectification_tolerance_px`` and closes to ``max(max_epipolar_px, 5 * scale)``
+    once the model is known.
+
+    Candidates within the gate are assigned one-to-one by
+    ``scipy.optimize.linear_sum_assignment`` on the cost ``|dy - model| + w |r_l - r_r|``.
+    """
+
+    MIN_SAMPLES = 30
+
+    def __init__(self, rig: StereoRig, config: MatcherConfig | None = None) -> None:
+        self.rig = rig
+        self.config = config or MatcherConfig()
+        self._samples: deque[tuple[float, float, float, float]] = deque(maxlen=self.config.learning_window)
+        self.coefficients = np.zeros(4)
+        self.scale: float | None = None  # robust sigma of the residual row offset, px; None until learned
+        self._new_samples = 0
+
+    def _design(self, u: np.ndarray, v: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        width, height = self.rig.image_size
+        u, v, disparity = np.broadcast_arrays(u, v, disparity)
+        return np.stack([np.ones(u.shape), u / width - 0.5, v / height - 0.5, disparity / width], axis=-1)
+
+    def offset(self, rect_left: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        """The learned row offset for pairs at rectified left positions with these disparities."""
+        return self._design(rect_left[:, 0], rect_left[:, 1], disparity) @ self.coefficients
+
+    @cached_property
+    def min_disparity(self) -> float:
+        rect = self.rig.rectification
+        return rect.fx * rect.baseline / self.config.max_depth
+
+    @cached_property
+    def max_disparity(self) -> float:
+        rect = self.rig.rectification
+        return rect.fx * rect.baseline / self.config.min_depth
+
+    @property
+    def gate(self) -> float:
+        if self.scale is None:
+            return self.config.rectification_tolerance_px
+        return max(self.config.max_epipolar_px, 5.0 * self.scale)
+
+    def match(self, blobs_left: Blobs, blobs_right: Blobs) -> StereoMatches:
+        config = self.config
+        n_left, n_right = len(blobs_left), len(blobs_right)
+        if n_left == 0 or n_right == 0:
+            return _empty(n_left, n_right)
+        rect_left = self.rig.rectify_points(blobs_left.uv, "left")
+        rect_right = self.rig.rectify_points(blobs_right.uv, "right")
+        disparity = rect_left[:, :1] - rect_right[None, :, 0]
+        design = self._design(rect_left[:, :1], rect_left[:, 1:2], disparity)
+        offset = design @ self.coefficients  # (N_l, N_r)
+        row_error = rect_left[:, 1:2] - rect_right[None, :, 1] - offset
+        gated = (np.abs(row_error) <= self.gate) & (disparity >= self.min_disparity) & (disparity <= self.max_disparity)
+        if not gated.any():
+            return _empty(n_left, n_right)
+        cost = np.abs(row_error) + config.radius_weight * np.abs(blobs_left.radius[:, None] - blobs_right.radius[None])
+        rows, cols = linear_sum_assignment(np.where(gated, cost, 1e6))
+        keep = gated[rows, cols]
+        rows, cols = rows[keep], cols[keep]
+        if config.learn_rectification and len(rows):
+            for i, j in zip(rows, cols, strict=True):
+                self._samples.append((rect_left[i, 0], rect_left[i, 1], disparity[i, j],
+                                      rect_left[i, 1] - rect_right[j, 1]))
+            self._new_samples += len(rows)
+            if len(self._samples) < self.MIN_SAMPLES or self._new_samples >= 30:
+                self._refit()
+                offset = self._design(rect_left[:, :1], rect_left[:, 1:2], disparity) @ self.coefficients
+                row_error = rect_left[:, 1:2] - rect_right[None, :, 1] - offset
+        pairs = list(zip(rows.tolist(), cols.tolist(), strict=True))
+        return _matches(blobs_left, blobs_right, pairs, np.abs(row_error[rows, cols]).tolist(),
+                        offsets=offset[rows, cols])
+
+    def _refit(self) -> None:
+        """Robust fit of the row offsets: least squares, then again without the > 3-sigma ones.
+
+        With few samples only the constant term is estimated (their median), and
+        the gate stays open.
+        """
+        self._new_samples = 0
+        samples = np.array(self._samples)
+        dy = samples[:, 3]
+        if len(samples) < self.MIN_SAMPLES:
+            self.coefficients = np.array([float(np.median(dy)), 0.0, 0.0, 0.0])
+            return
+        A = self._design(samples[:, 0], samples[:, 1], samples[:, 2])
+        inliers = np.ones(len(dy), dtype=bool)
+        coefficients, scale = self.coefficients, self.gate
+        # a weak ridge on the slopes: samples from a few frames span little of the image or depth range
+        ridge = np.diag([0.0, 1.0, 1.0, 1.0]) * self.MIN_SAMPLES
+        for _ in range(3):
+            Ai = A[inliers]
+            coefficients = np.linalg.solve(Ai.T @ Ai + ridge, Ai.T @ dy[inliers])
+            residual = dy - A @ coefficients
+            scale = max(1.4826 * float(np.median(np.abs(residual[inliers]))), 0.05)
+            inliers = np.abs(residual) <= 3.0 * scale
+            if inliers.sum() < self.MIN_SAMPLES // 2:
+                return
+        if abs(coefficients[0]) > self.config.rectification_tolerance_px:
+            return
+        self.coefficients, self.scale = coefficients, scale
+
+
+def match_epipolar(rig: StereoRig, blobs_left: Blobs, blobs_right: Blobs,
+                   config: MatcherConfig | None = None) -> StereoMatches:
+    """One frame, no history: epipolar matching with the rig's rectification taken as it is."""
+    config = dataclasses.replace(config or MatcherConfig(), learn_rectification=False)
+    matcher = EpipolarMatcher(rig, config)
+    matcher.scale = config.max_epipolar_px / 4.0
+    return matcher.match(blobs_left, blobs_right)
+
+
+def relative_geometry(uv: np.ndarray) -> list[np.ndarray]:
+    """Algorithm 1's descriptor of each feature: its offsets to every other feature, sorted by length."""
+    out = []
+    for i in range(len(uv)):
+        offsets = np.delete(uv - uv[i], i, axis=0)
+        order = np.lexsort((np.arctan2(offsets[:, 1], offsets[:, 0]), np.linalg.norm(offsets, axis=1)))
+        out.append(offsets[order])
+    return out
+
+
+def match_paper(blobs_left: Blobs, blobs_right: Blobs, config: MatcherConfig | None = None) -> StereoMatches:
+    """The paper's Algorithm 1: geometric correspondence from relative offsets, no calibration.
+
+    Every (i, j) pair gets the error ``sum_k ||geom_i[k] - geom_j[k]||`` over
+    the shorter of the two sorted offset lists; pairs are taken greedily by
+    increasing error while neither feature is used, until ``shortest`` pairs
+    exist. The algorithm returns *ambiguous correspondence* when it cannot get
+    there: here, when the pairs left within ``max_geometry_error_px`` run out,
+    or when two competing pairs for a free feature have the same error (no
+    ordering decides between them).
+    """
+    config = config or MatcherConfig()
+    n_left, n_right = len(blobs_left), len(blobs_right)
+    shortest = min(n_left, n_right)
+    if shortest == 0:
+        return _empty(n_left, n_right, ambiguous=n_left != n_right)
+    geometry_left, geometry_right = relative_geometry(blobs_left.uv), relative_geometry(blobs_right.uv)
+    assignments = []
+    for i, gi in enumerate(geometry_left):
+        for j, gj in enumerate(geometry_right):
+            k = min(len(gi), len(gj))
+            error = float(np.sum(np.linalg.norm(gi[:k] - gj[:k], axis=1))) if k else 0.0
+            assignments.append((error, i, j))
+    assignments.sort()
+    used_left, used_right = set(), set()
+    pairs, costs = [], []
+    for position, (error, i, j) in enumerate(assignments):
+        if i in used_left or j in used_right:
+            continue
+        if error > config.max_geometry_error_px:
+            break
+        rival = next((e for e, a, b in assignments[position + 1 :]
+                      if (a == i) != (b == j) and a not in used_left and b not in used_right), None)
+        if rival is not None and rival - error <= config.tie_tolerance_px:
+            return _matches(blobs_left, blobs_right, pairs, costs, ambiguous=True)
+        used_left.add(i)
+        used_right.add(j)
+        pairs.append((i, j))
+        costs.append(error)
+        if len(pairs) == shortest:
+            return _matches(blobs_left, blobs_right, pairs, costs)
+    return _matches(blobs_left, blobs_right, pairs, costs, ambiguous=True)
+
+
+class StereoMatcher:
+    """The configured correspondence method, keeping whatever it learns between frames."""
+
+    def __init__(self, rig: StereoRig, config: MatcherConfig | None = None) -> None:
+        self.config = config or MatcherConfig()
+        self.epipolar = EpipolarMatcher(rig, self.config)
+
+    def match(self, blobs_left: Blobs, blobs_right: Blobs) -> StereoMatches:
+        if self.config.method == "paper":
+            return match_paper(blobs_left, blobs_right, self.config)
+        return self.epipolar.match(blobs_left, blobs_right)

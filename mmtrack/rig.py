@@ -181,6 +181,16 @@ class StereoRig:
         out = cv2.undistortPoints(_points2(uv), cam.K, cam.D, R=R_rect, P=P_rect, criteria=_UNDISTORT_CRITERIA)
         return out.reshape(-1, 2)
 
+    def unrectify_points(self, uv_rect: np.ndarray, side: str) -> np.ndarray:
+        """Rectified pixels of one camera → its raw (distorted) pixels; inverse of :meth:`rectify_points`."""
+        uv_rect = np.asarray(uv_rect, dtype=np.float64).reshape(-1, 2)
+        if len(uv_rect) == 0:
+            return np.zeros((0, 2))
+        rect = self.rectification
+        R_rect, P_rect = (rect.R1, rect.P1) if side == "left" else (rect.R2, rect.P2)
+        rays_rect = np.hstack([uv_rect, np.ones((len(uv_rect), 1))]) @ np.linalg.inv(P_rect[:, :3]).T
+        return self.camera(side).project(rays_rect @ R_rect)  # R^T applied to each row
+
     def to_right_frame(self, points_left: np.ndarray) -> np.ndarray:
         return np.asarray(points_left, dtype=np.float64).reshape(-1, 3) @ self.R.T + self.T
 

@@ -52,7 +52,7 @@ def iterative_ls(
         points = np.linalg.solve(AtA, Atb[:, :, None])[:, :, 0]
         depth = np.stack([points @ P_left[2, :3] + P_left[2, 3], points @ P_right[2, :3] + P_right[2, 3]], axis=1)
         new_weights = 1.0 / np.where(np.abs(depth) < 1e-12, 1e-12, depth)
-        if np.allclose(new_weights, weights, rtol=1e-12, atol=0.0):
+        if np.allclose(new_weights, weights, rtol=1e-10, atol=0.0):  # depths settled to 1e-10
             break
         weights = new_weights
     return points
@@ -104,9 +104,23 @@ class MarkerPoints:
         return len(self.points)
 
 
+def remove_epipolar_offset(rig: StereoRig, uv_right: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """Move right detections by the learned rectified-row offset, so the pair's rays meet."""
+    rect = rig.rectify_points(uv_right, "right")
+    rect[:, 1] += offset
+    return rig.unrectify_points(rect, "right")
+
+
 def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection_px: float = 2.0) -> MarkerPoints:
-    """Triangulate the matched pairs; drop those behind a camera or beyond the reprojection gate."""
-    points, error = triangulate_pixels(rig, matches.uv_left, matches.uv_right)
+    """Triangulate the matched pairs; drop those behind a camera or beyond the reprojection gate.
+
+    Where the matcher learned a residual rectification offset, it is removed
+    from the right detection first; the reported pixels stay the raw ones.
+    """
+    uv_right = matches.uv_right
+    if matches.epipolar_offset is not None and len(uv_right) and np.any(matches.epipolar_offset != 0):
+        uv_right = remove_epipolar_offset(rig, uv_right, matches.epipolar_offset)
+    points, error = triangulate_pixels(rig, matches.uv_left, uv_right)
     if len(points):
         depth_right = rig.to_right_frame(points)[:, 2]
         keep = (error <= max_reprojection_px) & (points[:, 2] > 0) & (depth_right > 0)

@@ -184,6 +184,34 @@ def disc_image_centroid(K: np.ndarray, centre: np.ndarray, normal: np.ndarray, r
     return K[:2, :2] @ xy + K[:2, 2]
 
 
+def sphere_image_centroid(K: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """Exact centroid, in pixels of an undistorted camera K, of a sphere's image.
+
+    Rays x inside the cone tangent to the sphere satisfy
+    ``(x.c)^2 >= |x|^2 (|c|^2 - r^2)``: the conic ``C = c c^T - (|c|^2 - r^2) I``,
+    whose centre is the image's centroid as for a disc.
+    """
+    centre = np.asarray(centre, dtype=np.float64)
+    conic = np.outer(centre, centre) - (centre @ centre - radius**2) * np.eye(3)
+    xy = -np.linalg.solve(conic[:2, :2], conic[:2, 2])
+    return K[:2, :2] @ xy + K[:2, 2]
+
+
+def marker_image_centre(camera: Camera, centre: np.ndarray, normal: np.ndarray, radius: float,
+                        kind: str = "disc") -> np.ndarray:
+    """Where an ideal detector should put a marker's image: the true image centroid, distorted.
+
+    The centroid is exact on the undistorted image plane and mapped through the
+    lens distortion with ``cv2.projectPoints``; the distorted image's own
+    centroid differs from that by a second-order term (~1e-3 px for our discs).
+    """
+    if kind == "sphere":
+        ray = sphere_image_centroid(np.eye(3), centre, radius)
+    else:
+        ray = disc_image_centroid(np.eye(3), centre, normal, radius)
+    return camera.project(np.array([[ray[0], ray[1], 1.0]]))[0]
+
+
 def exposure_times(t_mid: float, exposure: float, samples: int) -> np.ndarray:
     """Sample times spread uniformly across an exposure centred on ``t_mid``."""
     return t_mid + exposure * ((np.arange(samples) + 0.5) / samples - 0.5)

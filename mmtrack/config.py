@@ -1,0 +1,188 @@
+"""Tracker settings from YAML, validated: every tunable with its default.
+
+``tracker.yaml`` has one mapping per stage; any key may be left out. Unknown
+keys, wrong types and out-of-range values are refused with a message naming
+the key (``detection.threshold_sigmas must be > 0, got -1``). The commented
+example ``tracker.yaml`` at the repository's top level lists them all.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from mmtrack.detect import DetectorConfig
+from mmtrack.errors import ConfigError
+from mmtrack.match import MatcherConfig
+
+
+@dataclass(frozen=True)
+class TriangulationConfig:
+    max_reprojection_px: float = 2.0  # RMS over both views; beyond it a pair is an outlier
+
+
+@dataclass(frozen=True)
+class IdentificationConfig:
+    distance_tolerance: float = 0.006  # metres, on each pairwise marker distance
+    min_markers: int = 3
+    mono_gate_px: float = 3.0  # a model marker's projection this close to an unmatched blob is a one-camera sighting
+
+
+@dataclass(frozen=True)
+class SmootherConfig:
+    """The sliding-window factor graph (see ``mmtrack/smoother.py``)."""
+
+    enabled: bool = True
+    lag: float = 0.3  # seconds kept in the window
+    estimate: str = "filtered"  # what `track` writes: "filtered" (latest) or "smoothed" (lag-delayed)
+    robust_kernel: str = "huber"  # "huber", "cauchy" or "none"
+    kernel_width: float = 2.0  # in sigmas of the pixel noise
+    pixel_sigma_scale: float = 1.0  # multiplies each detection's own centroid sigma
+    pixel_sigma_floor: float = 0.05  # px, added in quadrature (calibration error, residual distortion)
+    acceleration_noise: float = 2.0  # m/s^2/sqrt(Hz): white-noise-on-acceleration PSD, position
+    angular_acceleration_noise: float = 4.0  # rad/s^2/sqrt(Hz), rotation
+    landmark_sigma: float = 0.0005  # m: how well the body's marker positions are known
+
+
+@dataclass(frozen=True)
+class TrackingConfig:
+    coast_time: float = 0.5  # s a body unseen is predicted (valid = 0) before it is dropped
+    gate_probability: float = 0.9999  # chi-square gate of a measurement set against the prediction
+    reset_after_rejections: int = 3  # consecutive rejected frames that restart the track
+    max_frame_gap: float = 0.25  # s: a longer gap restarts the track (the body may have moved anywhere)
+
+
+@dataclass(frozen=True)
+class MarkersConfig:
+    persistent_ids: bool = False  # `mmtrack markers`: Kalman-filtered marker identities across frames
+    process_noise: float = 5.0  # m/s^2, white acceleration of a marker
+    gate_m: float = 0.05  # a new point this far from every prediction starts a new marker
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    detection: DetectorConfig = field(default_factory=DetectorConfig)
+    matching: MatcherConfig = field(default_factory=MatcherConfig)
+    triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
+    identification: IdentificationConfig = field(default_factory=IdentificationConfig)
+    smoother: SmootherConfig = field(default_factory=SmootherConfig)
+    tracking: TrackingConfig = field(default_factory=TrackingConfig)
+    markers: MarkersConfig = field(default_factory=MarkersConfig)
+
+
+#: allowed values and ranges: key -> (check, description)
+_CHOICES = {
+    "detection.method": ("centroid", "paper"),
+    "matching.method": ("epipolar", "paper"),
+    "smoother.estimate": ("filtered", "smoothed"),
+    "smoother.robust_kernel": ("huber", "cauchy", "none"),
+}
+_NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "matching.radius_weight", "matching.tie_tolerance_px",
+                 "smoother.pixel_sigma_floor", "tracking.coast_time", "detection.min_contrast",
+                 "smoother.landmark_sigma"}
+_AT_LEAST_ONE = {"detection.max_blobs", "detection.min_area", "tracking.reset_after_rejections"}
+
+
+def _check_range(key: str, value: Any) -> None:
+    if key in _CHOICES:
+        if value not in _CHOICES[key]:
+            raise ValueError(f"must be one of {', '.join(_CHOICES[key])}, got {value!r}")
+        return
+    if key == "detection.threshold":
+        if value != "auto" and not (isinstance(value, (int, float)) and 0 < value < 255):
+            raise ValueError(f"must be 'auto' or a grey level between 0 and 255, got {value!r}")
+        return
+    if key == "identification.min_markers" and value < 3:
+        raise ValueError(f"must be at least 3 (a pose needs three markers), got {value}")
+    if key == "tracking.gate_probability" and not 0 < value < 1:
+        raise ValueError(f"must be between 0 and 1, got {value}")
+    if isinstance(value, bool) or isinstance(value, str):
+        return
+    if key in _AT_LEAST_ONE and value < 1:
+        raise ValueError(f"must be at least 1, got {value}")
+    if key in _NON_NEGATIVE:
+        if value < 0:
+            raise ValueError(f"must be >= 0, got {value}")
+    elif value <= 0:
+        raise ValueError(f"must be > 0, got {value}")
+
+
+def _coerce(key: str, default: Any, value: Any) -> Any:
+    if key == "detection.threshold":
+        return value
+    if isinstance(default, bool):
+        if not isinstance(value, bool):
+            raise ValueError(f"must be true or false, got {value!r}")
+        return value
+    if isinstance(default, int):
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"must be an integer, got {value!r}")
+        return value
+    if isinstance(default, float):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"must be a number, got {value!r}")
+        return float(value)
+    if isinstance(default, str):
+        if not isinstance(value, str):
+            raise ValueError(f"must be a string, got {value!r}")
+        return value
+    raise ValueError("has an unsupported type")  # pragma: no cover
+
+
+def _section(path: Path, name: str, cls: type, data: Any) -> Any:
+    if data is None:
+        return cls()
+    if not isinstance(data, dict):
+        raise ConfigError(path, f"{name} must be a mapping of settings")
+    defaults = cls()
+    known = {f.name: getattr(defaults, f.name) for f in dataclasses.fields(cls)}
+    values = {}
+    for key, value in data.items():
+        full = f"{name}.{key}"
+        if key not in known:
+            raise ConfigError(path, f"unknown key '{full}' (known: {', '.join(known)})")
+        try:
+            values[key] = _coerce(full, known[key], value)
+            _check_range(full, values[key])
+        except ValueError as exc:
+            raise ConfigError(path, f"{full} {exc}") from None
+    return cls(**values)
+
+
+def config_from_dict(data: Any, path: str | Path = "tracker.yaml") -> TrackerConfig:
+    path = Path(path)
+    if data is None:
+        return TrackerConfig()
+    if not isinstance(data, dict):
+        raise ConfigError(path, "expected a mapping of sections (detection, matching, ...)")
+    sections = {f.name: f for f in dataclasses.fields(TrackerConfig)}
+    values = {}
+    for name, section_data in data.items():
+        if name not in sections:
+            raise ConfigError(path, f"unknown key '{name}' (known: {', '.join(sections)})")
+        cls = sections[name].default_factory  # type: ignore[misc]
+        if name == "smoother" and section_data in ("none", False):
+            values[name] = SmootherConfig(enabled=False)
+            continue
+        values[name] = _section(path, name, cls, section_data)
+    return TrackerConfig(**values)
+
+
+def load_config(path: str | Path | None) -> TrackerConfig:
+    """Load ``tracker.yaml``; None gives every default."""
+    if path is None:
+        return TrackerConfig()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise ConfigError(path, "no such file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(path, f"cannot read: {exc}") from None
+    except yaml.YAMLError:
+        raise ConfigError(path, "not valid YAML") from None
+    return config_from_dict(data, path)

@@ -1,0 +1,185 @@
+"""Identified markers → a body's pose and its covariance, from one stereo frame.
+
+1. **Arun / Kabsch**: the rotation and translation that best align the body's
+   model markers with their triangulated positions (least squares, as the
+   paper). ``scipy``'s ``Rotation.align_vectors`` solves exactly this.
+2. **Gauss–Newton** on the stereo reprojection error of the assigned markers,
+   each detection weighted by its own centroid sigma. Triangulated points have
+   depth errors ~10x their lateral errors, which Kabsch weights equally; the
+   image-space cost weights every direction correctly. The state is perturbed
+   on the left, in the left camera frame::
+
+       t <- t + dt,   R <- exp([dtheta]x) R
+
+   so ``(J^T W J)^-1`` is directly the contract's covariance, order
+   ``(x, y, z, rot_x, rot_y, rot_z)``.
+3. **Mirror check**: a flat target seen from afar has a second, mirrored
+   minimum (its normal reflected about the line of sight). For planar bodies
+   Gauss–Newton is also started there and the better fit kept.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mmtrack.rig import StereoRig
+
+MAX_ITERATIONS = 15
+PLANAR_RATIO = 0.05  # smallest/largest singular value of the centred model below this: planar
+
+
+def kabsch(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """R, t minimising ``sum |measured - (R model + t)|^2`` (Arun et al. 1987)."""
+    model_centre, measured_centre = model.mean(axis=0), measured.mean(axis=0)
+    rotation, _ = Rotation.align_vectors(measured - measured_centre, model - model_centre)
+    R = rotation.as_matrix()
+    return R, measured_centre - R @ model_centre
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3) vectors → (N, 3, 3) cross-product matrices."""
+    out = np.zeros((len(v), 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
+
+
+def _project_with_jacobian(K: np.ndarray, D: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pixels of camera-frame points and d(uv)/d(point), (N, 2) and (N, 2, 3).
+
+    With rvec = tvec = 0, OpenCV's Jacobian with respect to tvec *is* the
+    Jacobian with respect to the point.
+    """
+    uv, jac = cv2.projectPoints(points.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K, D)
+    return uv.reshape(-1, 2), jac[:, 3:6].reshape(-1, 2, 3)
+
+
+@dataclass(frozen=True)
+class StereoObservations:
+    """The detections of a body's markers in one frame.
+
+    Attributes:
+        model: (K, 3) the markers' body-frame positions.
+        uv_left, uv_right: (K, 2) raw pixels; NaN where that camera did not see it.
+        sigma_left, sigma_right: (K,) centroid sigmas, pixels.
+    """
+
+    model: np.ndarray
+    uv_left: np.ndarray
+    uv_right: np.ndarray
+    sigma_left: np.ndarray
+    sigma_right: np.ndarray
+
+
+@dataclass(frozen=True)
+class PoseFit:
+    """A pose fitted to one frame's detections.
+
+    Attributes:
+        R, t: ``p_left = R p_body + t``.
+        covariance: (6, 6), order (x, y, z, rot_x, rot_y, rot_z), left frame, left perturbation.
+        chi2: sum of squared sigma-normalised reprojection residuals.
+        dof: residuals minus 6.
+        reprojection_rms: RMS residual, pixels.
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    covariance: np.ndarray
+    chi2: float
+    dof: int
+    reprojection_rms: float
+
+
+def _residuals_and_jacobian(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.ndarray):
+    rotated = obs.model @ R.T
+    points_left = rotated + t
+    d_point = np.concatenate([np.broadcast_to(np.eye(3), (len(rotated), 3, 3)), -_skew(rotated)], axis=2)
+    residuals, jacobians = [], []
+    for camera, uv, sigma, to_camera in (
+        (rig.left, obs.uv_left, obs.sigma_left, None),
+        (rig.right, obs.uv_right, obs.sigma_right, rig.R),
+    ):
+        seen = np.isfinite(uv[:, 0])
+        if not seen.any():
+            continue
+        points = points_left[seen] if to_camera is None else points_left[seen] @ rig.R.T + rig.T
+        d_camera = d_point[seen] if to_camera is None else np.einsum("ij,njk->nik", rig.R, d_point[seen])
+        projected, d_uv = _project_with_jacobian(camera.K, camera.D, points)
+        weight = 1.0 / sigma[seen]
+        residuals.append(((uv[seen] - projected) * weight[:, None]).ravel())
+        jacobians.append((np.einsum("nij,njk->nik", d_uv, d_camera) * weight[:, None, None]).reshape(-1, 6))
+    return np.concatenate(residuals), np.concatenate(jacobians)
+
+
+def _exp(rotvec: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64).reshape(3, 1))[0]
+
+
+def gauss_newton(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.ndarray,
+                 iterations: int = MAX_ITERATIONS) -> PoseFit:
+    """Minimise the weighted stereo reprojection error from (R, t)."""
+    R, t = R.copy(), t.copy()
+    r, J = _residuals_and_jacobian(rig, obs, R, t)
+    for _ in range(iterations):
+        H = J.T @ J
+        try:
+            step = np.linalg.solve(H, J.T @ r)
+        except np.linalg.LinAlgError:
+            step = np.linalg.lstsq(H, J.T @ r, rcond=None)[0]
+        t = t + step[:3]
+        R = _exp(step[3:]) @ R
+        r, J = _residuals_and_jacobian(rig, obs, R, t)
+        # converged: the step moves the markers by far less than their noise (sub-micrometre)
+        if np.abs(step).max() < 1e-7:
+            break
+    H = J.T @ J
+    covariance = np.linalg.pinv(H)
+    # residuals are sigma-normalised; report the pixel RMS with the sigmas put back
+    sigmas = np.concatenate([np.repeat(s[np.isfinite(u[:, 0])], 2) for s, u in
+                             ((obs.sigma_left, obs.uv_left), (obs.sigma_right, obs.uv_right))])
+    return PoseFit(R, t, 0.5 * (covariance + covariance.T), float(r @ r), len(r) - 6,
+                   float(np.sqrt(np.mean((r * sigmas) ** 2))))
+
+
+def is_planar(model: np.ndarray) -> bool:
+    singular = np.linalg.svd(model - model.mean(axis=0), compute_uv=False)
+    return len(model) == 3 or singular[-1] < PLANAR_RATIO * singular[0]
+
+
+def mirrored_start(model: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The planar target's mirror pose: its normal reflected about the line of sight to it."""
+    centred = model - model.mean(axis=0)
+    normal_body = np.linalg.svd(centred)[2][-1]
+    centre = R @ model.mean(axis=0) + t
+    sight = centre / np.linalg.norm(centre)
+    normal = R @ normal_body
+    mirrored = 2 * (normal @ sight) * sight - normal
+    axis = np.cross(normal, mirrored)
+    if np.linalg.norm(axis) < 1e-9:
+        return R, t  # seen exactly head-on: the two minima coincide
+    angle = np.arctan2(np.linalg.norm(axis), normal @ mirrored)
+    flip = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+    R_m = flip @ R
+    return R_m, centre - R_m @ model.mean(axis=0)
+
+
+def fit_pose(rig: StereoRig, obs: StereoObservations, points_left: np.ndarray) -> PoseFit:
+    """Kabsch on the triangulated points, then Gauss–Newton (and its mirror for flat bodies)."""
+    R0, t0 = kabsch(obs.model, points_left)
+    fit = gauss_newton(rig, obs, R0, t0)
+    if is_planar(obs.model):
+        R_m, t_m = mirrored_start(obs.model, fit.R, fit.t)
+        separation = np.linalg.norm(cv2.Rodrigues(R_m @ fit.R.T)[0])
+        rotation_sigma = np.sqrt(np.linalg.eigvalsh(fit.covariance[3:, 3:]).max())
+        if separation > 8 * rotation_sigma:
+            return fit  # the mirror minimum lies far outside the fit's uncertainty: no ambiguity
+        mirror = gauss_newton(rig, obs, R_m, t_m)
+        if mirror.chi2 < fit.chi2 - 1e-9:
+            fit = mirror
+    return fit

@@ -1,0 +1,146 @@
+"""The streaming tracker: stereo frames in, body poses with covariances out.
+
+``Tracker`` is the one place that knows every stage. Per frame it runs the
+front end (:class:`~mmtrack.pipeline.FramePipeline`) and, unless the
+configuration says ``smoother: none``, feeds the marker measurements to the
+sliding-window factor graph (:mod:`mmtrack.smoother`)::
+
+    tracker = Tracker.from_files(rig="rig.yaml", bodies="bodies.yaml", config="tracker.yaml")
+    for e in tracker.process(left_image, right_image, t):
+        e.body, e.t, e.position, e.quaternion, e.covariance, e.valid
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from mmtrack.bodies import BodyModel, load_bodies
+from mmtrack.config import TrackerConfig, load_config
+from mmtrack.io.sources import StereoFrame
+from mmtrack.pipeline import FrameMeasurement, FramePipeline
+from mmtrack.rig import StereoRig, load_rig
+
+
+@dataclass(frozen=True)
+class PoseEstimate:
+    """One body's pose at one time.
+
+    Attributes:
+        body: body name.
+        t: seconds (the frame's mid-exposure time).
+        position: (3,) metres, ``t`` of ``T_left_body`` (``p_left = R p_body + t``).
+        quaternion: (4,) (qx, qy, qz, qw) of R, Hamilton, scalar last.
+        covariance: (6, 6), order (x, y, z, rot_x, rot_y, rot_z): position in the
+            left camera frame, rotation as a small rotation vector about the left
+            camera frame's axes (left perturbation) — as ROS ``PoseWithCovariance``.
+        valid: True for a measured estimate, False for a coasting prediction.
+        markers: indices of the body's markers measured in this frame.
+        kind: ``"frame"`` (per-frame fit), ``"filtered"``, ``"smoothed"`` or ``"predicted"``.
+    """
+
+    body: str
+    t: float
+    position: np.ndarray
+    quaternion: np.ndarray
+    covariance: np.ndarray
+    valid: bool
+    markers: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
+    kind: str = "frame"
+
+    @property
+    def rotation(self) -> np.ndarray:
+        return Rotation.from_quat(self.quaternion).as_matrix()
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """4x4 T_left_body."""
+        T = np.eye(4)
+        T[:3, :3], T[:3, 3] = self.rotation, self.position
+        return T
+
+    def covariance_gtsam(self) -> np.ndarray:
+        """The same uncertainty in GTSAM's Pose3 convention: order (rot, trans), body frame, right perturbation.
+
+        With ``T' = T exp(xi)``: ``xi_rot = R^T dtheta`` and ``xi_trans = R^T dt``
+        (to first order), so the covariance is ``A C A^T`` with that linear map.
+        """
+        R = self.rotation
+        A = np.zeros((6, 6))
+        A[:3, 3:] = R.T  # body rotation from left rotation
+        A[3:, :3] = R.T  # body translation from left translation
+        return A @ self.covariance @ A.T
+
+
+def estimate_from_pose(body: str, t: float, R: np.ndarray, position: np.ndarray, covariance: np.ndarray,
+                       valid: bool, markers: np.ndarray, kind: str) -> PoseEstimate:
+    return PoseEstimate(body, float(t), np.asarray(position, dtype=np.float64).copy(),
+                        Rotation.from_matrix(R).as_quat(), np.asarray(covariance, dtype=np.float64), bool(valid),
+                        np.asarray(markers, dtype=int), kind)
+
+
+class Tracker:
+    """Track rigid bodies in a stream of stereo frames."""
+
+    def __init__(self, rig: StereoRig, bodies: Sequence[BodyModel], config: TrackerConfig | None = None) -> None:
+        self.rig = rig
+        self.bodies = list(bodies)
+        self.config = config or TrackerConfig()
+        self.pipeline = FramePipeline(rig, self.bodies, self.config)
+        self.smoother = None
+        if self.config.smoother.enabled:
+            from mmtrack.smoother import BodySmoothers
+
+            self.smoother = BodySmoothers(rig, self.bodies, self.config)
+        self.last_measurement: FrameMeasurement | None = None
+        #: lag-delayed smoothed estimates that became final during the last call
+        self.smoothed: list[PoseEstimate] = []
+
+    @classmethod
+    def from_files(cls, rig: str | Path, bodies: str | Path, config: str | Path | None = None) -> Tracker:
+        settings = load_config(config)
+        return cls(load_rig(rig), load_bodies(bodies, settings.identification.distance_tolerance), settings)
+
+    def process(self, left_image: np.ndarray, right_image: np.ndarray, t: float) -> list[PoseEstimate]:
+        """Track one stereo frame at time ``t`` (seconds, mid-exposure).
+
+        Returns the latest estimate of every body being tracked: per-frame fits
+        with ``smoother: none``, else the smoother's filtered estimates
+        (coasting ones with ``valid = False``). The lag-delayed smoothed
+        estimates that became final are in :attr:`smoothed`.
+        """
+        measurement = self.pipeline.process(left_image, right_image, t)
+        self.last_measurement = measurement
+        if self.smoother is None:
+            self.smoothed = []
+            return [estimate_from_pose(o.body.name, t, o.fit.R, o.fit.t, o.fit.covariance, True, o.marker_index,
+                                       "frame") for o in measurement.bodies]
+        filtered, self.smoothed = self.smoother.update(measurement)
+        return filtered
+
+    def finish(self) -> list[PoseEstimate]:
+        """At the end of a stream: the smoothed estimates still inside the lag window."""
+        return self.smoother.finish() if self.smoother is not None else []
+
+    def track(self, frames: Iterable[StereoFrame], estimate: str | None = None) -> Iterator[tuple[int, list[PoseEstimate]]]:
+        """Yield ``(frame index, estimates)`` for a stereo source.
+
+        ``estimate`` is ``"filtered"`` (the latest estimate per frame) or
+        ``"smoothed"`` (lag-delayed, each frame's estimate once the window has
+        moved past it; the last ones when the stream ends).
+        """
+        estimate = estimate or self.config.smoother.estimate
+        index = -1
+        for frame in frames:
+            index = frame.index
+            filtered = self.process(frame.left, frame.right, frame.t)
+            if estimate == "smoothed" and self.smoother is not None:
+                yield index, self.smoothed
+            else:
+                yield index, filtered
+        if estimate == "smoothed" and self.smoother is not None:
+            yield index, self.finish()
