@@ -189,7 +189,7 @@ class BodyMatch:
     distance_rms: float
 
 
-def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarray, tolerance: float,
+def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarray, tolerance: np.ndarray,
                      min_markers: int) -> tuple[list[int], list[int], float] | None:
     """Largest, then most consistent, injective map of model markers to points.
 
@@ -197,6 +197,7 @@ def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarra
     point whose distances to every point chosen so far agree with the model
     within ``tolerance``, or skipped while enough markers remain to reach
     ``min_markers``. Exhaustive, which the handful of markers a body has allows.
+    ``tolerance`` is (N, N), per pair of observed points.
     """
     m = len(model)
     best: list = [None]
@@ -216,7 +217,7 @@ def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarra
             if p in points:
                 continue
             errors = observed[p, points] - model[k, markers] if markers else np.zeros(0)
-            if np.all(np.abs(errors) <= tolerance):
+            if np.all(np.abs(errors) <= tolerance[p, points]):
                 markers.append(k)
                 points.append(int(p))
                 search(k + 1, markers, points, squared + float(errors @ errors))
@@ -232,8 +233,29 @@ def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarra
     return markers, points, rms
 
 
+def distance_tolerance(points: np.ndarray, tolerance: float, covariance: np.ndarray | None = None,
+                       sigmas: float = 4.0) -> np.ndarray:
+    """(N, N) tolerance on each observed pairwise distance: ``max(tolerance, sigmas * sigma_d)``.
+
+    ``sigma_d^2 = u^T (C_a + C_b) u`` is the first-order variance of the
+    distance between points a and b along their unit direction u: far
+    markers triangulate with depth errors of centimetres, near ones with
+    fractions of a millimetre, and one fixed tolerance cannot serve both.
+    """
+    n = len(points)
+    out = np.full((n, n), float(tolerance))
+    if covariance is None or n < 2:
+        return out
+    diff = points[:, None] - points[None]
+    unit = diff / np.maximum(np.linalg.norm(diff, axis=2, keepdims=True), 1e-12)
+    summed = covariance[:, None] + covariance[None]
+    variance = np.einsum("abi,abij,abj->ab", unit, summed, unit)
+    return np.maximum(out, sigmas * np.sqrt(np.maximum(variance, 0.0)))
+
+
 def identify_bodies(bodies: Sequence[BodyModel], points: np.ndarray, tolerance: float = DEFAULT_DISTANCE_TOLERANCE,
-                    min_markers: int = 3) -> list[BodyMatch]:
+                    min_markers: int = 3, covariance: np.ndarray | None = None,
+                    sigmas: float = 4.0) -> list[BodyMatch]:
     """Assign triangulated points to the markers of every body at once.
 
     Each body's best assignment is found among the points not yet taken; the
@@ -241,17 +263,19 @@ def identify_bodies(bodies: Sequence[BodyModel], points: np.ndarray, tolerance: 
     error) takes its points first, and the others are searched again without
     them, so that two bodies never share a point. Extra points (glints) are
     left over; missing markers are allowed while at least ``min_markers`` of a
-    body are seen.
+    body are seen. With the points' covariances the tolerance of each distance
+    grows with its uncertainty (:func:`distance_tolerance`).
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     observed = np.linalg.norm(points[:, None] - points[None], axis=2)
+    tolerances = distance_tolerance(points, tolerance, covariance, sigmas)
     free = np.ones(len(points), dtype=bool)
     remaining = list(bodies)
     found: list[BodyMatch] = []
     while remaining and free.sum() >= min_markers:
         candidates = []
         for body in remaining:
-            result = _best_assignment(body.distances, observed, free, tolerance, min_markers)
+            result = _best_assignment(body.distances, observed, free, tolerances, min_markers)
             if result is not None:
                 candidates.append(((len(result[0]), -result[2]), body, result))
         if not candidates:

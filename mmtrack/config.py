@@ -27,7 +27,8 @@ class TriangulationConfig:
 
 @dataclass(frozen=True)
 class IdentificationConfig:
-    distance_tolerance: float = 0.006  # metres, on each pairwise marker distance
+    distance_tolerance: float = 0.006  # metres, on each pairwise marker distance...
+    distance_sigmas: float = 4.0  # ...or this many sigmas of it, from the points' covariances, if larger
     min_markers: int = 3
     mono_gate_px: float = 3.0  # a model marker's projection this close to an unmatched blob is a one-camera sighting
 
@@ -81,7 +82,8 @@ _CHOICES = {
     "smoother.estimate": ("filtered", "smoothed"),
     "smoother.robust_kernel": ("huber", "cauchy", "none"),
 }
-_NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "matching.radius_weight", "matching.tie_tolerance_px",
+_NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "matching.radius_weight",
+                 "matching.tie_tolerance_px",
                  "smoother.pixel_sigma_floor", "tracking.coast_time", "detection.min_contrast",
                  "smoother.landmark_sigma"}
 _AT_LEAST_ONE = {"detection.max_blobs", "detection.min_area", "tracking.reset_after_rejections"}

@@ -87,18 +87,21 @@ class FramePipeline:
         """Detection, matching and triangulation: individual markers, no bodies."""
         blobs_left, blobs_right = self.detect(left, right)
         matches = self.matcher.match(blobs_left, blobs_right)
-        points = triangulate_matches(self.rig, matches, self.config.triangulation.max_reprojection_px)
+        points = triangulate_matches(self.rig, matches, self.config.triangulation.max_reprojection_px,
+                                     blobs_left.sigma[matches.left_index], blobs_right.sigma[matches.right_index])
         return blobs_left, blobs_right, matches, points
 
     def process(self, left: np.ndarray, right: np.ndarray, t: float = 0.0) -> FrameMeasurement:
         blobs_left, blobs_right, matches, points = self.markers(left, right)
         ident = self.config.identification
-        identified = identify_bodies(self.bodies, points.points, ident.distance_tolerance, ident.min_markers)
+        identified = identify_bodies(self.bodies, points.points, ident.distance_tolerance, ident.min_markers,
+                                     points.covariance, ident.distance_sigmas)
         free_left = np.ones(len(blobs_left), dtype=bool)
         free_right = np.ones(len(blobs_right), dtype=bool)
         free_left[matches.left_index] = False
         free_right[matches.right_index] = False
-        observed = [self._observe(found, points, blobs_left, blobs_right, free_left, free_right) for found in identified]
+        observed = [self._observe(found, points, blobs_left, blobs_right, free_left, free_right)
+                    for found in identified]
         return FrameMeasurement(t, blobs_left, blobs_right, matches, points, identified, observed)
 
     def _observe(self, found: BodyMatch, points: MarkerPoints, blobs_left: Blobs, blobs_right: Blobs,

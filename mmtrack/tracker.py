@@ -126,7 +126,8 @@ class Tracker:
         """At the end of a stream: the smoothed estimates still inside the lag window."""
         return self.smoother.finish() if self.smoother is not None else []
 
-    def track(self, frames: Iterable[StereoFrame], estimate: str | None = None) -> Iterator[tuple[int, list[PoseEstimate]]]:
+    def track(self, frames: Iterable[StereoFrame],
+              estimate: str | None = None) -> Iterator[tuple[int, list[PoseEstimate]]]:
         """Yield ``(frame index, estimates)`` for a stereo source.
 
         ``estimate`` is ``"filtered"`` (the latest estimate per frame) or

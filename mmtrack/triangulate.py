@@ -90,6 +90,7 @@ class MarkerPoints:
         uv_left, uv_right: (N, 2) the raw (distorted) detections they came from.
         left_index, right_index: (N,) indices of those detections in their frame.
         radius_px: (N,) mean detected blob radius of the two views, pixels.
+        covariance: (N, 3, 3) first-order covariance of each point, m^2.
     """
 
     points: np.ndarray
@@ -99,9 +100,40 @@ class MarkerPoints:
     left_index: np.ndarray
     right_index: np.ndarray
     radius_px: np.ndarray
+    covariance: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.points)
+
+
+def point_covariance(rig: StereoRig, points: np.ndarray, sigma_left: np.ndarray, sigma_right: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) covariance of triangulated points from the detections' pixel sigmas.
+
+    In the rectified left frame ``Z = f b / d`` (``d = u_l - u_r``),
+    ``X = (u_l - c_x) Z / f``, ``Y = (v - c_y) Z / f``; the Jacobian with respect
+    to ``(u_l, u_r, v)`` propagates the sigmas (the row is measured by both
+    views), and ``R1^T`` takes the result back to the left camera frame.
+    Rectified and raw pixels are taken to have the same scale, which is a
+    first-order statement anyway.
+    """
+    rect = rig.rectification
+    f, b = rect.fx, rect.baseline
+    points_rect = points @ rect.R1.T
+    Z = points_rect[:, 2]
+    x, y = points_rect[:, 0] / Z, points_rect[:, 1] / Z
+    dZ = Z**2 / (f * b)  # |dZ/du_l| = |dZ/du_r|
+    n = len(points)
+    J = np.zeros((n, 3, 3))  # rows X, Y, Z; columns u_l, u_r, v
+    J[:, 2, 0], J[:, 2, 1] = -dZ, dZ
+    J[:, 0, 0] = Z / f - x * dZ
+    J[:, 0, 1] = x * dZ
+    J[:, 1, 0], J[:, 1, 1] = -y * dZ, y * dZ
+    J[:, 1, 2] = Z / f
+    sigma_v2 = 1.0 / (1.0 / sigma_left**2 + 1.0 / sigma_right**2)
+    measurement = np.zeros((n, 3, 3))
+    measurement[:, 0, 0], measurement[:, 1, 1], measurement[:, 2, 2] = sigma_left**2, sigma_right**2, sigma_v2
+    rect_cov = J @ measurement @ np.transpose(J, (0, 2, 1))
+    return rect.R1.T @ rect_cov @ rect.R1
 
 
 def remove_epipolar_offset(rig: StereoRig, uv_right: np.ndarray, offset: np.ndarray) -> np.ndarray:
@@ -111,7 +143,8 @@ def remove_epipolar_offset(rig: StereoRig, uv_right: np.ndarray, offset: np.ndar
     return rig.unrectify_points(rect, "right")
 
 
-def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection_px: float = 2.0) -> MarkerPoints:
+def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection_px: float = 2.0,
+                        sigma_left: np.ndarray | None = None, sigma_right: np.ndarray | None = None) -> MarkerPoints:
     """Triangulate the matched pairs; drop those behind a camera or beyond the reprojection gate.
 
     Where the matcher learned a residual rectification offset, it is removed
@@ -126,7 +159,11 @@ def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection
         keep = (error <= max_reprojection_px) & (points[:, 2] > 0) & (depth_right > 0)
     else:
         keep = np.zeros(0, dtype=bool)
+    covariance = None
+    if sigma_left is not None and sigma_right is not None:
+        covariance = point_covariance(rig, points[keep], sigma_left[keep], sigma_right[keep])
     return MarkerPoints(
+        covariance=covariance,
         points=points[keep],
         reprojection_error=error[keep],
         uv_left=matches.uv_left[keep],

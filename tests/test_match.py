@@ -1,0 +1,105 @@
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from mmtrack.detect import Blobs, detect
+from mmtrack.match import EpipolarMatcher, MatcherConfig, match_epipolar, match_paper, relative_geometry
+from mmtrack.rig import StereoRig
+from mmtrack.sim.record import render_frames
+from mmtrack.sim.testbed import get_scenario, paper_rig
+from mmtrack.triangulate import triangulate_matches
+from tests.helpers import true_image_centres
+
+RIG = paper_rig()
+
+
+def blobs(uv) -> Blobs:
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    n = len(uv)
+    return Blobs(uv, np.full(n, 3.0), np.full(n, 20.0), np.full(n, 100.0), np.full(n, 1000.0), np.full(n, 0.05))
+
+
+def true_pairs(frame, body, blobs_left: Blobs, blobs_right: Blobs) -> set[tuple[int, int]]:
+    left, right = true_image_centres(RIG, body, frame.truth[body.name])
+    li = [int(np.argmin(np.linalg.norm(blobs_left.uv - p, axis=1))) for p in left]
+    ri = [int(np.argmin(np.linalg.norm(blobs_right.uv - p, axis=1))) for p in right]
+    return set(zip(li, ri, strict=True))
+
+
+# --- Algorithm 1 -------------------------------------------------------------
+def test_relative_geometry_sorts_offsets_by_length() -> None:
+    geometry = relative_geometry(np.array([[0.0, 0.0], [30.0, 0.0], [0.0, 10.0]]))
+    np.testing.assert_allclose(geometry[0], [[0.0, 10.0], [30.0, 0.0]])
+
+
+def test_algorithm1_matches_shifted_views() -> None:
+    left = np.array([[100.0, 100.0], [180.0, 110.0], [130.0, 190.0], [250.0, 160.0]])
+    right = left[[2, 0, 3, 1]] - [60.0, 2.0] + np.random.default_rng(0).normal(0, 0.3, (4, 2))
+    result = match_paper(blobs(left), blobs(right))
+    assert not result.ambiguous
+    assert set(zip(result.left_index.tolist(), result.right_index.tolist(), strict=True)) == {(0, 1), (1, 3), (2, 0),
+                                                                                               (3, 2)}
+
+
+def test_algorithm1_reports_ambiguous_correspondence() -> None:
+    # one left feature, two right ones: each right feature's geometry fits it equally well
+    tie = match_paper(blobs([[300.0, 200.0]]), blobs([[240.0, 200.0], [360.0, 200.0]]))
+    assert tie.ambiguous
+    # relative geometries that agree nowhere: no correspondence within the error bound
+    left = [[100.0, 100.0], [200.0, 100.0], [150.0, 180.0]]
+    right = [[100.0, 100.0], [110.0, 300.0], [400.0, 120.0]]
+    unrelated = match_paper(blobs(left), blobs(right), MatcherConfig(max_geometry_error_px=20.0))
+    assert unrelated.ambiguous and len(unrelated) < 3
+
+
+def test_algorithm1_on_a_rendered_frame() -> None:
+    scenario = get_scenario("static-d1.34-a+0.00")
+    frame = next(render_frames(scenario, RIG, seed=1, frames=1))
+    bl, br = detect(frame.left), detect(frame.right)
+    result = match_paper(bl, br)
+    assert not result.ambiguous
+    pairs = set(zip(result.left_index.tolist(), result.right_index.tolist(), strict=True))
+    assert pairs == true_pairs(frame, scenario.bodies[0], bl, br)
+
+
+# --- epipolar --------------------------------------------------------------
+def test_epipolar_matching_with_distractors() -> None:
+    scenario = get_scenario("clutter")
+    matcher = EpipolarMatcher(RIG)
+    for frame in render_frames(scenario, RIG, seed=2, frames=10):
+        bl, br = detect(frame.left), detect(frame.right)
+        result = matcher.match(bl, br)
+        pairs = set(zip(result.left_index.tolist(), result.right_index.tolist(), strict=True))
+        assert true_pairs(frame, scenario.bodies[0], bl, br) <= pairs
+        # the blob only the left camera sees stays unmatched
+        lonely = int(np.argmin(np.linalg.norm(bl.uv - [470.0, 120.0], axis=1)))
+        assert lonely in result.unmatched_left.tolist()
+
+
+def test_positive_depth_and_working_range() -> None:
+    # a right blob to the right of its left partner would lie behind the cameras
+    result = match_epipolar(RIG, blobs([[300.0, 240.0]]), blobs([[340.0, 240.0]]))
+    assert len(result) == 0
+    near = RIG.rectification.fx * RIG.rectification.baseline / 1.0  # disparity at 1 m
+    assert len(match_epipolar(RIG, blobs([[300.0, 240.0]]), blobs([[300.0 - near, 240.0]]))) == 1
+
+
+def test_matcher_learns_a_rigs_residual_rectification() -> None:
+    """Track with a rig whose extrinsic rotation is off by 0.6 deg: rows disagree by ~3 px."""
+    scenario = get_scenario("angular-w0.40")
+    tilt, _ = cv2.Rodrigues(np.array([0.0105, 0.0, 0.0]))
+    wrong = StereoRig(RIG.image_size, RIG.left, RIG.right, tilt @ RIG.R, RIG.T)
+    matcher = EpipolarMatcher(wrong, MatcherConfig(max_epipolar_px=1.0))
+    strict = MatcherConfig(learn_rectification=False, max_epipolar_px=1.0)
+    counts, strict_counts, residuals = [], [], []
+    for frame in render_frames(scenario, RIG, seed=4, frames=60):
+        bl, br = detect(frame.left), detect(frame.right)
+        result = matcher.match(bl, br)
+        counts.append(len(result))
+        strict_counts.append(len(match_epipolar(wrong, bl, br, strict)))
+        residuals.append(triangulate_matches(wrong, result, 10.0).reprojection_error)
+    assert min(strict_counts) < 3  # taken as it is, the rig's rectification rejects true pairs
+    assert counts[-30:] == [3] * 30
+    assert matcher.scale is not None and matcher.gate < 1.5
+    assert np.concatenate(residuals[-30:]).max() < 0.5  # with the learned offset removed, the rays meet

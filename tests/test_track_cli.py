@@ -1,0 +1,179 @@
+"""`mmtrack track` and `mmtrack markers` end to end, on simulated and real recordings."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mmtrack.cli import main
+from mmtrack.io.poses import CSV_COLUMNS, read_pose_csv, read_tum
+from mmtrack.match import sampson_distance
+from mmtrack.sim.record import write_recording
+from mmtrack.sim.testbed import get_scenario
+from tests.conftest import shared_data
+
+PER_FRAME = "smoother: none\n"
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    return write_recording(get_scenario("two-bodies"), tmp_path_factory.mktemp("rec") / "two", seed=3, frames=30,
+                           rgb=False)
+
+
+def track_args(rec: Path, out: Path, *extra: str) -> list[str]:
+    return ["track", "--rig", str(rec / "rig.yaml"), "--bodies", str(rec / "bodies.yaml"), "--left", str(rec / "left"),
+            "--right", str(rec / "right"), "--stamps", str(rec / "stamps.csv"), "--out", str(out), *extra]
+
+
+def test_track_per_frame_csv(recording: Path, tmp_path: Path, capsys) -> None:
+    config = tmp_path / "tracker.yaml"
+    config.write_text(PER_FRAME)
+    out = tmp_path / "poses.csv"
+    assert main(track_args(recording, out, "--config", str(config))) == 0
+    summary = capsys.readouterr().out
+    assert "30 frames" in summary and "frames/s" in summary and "tracked" in summary
+    with out.open() as handle:
+        assert next(csv.reader(handle)) == CSV_COLUMNS
+    poses, truth = read_pose_csv(out), read_pose_csv(recording / "truth.csv")
+    for body in ("plate", "wand"):
+        assert len(poses[body]) == 30 and poses[body].valid.all()
+        np.testing.assert_allclose(poses[body].t, truth[body].t)
+        assert np.abs(poses[body].position - truth[body].position).max() < 0.01
+        covariance = poses[body].covariance
+        assert covariance.shape == (30, 6, 6) and np.all(np.linalg.eigvalsh(covariance) > 0)
+
+
+def test_track_tum_one_file_per_body(recording: Path, tmp_path: Path) -> None:
+    config = tmp_path / "tracker.yaml"
+    config.write_text(PER_FRAME)
+    assert main(track_args(recording, tmp_path / "poses.tum", "--config", str(config))) == 0
+    for body in ("plate", "wand"):
+        track = read_tum(tmp_path / f"poses.{body}.tum")
+        assert len(track) == 30
+    line = (tmp_path / "poses.plate.tum").read_text().splitlines()[0]
+    assert len(line.split()) == 8
+
+
+def test_bad_config_key_is_refused(recording: Path, tmp_path: Path, capsys) -> None:
+    config = tmp_path / "tracker.yaml"
+    config.write_text("detection:\n  treshold: 40\n")
+    assert main(track_args(recording, tmp_path / "p.csv", "--config", str(config))) == 2
+    err = capsys.readouterr().err
+    assert "unknown key 'detection.treshold'" in err and str(config) in err and len(err.splitlines()) == 1
+
+
+def test_mismatched_image_folders_fail_before_tracking(recording: Path, tmp_path: Path, capsys) -> None:
+    right = tmp_path / "right"
+    shutil.copytree(recording / "right", right)
+    (right / "000029.png").unlink()
+    args = track_args(recording, tmp_path / "p.csv")
+    args[args.index("--right") + 1] = str(right)
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    assert "30 frames" in err and "29" in err and "Traceback" not in err
+    assert not (tmp_path / "p.csv").exists()
+
+
+def test_stamps_must_increase(recording: Path, tmp_path: Path, capsys) -> None:
+    stamps = tmp_path / "stamps.csv"
+    stamps.write_text("frame,t\n0,0.0\n1,0.5\n2,0.4\n")
+    args = track_args(recording, tmp_path / "p.csv")
+    args[args.index("--stamps") + 1] = str(stamps)
+    assert main(args) == 2
+    assert "line 4: time 0.4 does not increase" in capsys.readouterr().err
+
+
+def test_video_ending_early_keeps_poses_written(recording: Path, tmp_path: Path, capsys) -> None:
+    writer_l = cv2.VideoWriter(str(tmp_path / "l.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30, (640, 480), False)
+    writer_r = cv2.VideoWriter(str(tmp_path / "r.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30, (640, 480), False)
+    for k in range(12):
+        image_l = cv2.imread(str(recording / "left" / f"{k:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        image_r = cv2.imread(str(recording / "right" / f"{k:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        writer_l.write(image_l)
+        if k < 8:
+            writer_r.write(image_r)
+    writer_l.release()
+    writer_r.release()
+    config = tmp_path / "tracker.yaml"
+    config.write_text(PER_FRAME)
+    out = tmp_path / "p.csv"
+    args = ["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"), "--left",
+            str(tmp_path / "l.avi"), "--right", str(tmp_path / "r.avi"), "--config", str(config), "--out", str(out)]
+    assert main(args) == 2
+    assert "ended after 8 frames" in capsys.readouterr().err
+    poses = read_pose_csv(out)
+    assert len(poses["plate"]) == 8  # nothing tracked before the error is lost
+
+
+def test_markers_command_on_simulation(recording: Path, tmp_path: Path) -> None:
+    out = tmp_path / "markers.csv"
+    args = ["markers", "--rig", str(recording / "rig.yaml"), "--left", str(recording / "left"), "--right",
+            str(recording / "right"), "--stamps", str(recording / "stamps.csv"), "--out", str(out)]
+    assert main(args) == 0
+    with out.open() as handle:
+        rows = list(csv.DictReader(handle))
+    assert list(rows[0]) == ["t", "frame", "marker", "x", "y", "z", "u_left", "v_left", "u_right", "v_right"]
+    per_frame = np.bincount([int(r["frame"]) for r in rows])
+    assert np.all(per_frame == 7)  # 3 plate + 4 wand markers
+
+
+def test_persistent_marker_ids(recording: Path, tmp_path: Path) -> None:
+    config = tmp_path / "tracker.yaml"
+    config.write_text("markers:\n  persistent_ids: true\n")
+    out = tmp_path / "markers.csv"
+    args = ["markers", "--rig", str(recording / "rig.yaml"), "--left", str(recording / "left"), "--right",
+            str(recording / "right"), "--stamps", str(recording / "stamps.csv"), "--config", str(config), "--out",
+            str(out)]
+    assert main(args) == 0
+    with out.open() as handle:
+        rows = list(csv.DictReader(handle))
+    ids = {int(r["marker"]) for r in rows}
+    assert ids == set(range(7))  # the same seven markers throughout
+    by_id = {}
+    for r in rows:
+        by_id.setdefault(int(r["marker"]), []).append([float(r["x"]), float(r["y"]), float(r["z"])])
+    for positions in by_id.values():
+        assert np.abs(np.diff(np.array(positions), axis=0)).max() < 0.03  # each id follows one marker
+
+
+def test_ps3eye_real_recording(tmp_path: Path) -> None:
+    """Real NIR stereo videos: three markers, an imperfect ROS calibration, no ground truth."""
+    data = shared_data("ir-stereo-ps3eye")
+    rig = tmp_path / "ps3eye"
+    rig.mkdir()
+    shutil.copy(data / "left.yml", rig / "left.yaml")
+    shutil.copy(data / "right.yml", rig / "right.yaml")
+    out = tmp_path / "markers.csv"
+    proc = subprocess.run([sys.executable, "-m", "mmtrack.cli", "markers", "--rig", str(rig), "--left",
+                           str(data / "output_left_new.avi"), "--right", str(data / "output_right_new.avi"),
+                           "--out", str(out)], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    with out.open() as handle:
+        rows = list(csv.DictReader(handle))
+    frames = np.array([int(r["frame"]) for r in rows])
+    counts = np.bincount(frames, minlength=2509)
+    assert len(counts) == 2509
+    assert np.mean(counts == 3) >= 0.99
+    uv_left = np.array([[float(r["u_left"]), float(r["v_left"])] for r in rows])
+    uv_right = np.array([[float(r["u_right"]), float(r["v_right"])] for r in rows])
+    F, _ = cv2.findFundamentalMat(uv_left, uv_right, cv2.FM_LMEDS)
+    sampson = np.array([sampson_distance(F, uv_left[i : i + 1], uv_right[i : i + 1])[0, 0] for i in range(len(rows))])
+    assert np.median(sampson) <= 0.3
+    points = np.array([[float(r[k]) for k in "xyz"] for r in rows])
+    sides = []
+    for frame in np.flatnonzero(counts == 3):
+        p = points[frames == frame]
+        sides.append(sorted(np.linalg.norm(p[[0, 0, 1]] - p[[1, 2, 2]], axis=1)))
+    sides = np.array(sides)
+    spread = sides.std(axis=0) / sides.mean(axis=0)
+    print(f"3 markers in {np.mean(counts == 3):.4f} of frames; median Sampson {np.median(sampson):.3f} px; "
+          f"sides {sides.mean(axis=0).round(4)} m, std/mean {spread.round(4)}")
+    assert np.all(spread <= 0.02)
