@@ -43,10 +43,10 @@ class SmootherConfig:
     robust_kernel: str = "huber"  # "huber", "cauchy" or "none"
     kernel_width: float = 2.0  # in sigmas of the pixel noise
     pixel_sigma_scale: float = 1.0  # multiplies each detection's own centroid sigma
-    pixel_sigma_floor: float = 0.05  # px, added in quadrature (calibration error, residual distortion)
-    acceleration_noise: float = 2.0  # m/s^2/sqrt(Hz): white-noise-on-acceleration PSD, position
-    angular_acceleration_noise: float = 4.0  # rad/s^2/sqrt(Hz), rotation
-    landmark_sigma: float = 0.0005  # m: how well the body's marker positions are known
+    pixel_sigma_floor: float = 0.0  # px, added in quadrature (calibration error, residual distortion)
+    acceleration_noise: float = 0.3  # m/s^2/sqrt(Hz): white-noise-on-acceleration PSD, translation
+    angular_acceleration_noise: float = 0.5  # rad/s^2/sqrt(Hz), rotation
+    landmark_sigma: float = 0.00002  # m: how well bodies.yaml knows the markers (raise for hand-measured ones)
 
 
 @dataclass(frozen=True)

@@ -13,74 +13,16 @@ sliding-window factor graph (:mod:`mmtrack.smoother`)::
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mmtrack.bodies import BodyModel, load_bodies
 from mmtrack.config import TrackerConfig, load_config
+from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.io.sources import StereoFrame
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
 from mmtrack.rig import StereoRig, load_rig
-
-
-@dataclass(frozen=True)
-class PoseEstimate:
-    """One body's pose at one time.
-
-    Attributes:
-        body: body name.
-        t: seconds (the frame's mid-exposure time).
-        position: (3,) metres, ``t`` of ``T_left_body`` (``p_left = R p_body + t``).
-        quaternion: (4,) (qx, qy, qz, qw) of R, Hamilton, scalar last.
-        covariance: (6, 6), order (x, y, z, rot_x, rot_y, rot_z): position in the
-            left camera frame, rotation as a small rotation vector about the left
-            camera frame's axes (left perturbation) — as ROS ``PoseWithCovariance``.
-        valid: True for a measured estimate, False for a coasting prediction.
-        markers: indices of the body's markers measured in this frame.
-        kind: ``"frame"`` (per-frame fit), ``"filtered"``, ``"smoothed"`` or ``"predicted"``.
-    """
-
-    body: str
-    t: float
-    position: np.ndarray
-    quaternion: np.ndarray
-    covariance: np.ndarray
-    valid: bool
-    markers: np.ndarray = field(default_factory=lambda: np.zeros(0, int))
-    kind: str = "frame"
-
-    @property
-    def rotation(self) -> np.ndarray:
-        return Rotation.from_quat(self.quaternion).as_matrix()
-
-    @property
-    def matrix(self) -> np.ndarray:
-        """4x4 T_left_body."""
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = self.rotation, self.position
-        return T
-
-    def covariance_gtsam(self) -> np.ndarray:
-        """The same uncertainty in GTSAM's Pose3 convention: order (rot, trans), body frame, right perturbation.
-
-        With ``T' = T exp(xi)``: ``xi_rot = R^T dtheta`` and ``xi_trans = R^T dt``
-        (to first order), so the covariance is ``A C A^T`` with that linear map.
-        """
-        R = self.rotation
-        A = np.zeros((6, 6))
-        A[:3, 3:] = R.T  # body rotation from left rotation
-        A[3:, :3] = R.T  # body translation from left translation
-        return A @ self.covariance @ A.T
-
-
-def estimate_from_pose(body: str, t: float, R: np.ndarray, position: np.ndarray, covariance: np.ndarray,
-                       valid: bool, markers: np.ndarray, kind: str) -> PoseEstimate:
-    return PoseEstimate(body, float(t), np.asarray(position, dtype=np.float64).copy(),
-                        Rotation.from_matrix(R).as_quat(), np.asarray(covariance, dtype=np.float64), bool(valid),
-                        np.asarray(markers, dtype=int), kind)
 
 
 class Tracker:

@@ -1,0 +1,208 @@
+"""The sliding-window smoother against the simulator's truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mmtrack.config import SmootherConfig, TrackerConfig, load_config
+from mmtrack.detect import Blobs
+from mmtrack.sim.record import render_frames
+from mmtrack.sim.testbed import Motion, Scenario, get_scenario, paper_rig, plate_body
+from mmtrack.smoother import contract_to_gtsam, gtsam_to_contract
+from mmtrack.tracker import Tracker
+from tests.helpers import rotation_error
+
+RIG = paper_rig()
+PER_FRAME = TrackerConfig(smoother=SmootherConfig(enabled=False))
+#: the rail and servo move at constant speeds: the testbed's motion model (hardware/testbed/)
+TESTBED = load_config(Path(__file__).resolve().parents[1] / "hardware" / "testbed" / "tracker-testbed.yaml")
+
+
+def run(scenario: Scenario, frames, config: TrackerConfig, corrupt=None):
+    """Track ``frames``; returns (filtered, smoothed) estimates of the first body by frame time."""
+    tracker = Tracker(RIG, scenario.bodies, config)
+    if corrupt is not None:
+        detect = tracker.pipeline.detect
+        tracker.pipeline.detect = lambda left, right: corrupt(*detect(left, right))
+    name = scenario.bodies[0].name
+    filtered, smoothed = {}, {}
+    for frame in frames:
+        for e in tracker.process(frame.left, frame.right, frame.t):
+            if e.body == name:
+                filtered[round(e.t, 9)] = e
+        smoothed.update({round(e.t, 9): e for e in tracker.smoothed if e.body == name})
+    smoothed.update({round(e.t, 9): e for e in tracker.finish() if e.body == name})
+    return filtered, smoothed
+
+
+def errors(frames, estimates, name: str) -> np.ndarray:
+    """(N, 6) [position, rotation] errors of the valid estimates."""
+    out = []
+    for frame in frames:
+        e = estimates.get(round(frame.t, 9))
+        if e is not None and e.valid:
+            T = frame.truth[name]
+            out.append(np.concatenate([e.position - T[:3, 3], rotation_error(e.rotation, T[:3, :3])]))
+    return np.array(out)
+
+
+def rmse(err: np.ndarray) -> tuple[float, float]:
+    return float(np.sqrt(np.mean(np.sum(err[:, :3] ** 2, axis=1)))), float(np.sqrt(np.mean(np.sum(err[:, 3:] ** 2,
+                                                                                                     axis=1))))
+
+
+@pytest.fixture(scope="module")
+def linear_trial():
+    scenario = get_scenario("linear-v30")
+    return scenario, list(render_frames(scenario, RIG, seed=21))
+
+
+@pytest.mark.parametrize("name, count", [("angular-w0.20", 120), ("linear-v30", 261)])
+def test_smoother_beats_per_frame_poses_on_dynamic_trials(name: str, count: int, linear_trial) -> None:
+    scenario = get_scenario(name)
+    frames = linear_trial[1] if name == "linear-v30" else list(render_frames(scenario, RIG, seed=21, frames=count))
+    body = scenario.bodies[0].name
+    per_frame, _ = run(scenario, frames, PER_FRAME)
+    _, smoothed = run(scenario, frames, TESTBED)
+    p_frame, r_frame = rmse(errors(frames, per_frame, body))
+    p_smooth, r_smooth = rmse(errors(frames, smoothed, body))
+    print(f"{name}: per-frame {p_frame * 1e3:.3f} mm {np.rad2deg(r_frame):.3f} deg; "
+          f"smoothed {p_smooth * 1e3:.3f} mm {np.rad2deg(r_smooth):.3f} deg")
+    assert len(smoothed) == len(frames)
+    assert p_smooth < p_frame
+    assert r_smooth <= 0.7 * r_frame
+
+
+def test_covariance_is_honest(linear_trial) -> None:
+    """Mean NEES of the 6-D error (filtered and smoothed): 6 expected for honest covariances.
+
+    With the default, general-purpose motion model: out to 2.2 m and back, through the turn.
+    """
+    scenario, frames = linear_trial
+    filtered, smoothed = run(scenario, frames, TrackerConfig())
+    body = scenario.bodies[0].name
+    for estimates in (filtered, smoothed):
+        nees = []
+        for frame in frames:
+            e = estimates[round(frame.t, 9)]
+            T = frame.truth[body]
+            err = np.concatenate([e.position - T[:3, 3], rotation_error(e.rotation, T[:3, :3])])
+            nees.append(err @ np.linalg.solve(e.covariance, err))
+        print(f"mean NEES {np.mean(nees):.2f}")
+        assert 3.0 <= np.mean(nees) <= 12.0
+
+
+def epipolar_outliers(rate: float, seed: int):
+    """Shift a fraction of right detections along the epipolar line by 5-10 of their sigmas.
+
+    Such a pair still passes every row check, and triangulates a few millimetres off: close
+    enough to pass body identification, far enough to bias an unguarded least-squares fit.
+    """
+    rng = np.random.default_rng(seed)
+
+    def corrupt(left: Blobs, right: Blobs) -> tuple[Blobs, Blobs]:
+        uv = right.uv.copy()
+        hit = rng.random(len(uv)) < rate
+        uv[hit, 0] += rng.choice([-1.0, 1.0], hit.sum()) * rng.uniform(5, 10, hit.sum()) * right.sigma[hit]
+        return left, Blobs(uv, right.radius, right.area, right.peak, right.score, right.sigma, right.background,
+                           right.noise)
+
+    return corrupt
+
+
+def test_robust_kernel_bounds_the_damage_of_epipolar_outliers() -> None:
+    scenario = get_scenario("demo")
+    frames = list(render_frames(scenario, RIG, seed=3))
+    body = scenario.bodies[0].name
+    results = {}
+    for kernel in ("huber", "none"):
+        config = TrackerConfig(smoother=SmootherConfig(robust_kernel=kernel))
+        clean = rmse(errors(frames, run(scenario, frames, config)[1], body))
+        dirty = rmse(errors(frames, run(scenario, frames, config, epipolar_outliers(0.05, 1))[1], body))
+        results[kernel] = (dirty[0] / clean[0], dirty[1] / clean[1])
+        print(f"{kernel}: RMSE rises x{results[kernel][0]:.2f} (position), x{results[kernel][1]:.2f} (rotation)")
+    assert max(results["huber"]) <= 1.25
+    assert max(results["none"]) > 1.25
+
+
+def test_hidden_marker_coasting_and_reacquisition() -> None:
+    scenario = get_scenario("occlusion")
+    frames = list(render_frames(scenario, RIG, seed=8, frames=110))
+    filtered, _ = run(scenario, frames, TrackerConfig())
+    valid = {k: filtered[round(frames[k].t, 9)].valid for k in range(110)}
+    assert all(valid[k] for k in range(30, 60))  # one of four markers hidden for 1 s
+    assert not any(valid[k] for k in range(90, 100))  # the whole body hidden: coasting
+    assert all(k in valid for k in range(90, 100))  # ...but still reported
+    assert valid[100]  # re-acquired on the first frame it is back
+    err = errors(frames[100:], filtered, "plate4")
+    assert np.abs(err[:, :3]).max() < 0.002
+
+
+def test_jump_is_reacquired_at_once_and_never_smoothed_across() -> None:
+    """The plate moves 0.45 m between two frames (a static trial moving to its next pose)."""
+    jump = 0.985  # between frames 29 and 30, outside either exposure
+
+    def distance(t: float) -> float:
+        return 0.9 if t < jump else 1.35
+
+    scenario = Scenario("jump", "static then moved", Motion(distance, lambda t: 0.1 if t < jump else -0.2), 60,
+                        [plate_body()])
+    frames = list(render_frames(scenario, RIG, seed=9))
+    filtered, smoothed = run(scenario, frames, TrackerConfig())
+    first_after = next(k for k, f in enumerate(frames) if f.t >= jump)
+    assert filtered[round(frames[first_after].t, 9)].valid
+    for estimates in (filtered, smoothed):
+        err = errors(frames, estimates, "plate")
+        assert len(err) == len(frames)
+        assert np.abs(err[:, :3]).max() < 0.005  # no frame of the output lies between the two poses
+
+
+def test_irregular_and_dropped_frames() -> None:
+    scenario = get_scenario("angular-w0.40")
+    frames = list(render_frames(scenario, RIG, seed=10))
+    rng = np.random.default_rng(2)
+    kept = [f for f in frames if rng.random() > 0.3]  # 30 % of frames lost
+    filtered, smoothed = run(scenario, kept, TrackerConfig())
+    for estimates in (filtered, smoothed):
+        err = errors(kept, estimates, "plate")
+        assert len(err) == len(kept)
+        assert rmse(err)[0] < 0.002
+
+
+def test_covariance_conversion_round_trip() -> None:
+    rng = np.random.default_rng(0)
+    A = rng.normal(size=(6, 6))
+    covariance = A @ A.T
+    T = np.eye(4)
+    T[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    T[:3, :3] *= np.linalg.det(T[:3, :3])
+    T[:3, 3] = [0.2, -0.1, 1.5]
+    pose, gtsam_cov = contract_to_gtsam(T, covariance)
+    R, t, back = gtsam_to_contract(pose, gtsam_cov)
+    np.testing.assert_allclose(back, covariance, atol=1e-10)
+    np.testing.assert_allclose(R, T[:3, :3], atol=1e-12)
+    np.testing.assert_allclose(t, T[:3, 3], atol=1e-12)
+
+
+def test_covariance_conversion_matches_sampled_perturbations() -> None:
+    """Perturb X = T^-1 on the right in GTSAM's tangent; the contract's error of T has the converted covariance."""
+    import gtsam
+
+    rng = np.random.default_rng(1)
+    T = np.eye(4)
+    T[:3, :3] = gtsam.Rot3.RzRyRx(0.3, -0.2, 0.5).matrix()
+    T[:3, 3] = [0.1, 0.3, 1.2]
+    X = gtsam.Pose3(T).inverse()
+    sigma = np.diag([0.01, 0.02, 0.015, 0.002, 0.001, 0.003]) ** 2
+    samples = []
+    for xi in rng.multivariate_normal(np.zeros(6), sigma, 20000):
+        T_perturbed = X.compose(gtsam.Pose3.Expmap(xi)).inverse().matrix()
+        samples.append(np.concatenate([T_perturbed[:3, 3] - T[:3, 3], rotation_error(T_perturbed[:3, :3], T[:3, :3])]))
+    _, _, predicted = gtsam_to_contract(X, sigma)
+    sampled = np.cov(np.array(samples).T)
+    scale = np.sqrt(np.outer(np.diag(predicted), np.diag(predicted)))
+    # a sample covariance entry scatters by about scale * sqrt(2 / N): allow five of those
+    assert np.all(np.abs(sampled - predicted) / scale < 5 * np.sqrt(2 / len(samples)))

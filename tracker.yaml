@@ -1,0 +1,64 @@
+# mmtrack tracker settings. Every key is optional; the values below are the defaults.
+# Use with:  mmtrack track ... --config tracker.yaml   or   Tracker.from_files(..., config="tracker.yaml")
+# Unknown keys, wrong types and out-of-range values are refused with a message naming the key.
+
+detection:                      # frame -> blobs (mmtrack/detect.py)
+  method: centroid              # centroid: background-subtracted intensity-weighted centroid (sub-pixel, unbiased)
+                                # paper: threshold -> Canny -> outer contours -> ellipse fit, as the paper
+  threshold: auto               # auto: background + max(threshold_sigmas * noise, min_contrast); or a grey level
+  threshold_sigmas: 6.0
+  min_contrast: 14.0            # grey levels above the background, at least
+  min_area: 2                   # pixels above the threshold
+  max_area: 5000                # larger blobs (the sun, a lamp) are not markers
+  max_elongation: 4.0           # sqrt of the second-moment ratio; motion blur elongates markers a little
+  min_peak: 0.0                 # brightest pixel above the background
+  max_blobs: 64                 # the brightest this many per frame
+  reject_green: true            # colour frames: drop green-dominant (visible-light) pixels
+  green_ratio: 1.25
+  canny_low: 50.0               # paper method only
+  canny_high: 150.0
+  sigma_floor_px: 0.02          # added to each blob's noise-propagated centroid sigma
+
+matching:                       # blobs L, R -> stereo pairs (mmtrack/match.py)
+  method: epipolar              # epipolar: rig geometry + global assignment; paper: the paper's Algorithm 1
+  max_epipolar_px: 2.0          # row gate once the rig's residual rectification error has been learned
+  rectification_tolerance_px: 15.0   # how far off the calibration may be (the gate of the first frames)
+  learn_rectification: true     # learn that residual from accepted pairs (a + b u + c v + e disparity)
+  learning_window: 3000
+  min_depth: 0.1                # metres: the working range, as disparity bounds
+  max_depth: 8.0
+  radius_weight: 0.2            # cost per pixel of radius difference between the two views
+  max_geometry_error_px: 40.0   # Algorithm 1 only
+  tie_tolerance_px: 1.0e-06     # Algorithm 1 only: equal errors are "ambiguous correspondence"
+
+triangulation:                  # pairs -> 3-D points (mmtrack/triangulate.py)
+  max_reprojection_px: 2.0      # RMS over both views; a pair beyond it is an outlier
+
+identification:                 # points -> bodies (mmtrack/bodies.py)
+  distance_tolerance: 0.006     # metres on each pairwise marker distance...
+  distance_sigmas: 4.0          # ...or this many sigmas of it, if larger (far markers triangulate worse)
+  min_markers: 3
+  mono_gate_px: 3.0             # a model marker this close to a blob only one camera saw is used monocularly
+
+smoother: # the GTSAM sliding-window graph (mmtrack/smoother.py); write `smoother: none` for per-frame poses
+  enabled: true
+  lag: 0.3                      # seconds in the window
+  estimate: filtered            # what `mmtrack track` writes: filtered (latest) or smoothed (lag-delayed)
+  robust_kernel: huber          # huber, cauchy or none
+  kernel_width: 2.0             # in sigmas
+  pixel_sigma_scale: 1.0        # multiplies each detection's own sigma
+  pixel_sigma_floor: 0.0        # px, added in quadrature: raise it for calibration error on real rigs
+  acceleration_noise: 0.3       # m/s^2/sqrt(Hz): constant-velocity prior (white noise on acceleration)
+  angular_acceleration_noise: 0.5   # rad/s^2/sqrt(Hz)
+  landmark_sigma: 2.0e-05       # metres: how well bodies.yaml knows its markers (0.0005 for hand-measured ones)
+
+tracking:                       # track management
+  coast_time: 0.5               # seconds an unseen body is predicted (valid = 0) before it is dropped
+  gate_probability: 0.9999      # chi-square gate of a frame's pose against the prediction
+  reset_after_rejections: 3     # consecutive rejected frames that restart a track
+  max_frame_gap: 0.25           # seconds; a longer gap between frames restarts the track
+
+markers:                        # `mmtrack markers`
+  persistent_ids: false         # Kalman-filtered marker identities across frames instead of per-frame indices
+  process_noise: 5.0            # m/s^2
+  gate_m: 0.05                  # metres
