@@ -17,7 +17,7 @@ detection:                      # frame -> blobs (mmtrack/detect.py)
   green_ratio: 1.25
   canny_low: 50.0               # paper method only
   canny_high: 150.0
-  sigma_floor_px: 0.02          # added to each blob's noise-propagated centroid sigma
+  sigma_floor_px: 0.01          # added to each blob's noise-propagated centroid sigma (pixel locking)
 
 matching:                       # blobs L, R -> stereo pairs (mmtrack/match.py)
   method: epipolar              # epipolar: rig geometry + global assignment; paper: the paper's Algorithm 1
@@ -44,8 +44,8 @@ smoother: # the GTSAM sliding-window graph (mmtrack/smoother.py); write `smoothe
   enabled: true
   lag: 0.3                      # seconds in the window
   estimate: filtered            # what `mmtrack track` writes: filtered (latest) or smoothed (lag-delayed)
-  robust_kernel: huber          # huber, cauchy or none
-  kernel_width: 2.0             # in sigmas
+  robust_kernel: cauchy         # cauchy, huber, geman_mcclure or none
+  kernel_width: 3.0             # in sigmas: inliers keep ~90 % of their weight, a 7-sigma outlier ~15 %
   pixel_sigma_scale: 1.0        # multiplies each detection's own sigma
   pixel_sigma_floor: 0.0        # px, added in quadrature: raise it for calibration error on real rigs
   acceleration_noise: 0.3       # m/s^2/sqrt(Hz): constant-velocity prior (white noise on acceleration)

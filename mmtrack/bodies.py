@@ -201,8 +201,14 @@ def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarra
     """
     m = len(model)
     best: list = [None]
+    # Plain Python lists: the search visits a few dozen nodes of a handful of points each, where
+    # per-call numpy overhead would cost more than the arithmetic.
+    distances, tolerances, expected = observed.tolist(), tolerance.tolist(), model.tolist()
+    free = [int(i) for i in np.flatnonzero(allowed)]
 
     def search(k: int, markers: list[int], points: list[int], squared: float) -> None:
+        if best[0] is not None and best[0][0][0] == m:
+            return  # every marker found: distinguishable bodies admit one such assignment
         if k == m:
             if len(markers) >= min_markers:
                 pairs = len(markers) * (len(markers) - 1) / 2
@@ -213,14 +219,21 @@ def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarra
         # bound: even assigning every remaining marker cannot beat the best count
         if best[0] is not None and len(markers) + (m - k) < best[0][0][0]:
             return
-        for p in np.flatnonzero(allowed):
+        row_expected = expected[k]
+        for p in free:
             if p in points:
                 continue
-            errors = observed[p, points] - model[k, markers] if markers else np.zeros(0)
-            if np.all(np.abs(errors) <= tolerance[p, points]):
+            row, limit = distances[p], tolerances[p]
+            total = squared
+            for marker, point in zip(markers, points, strict=True):
+                error = row[point] - row_expected[marker]
+                if abs(error) > limit[point]:
+                    break
+                total += error * error
+            else:
                 markers.append(k)
-                points.append(int(p))
-                search(k + 1, markers, points, squared + float(errors @ errors))
+                points.append(p)
+                search(k + 1, markers, points, total)
                 markers.pop()
                 points.pop()
         if len(markers) + (m - k - 1) >= min_markers:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -207,11 +207,26 @@ def cmd_markers(args: argparse.Namespace) -> int:
     return 0
 
 
-def _not_built(name: str) -> Callable[[argparse.Namespace], int]:
-    def run(args: argparse.Namespace) -> int:
-        raise MmtrackError(f"'mmtrack {name}' is not built yet")
+def cmd_demo(args: argparse.Namespace) -> int:
+    from mmtrack.demo import run_demo
 
-    return run
+    for line in run_demo(seed=args.seed):
+        print(line, flush=True)
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from mmtrack import bench
+
+    for line in bench.run_speed(args.scenario, frames=args.frames):
+        print(line, flush=True)
+    if args.accuracy:
+        for line in bench.run_accuracy(["angular-w0.20", "linear-v30", "occlusion"], frames=args.frames):
+            print(line, flush=True)
+    if args.crb:
+        for line in bench.run_cramer_rao():
+            print(line, flush=True)
+    return 0
 
 
 def _board_args(parser: argparse.ArgumentParser) -> None:
@@ -265,7 +280,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(run=cmd_sim)
 
     p = sub.add_parser("demo", help="render the paper's testbed, track it, print accuracy and speed")
-    p.set_defaults(run=_not_built("demo"))
+    p.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
+    p.set_defaults(run=cmd_demo)
+
+    p = sub.add_parser("bench", help="time every stage on one core; optionally accuracy and the Cramer-Rao check")
+    p.add_argument("--scenario", default="occlusion", help="scenario to time (default: occlusion, 4 markers)")
+    p.add_argument("--frames", type=int, default=150, help="frames to time (default 150)")
+    p.add_argument("--accuracy", action="store_true", help="also RMSE and NEES on dynamic trials")
+    p.add_argument("--crb", action="store_true", help="also per-frame error / Cramer-Rao bound on every static trial")
+    p.set_defaults(run=cmd_bench)
     return parser
 
 

@@ -40,8 +40,8 @@ class SmootherConfig:
     enabled: bool = True
     lag: float = 0.3  # seconds kept in the window
     estimate: str = "filtered"  # what `track` writes: "filtered" (latest) or "smoothed" (lag-delayed)
-    robust_kernel: str = "huber"  # "huber", "cauchy" or "none"
-    kernel_width: float = 2.0  # in sigmas of the pixel noise
+    robust_kernel: str = "cauchy"  # "cauchy", "huber", "geman_mcclure" or "none"
+    kernel_width: float = 3.0  # in sigmas of the pixel noise
     pixel_sigma_scale: float = 1.0  # multiplies each detection's own centroid sigma
     pixel_sigma_floor: float = 0.0  # px, added in quadrature (calibration error, residual distortion)
     acceleration_noise: float = 0.3  # m/s^2/sqrt(Hz): white-noise-on-acceleration PSD, translation
@@ -80,7 +80,7 @@ _CHOICES = {
     "detection.method": ("centroid", "paper"),
     "matching.method": ("epipolar", "paper"),
     "smoother.estimate": ("filtered", "smoothed"),
-    "smoother.robust_kernel": ("huber", "cauchy", "none"),
+    "smoother.robust_kernel": ("cauchy", "huber", "geman_mcclure", "none"),
 }
 _NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "matching.radius_weight",
                  "matching.tie_tolerance_px",

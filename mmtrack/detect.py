@@ -14,8 +14,9 @@ Two methods:
 
         var(u) = sigma_n^2 sum (x - u)^2 / (sum (I - b))^2
 
-    which each blob reports (with a small floor for sampling effects) so that
-    later stages can weight it.
+    (the sum over unsaturated pixels only: a clipped pixel carries no read
+    noise), which each blob reports (with a small floor for sampling effects)
+    so that later stages can weight it.
 
 ``paper``
     The paper's: global threshold → Canny → fill nested contours (outer
@@ -60,7 +61,7 @@ class DetectorConfig:
     green_ratio: float = 1.25  # green > ratio * max(red, blue) + 8 is a visible light
     canny_low: float = 50.0  # paper method
     canny_high: float = 150.0
-    sigma_floor_px: float = 0.02  # added in quadrature to each blob's centroid sigma
+    sigma_floor_px: float = 0.01  # added in quadrature to each blob's centroid sigma
 
 
 @dataclass(frozen=True)
@@ -212,8 +213,13 @@ def _detect_centroid(grey: np.ndarray, config: DetectorConfig, binary: np.ndarra
         peak = float(weights.max())
         if peak < config.min_peak:
             continue
-        vv, uu = np.nonzero(window)
-        spread_sum = float(np.sum((uu - cu) ** 2 + (vv - cv) ** 2)) / 2  # per axis
+        # sum over the window of (x - u)^2, per axis, from the window's own moments; saturated
+        # pixels are left out: clipped at full scale, they carry no read noise
+        patch = grey[y0:y1, x0:x1]
+        noisy = window if patch.max() < 255 else cv2.bitwise_and(window, (patch < 255).view(np.uint8) * 255)
+        mw = cv2.moments(noisy, binaryImage=True)
+        n = mw["m00"]
+        spread_sum = 0.5 * (mw["m20"] - 2 * cu * mw["m10"] + cu * cu * n + mw["m02"] - 2 * cv * mw["m01"] + cv * cv * n)
         sigma = np.sqrt(noise**2 * spread_sum / m["m00"] ** 2 + config.sigma_floor_px**2)
         rows.append((x0 + cu, y0 + cv, 2.0 * np.sqrt((mu20 + mu02) / 2), area, peak, m["m00"], sigma))
     return _to_blobs(rows, config, background, noise)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import gtsam
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -58,8 +59,14 @@ class PoseEstimate:
         return A @ self.covariance @ A.T
 
 
+def quaternion_xyzw(R: np.ndarray) -> np.ndarray:
+    """(qx, qy, qz, qw) of a rotation matrix, qw >= 0 (GTSAM's conversion: ~50x faster than scipy's for one)."""
+    q = gtsam.Rot3(np.asarray(R, dtype=np.float64)).toQuaternion()
+    xyzw = np.array([q.x(), q.y(), q.z(), q.w()])
+    return -xyzw if xyzw[3] < 0 else xyzw
+
+
 def estimate_from_pose(body: str, t: float, R: np.ndarray, position: np.ndarray, covariance: np.ndarray,
                        valid: bool, markers: np.ndarray, kind: str) -> PoseEstimate:
-    return PoseEstimate(body, float(t), np.asarray(position, dtype=np.float64).copy(),
-                        Rotation.from_matrix(R).as_quat(), np.asarray(covariance, dtype=np.float64), bool(valid),
-                        np.asarray(markers, dtype=int), kind)
+    return PoseEstimate(body, float(t), np.asarray(position, dtype=np.float64).copy(), quaternion_xyzw(R),
+                        np.asarray(covariance, dtype=np.float64), bool(valid), np.asarray(markers, dtype=int), kind)

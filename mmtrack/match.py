@@ -71,6 +71,10 @@ def _matches(blobs_left: Blobs, blobs_right: Blobs, pairs: list[tuple[int, int]]
              ambiguous: bool = False, offsets: np.ndarray | None = None) -> StereoMatches:
     left_index = np.array([i for i, _ in pairs], dtype=int)
     right_index = np.array([j for _, j in pairs], dtype=int)
+    free_left = np.ones(len(blobs_left), dtype=bool)
+    free_right = np.ones(len(blobs_right), dtype=bool)
+    free_left[left_index] = False
+    free_right[right_index] = False
     return StereoMatches(
         uv_left=blobs_left.uv[left_index].reshape(-1, 2),
         uv_right=blobs_right.uv[right_index].reshape(-1, 2),
@@ -78,8 +82,8 @@ def _matches(blobs_left: Blobs, blobs_right: Blobs, pairs: list[tuple[int, int]]
         right_index=right_index,
         radius_px=0.5 * (blobs_left.radius[left_index] + blobs_right.radius[right_index]),
         cost=np.asarray(costs, dtype=np.float64),
-        unmatched_left=np.setdiff1d(np.arange(len(blobs_left)), left_index),
-        unmatched_right=np.setdiff1d(np.arange(len(blobs_right)), right_index),
+        unmatched_left=np.flatnonzero(free_left),
+        unmatched_right=np.flatnonzero(free_right),
         ambiguous=ambiguous,
         epipolar_offset=np.zeros(len(pairs)) if offsets is None else np.asarray(offsets, dtype=np.float64),
     )

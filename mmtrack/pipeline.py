@@ -2,7 +2,7 @@
 
 frames → blobs (``detect``) → stereo pairs (``match``) → 3-D points
 (``triangulate``) → bodies (``bodies.identify_bodies``) → per-frame pose
-(``pose.fit_pose``). Each arrow is a plain data type; this module only wires
+(``pose.fit_pose``, on request). Each arrow is a plain data type; this module only wires
 them. After a body is identified from three or more stereo markers, its other
 markers are looked for among the blobs left unmatched in each camera (a
 marker only one camera sees still constrains the pose, as ray-based
@@ -20,7 +20,7 @@ from mmtrack.bodies import BodyMatch, BodyModel, identify_bodies
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import BlobDetector, Blobs
 from mmtrack.match import StereoMatcher, StereoMatches
-from mmtrack.pose import PoseFit, StereoObservations, fit_pose, gauss_newton
+from mmtrack.pose import PoseFit, StereoObservations, fit_pose, kabsch
 from mmtrack.rig import StereoRig
 from mmtrack.triangulate import MarkerPoints, triangulate_matches
 
@@ -33,15 +33,23 @@ class BodyObservation:
         body: the body model.
         marker_index: (K,) which markers were seen (stereo first, then one-camera).
         observations: the detections of those markers (NaN in a camera that missed one).
-        stereo_count: how many of the K were seen by both cameras.
-        fit: the per-frame pose fitted to them.
+        stereo_count: how many of the K were seen by both cameras (they come first).
+        points: (stereo_count, 3) their triangulated positions, left frame.
+        row_offset: (stereo_count,) the matcher's learned rectified-row offset of each stereo pair.
+        initial_rotation, initial_translation: the Kabsch pose of the triangulated points.
+        fit: the per-frame pose fitted to every detection (Gauss–Newton), or None
+            when the pipeline was asked not to fit (the smoother fits in its graph).
     """
 
     body: BodyModel
     marker_index: np.ndarray
     observations: StereoObservations
     stereo_count: int
-    fit: PoseFit
+    points: np.ndarray
+    row_offset: np.ndarray
+    initial_rotation: np.ndarray
+    initial_translation: np.ndarray
+    fit: PoseFit | None
 
 
 @dataclass(frozen=True)
@@ -70,10 +78,17 @@ def _nearest_unmatched(projected: np.ndarray, blobs: Blobs, free: np.ndarray, ga
 
 
 class FramePipeline:
-    """Configured once with the rig and bodies; ``process`` turns a stereo frame into measurements."""
+    """Configured once with the rig and bodies; ``process`` turns a stereo frame into measurements.
 
-    def __init__(self, rig: StereoRig, bodies: Sequence[BodyModel], config: TrackerConfig | None = None) -> None:
+    ``fit_poses`` asks for each body's per-frame pose (Gauss–Newton on its
+    detections); without it only the Kabsch pose is given, which is all a
+    smoother that solves its own graph needs.
+    """
+
+    def __init__(self, rig: StereoRig, bodies: Sequence[BodyModel], config: TrackerConfig | None = None,
+                 fit_poses: bool = True) -> None:
         self.rig = rig
+        self.fit_poses = fit_poses
         self.bodies = list(bodies)
         self.config = config or TrackerConfig()
         self.detector_left = BlobDetector(self.config.detection)
@@ -113,11 +128,12 @@ class FramePipeline:
         sigma_left, sigma_right = list(blobs_left.sigma[li]), list(blobs_right.sigma[ri])
         stereo = StereoObservations(body.markers[found.marker_index], np.array(uv_left), np.array(uv_right),
                                     np.array(sigma_left), np.array(sigma_right))
-        fit = fit_pose(self.rig, stereo, points.points[found.point_index])
+        stereo_points = points.points[found.point_index]
+        R0, t0 = kabsch(stereo.model, stereo_points)
         missing = [m for m in range(len(body)) if m not in markers]
         if missing:
             gate = self.config.identification.mono_gate_px
-            predicted = body.markers[missing] @ fit.R.T + fit.t
+            predicted = body.markers[missing] @ R0.T + t0
             proj_left, proj_right = self.rig.project(predicted)
             nan2 = np.full(2, np.nan)
             for k, marker in enumerate(missing):
@@ -142,7 +158,8 @@ class FramePipeline:
         if len(markers) > stereo_count:
             observations = StereoObservations(body.markers[markers], np.array(uv_left), np.array(uv_right),
                                               np.array(sigma_left), np.array(sigma_right))
-            fit = gauss_newton(self.rig, observations, fit.R, fit.t)
         else:
             observations = stereo
-        return BodyObservation(body, np.array(markers), observations, stereo_count, fit)
+        fit = fit_pose(self.rig, observations, R0, t0) if self.fit_poses else None
+        return BodyObservation(body, np.array(markers), observations, stereo_count, stereo_points,
+                               points.row_offset[found.point_index], R0, t0, fit)

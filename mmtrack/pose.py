@@ -2,7 +2,7 @@
 
 1. **Arun / Kabsch**: the rotation and translation that best align the body's
    model markers with their triangulated positions (least squares, as the
-   paper). ``scipy``'s ``Rotation.align_vectors`` solves exactly this.
+   paper).
 2. **Gauss–Newton** on the stereo reprojection error of the assigned markers,
    each detection weighted by its own centroid sigma. Triangulated points have
    depth errors ~10x their lateral errors, which Kabsch weights equally; the
@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from mmtrack.rig import StereoRig
 
@@ -33,10 +32,18 @@ PLANAR_RATIO = 0.05  # smallest/largest singular value of the centred model belo
 
 
 def kabsch(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """R, t minimising ``sum |measured - (R model + t)|^2`` (Arun et al. 1987)."""
+    """R, t minimising ``sum |measured - (R model + t)|^2`` (Arun et al. 1987).
+
+    With centred point sets and ``H = sum m_i p_i^T = U S V^T``, ``R = V diag(1, 1, d) U^T``,
+    ``d = sign(det(V U^T))`` (no reflections). Written out rather than through
+    scipy's ``Rotation.align_vectors``, whose input checks cost ~10x the SVD on
+    this per-frame path.
+    """
     model_centre, measured_centre = model.mean(axis=0), measured.mean(axis=0)
-    rotation, _ = Rotation.align_vectors(measured - measured_centre, model - model_centre)
-    R = rotation.as_matrix()
+    H = (model - model_centre).T @ (measured - measured_centre)
+    U, _, Vt = np.linalg.svd(H)
+    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
+    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
     return R, measured_centre - R @ model_centre
 
 
@@ -96,10 +103,20 @@ class PoseFit:
     reprojection_rms: float
 
 
-def _residuals_and_jacobian(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.ndarray):
+_EYE3 = np.eye(3)
+
+
+def residuals_and_jacobian(rig: StereoRig, obs: StereoObservations, R: np.ndarray,
+                           t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Sigma-whitened reprojection residuals (measured - predicted) and their Jacobian (N, 6).
+
+    The Jacobian is with respect to the left perturbation ``(dt, dtheta)``.
+    """
     rotated = obs.model @ R.T
     points_left = rotated + t
-    d_point = np.concatenate([np.broadcast_to(np.eye(3), (len(rotated), 3, 3)), -_skew(rotated)], axis=2)
+    d_point = np.empty((len(rotated), 3, 6))
+    d_point[:, :, :3] = _EYE3
+    d_point[:, :, 3:] = -_skew(rotated)
     residuals, jacobians = [], []
     for camera, uv, sigma, to_camera in (
         (rig.left, obs.uv_left, obs.sigma_left, None),
@@ -125,7 +142,8 @@ def gauss_newton(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.n
                  iterations: int = MAX_ITERATIONS) -> PoseFit:
     """Minimise the weighted stereo reprojection error from (R, t)."""
     R, t = R.copy(), t.copy()
-    r, J = _residuals_and_jacobian(rig, obs, R, t)
+    r, J = residuals_and_jacobian(rig, obs, R, t)
+    cost = float(r @ r)
     for _ in range(iterations):
         H = J.T @ J
         try:
@@ -134,9 +152,11 @@ def gauss_newton(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.n
             step = np.linalg.lstsq(H, J.T @ r, rcond=None)[0]
         t = t + step[:3]
         R = _exp(step[3:]) @ R
-        r, J = _residuals_and_jacobian(rig, obs, R, t)
-        # converged: the step moves the markers by far less than their noise (sub-micrometre)
-        if np.abs(step).max() < 1e-7:
+        r, J = residuals_and_jacobian(rig, obs, R, t)
+        previous, cost = cost, float(r @ r)
+        # Gauss-Newton converges linearly on these small-residual problems (~30x per step): stop once
+        # a step moves the markers by a micrometre, or no longer changes chi2 by a thousandth
+        if np.abs(step).max() < 1e-6 or abs(previous - cost) < 1e-3:
             break
     H = J.T @ J
     covariance = np.linalg.pinv(H)
@@ -164,14 +184,13 @@ def mirrored_start(model: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.
     if np.linalg.norm(axis) < 1e-9:
         return R, t  # seen exactly head-on: the two minima coincide
     angle = np.arctan2(np.linalg.norm(axis), normal @ mirrored)
-    flip = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix()
+    flip = _exp(axis / np.linalg.norm(axis) * angle)
     R_m = flip @ R
     return R_m, centre - R_m @ model.mean(axis=0)
 
 
-def fit_pose(rig: StereoRig, obs: StereoObservations, points_left: np.ndarray) -> PoseFit:
-    """Kabsch on the triangulated points, then Gauss–Newton (and its mirror for flat bodies)."""
-    R0, t0 = kabsch(obs.model, points_left)
+def fit_pose(rig: StereoRig, obs: StereoObservations, R0: np.ndarray, t0: np.ndarray) -> PoseFit:
+    """Gauss–Newton from (R0, t0) — Kabsch on the triangulated points — and from its mirror for flat bodies."""
     fit = gauss_newton(rig, obs, R0, t0)
     if is_planar(obs.model):
         R_m, t_m = mirrored_start(obs.model, fit.R, fit.t)

@@ -25,9 +25,9 @@ Factors:
   pull on the pose.
 
 Track management: a body that is not seen **coasts** (predicted at constant
-velocity, ``valid = False``) for ``coast_time``, then is dropped. A measurement
-set whose per-frame pose fails a chi-square gate against the prediction is
-either a **jump** (the per-frame fit is self-consistent: the body really is
+velocity, ``valid = False``) for ``coast_time``, then is dropped. A frame's
+detections that fail a chi-square gate against the prediction are either a
+**jump** (the per-frame fit is self-consistent: the body really is
 elsewhere — the track restarts from it at once, so nothing is smoothed across
 the jump) or an **outlier** set (rejected; the track restarts if that persists).
 
@@ -53,12 +53,17 @@ from mmtrack.bodies import BodyModel
 from mmtrack.config import TrackerConfig
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.pipeline import BodyObservation, FrameMeasurement
+from mmtrack.pose import PoseFit, StereoObservations, fit_pose, residuals_and_jacobian
 from mmtrack.rig import StereoRig
 
 #: prior on the first velocity of a track: the body may already be moving
 _FIRST_VELOCITY_SIGMA = np.array([2.0, 2.0, 2.0, 3.0, 3.0, 3.0])  # rad/s, m/s
 #: a per-frame fit whose chi2/dof is below this is self-consistent (a jump, not an outlier set)
 _CONSISTENT_FIT = 4.0
+#: iSAM2 relinearises a variable whose update moved it further than this (tangent units)
+_RELINEARIZE = 1e-4
+#: frames between refreshes of the velocity's marginal covariance
+_VELOCITY_COVARIANCE_EVERY = 5
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -125,24 +130,23 @@ class BodySmoothers:
         self.q = np.array([settings.angular_acceleration_noise**2] * 3 + [settings.acceleration_noise**2] * 3)
         self.landmark_noise = gtsam.noiseModel.Isotropic.Sigma(3, settings.landmark_sigma)
         self.first_velocity_noise = gtsam.noiseModel.Diagonal.Sigmas(_FIRST_VELOCITY_SIGMA)
-        self.gate = float(chi2.ppf(config.tracking.gate_probability, 6))
         self.tracks: dict[str, _Track] = {}
         self.last_frame_t: float | None = None
+        self._gate_levels: dict[int, float] = {}
 
     # -- noise models ---------------------------------------------------------
     def _robust(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
         settings = self.config.smoother
         if settings.robust_kernel == "none":
             return base
-        if settings.robust_kernel == "cauchy":
-            kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(settings.kernel_width)
-        else:
-            kernel = gtsam.noiseModel.mEstimator.Huber.Create(settings.kernel_width)
+        estimators = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
+                      "geman_mcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
+        kernel = estimators[settings.robust_kernel].Create(settings.kernel_width)
         return gtsam.noiseModel.Robust.Create(kernel, base)
 
-    def _pixel_sigma(self, sigma: float) -> float:
+    def _pixel_sigma(self, sigma: float | np.ndarray) -> float | np.ndarray:
         settings = self.config.smoother
-        return float(np.hypot(sigma * settings.pixel_sigma_scale, settings.pixel_sigma_floor))
+        return np.hypot(np.asarray(sigma) * settings.pixel_sigma_scale, settings.pixel_sigma_floor)
 
     def _measurement_factors(self, observation: BodyObservation, k: int, graph: gtsam.NonlinearFactorGraph) -> None:
         obs = observation.observations
@@ -157,32 +161,42 @@ class BodySmoothers:
         for j, marker in enumerate(observation.marker_index):
             landmark = L(int(marker))
             if seen_left[j] and seen_right[j]:
-                s_l, s_r = self._pixel_sigma(obs.sigma_left[j]), self._pixel_sigma(obs.sigma_right[j])
-                # the row is seen by both cameras; the left one's is used (the right one carries the
-                # rig's residual rectification error, which the matcher learned and the graph does not model)
-                noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(np.array([s_l, s_r, s_l])))
-                measured = gtsam.StereoPoint2(rect_left[j, 0], rect_right[j, 0], rect_left[j, 1])
+                s_l, s_r = float(self._pixel_sigma(obs.sigma_left[j])), float(self._pixel_sigma(obs.sigma_right[j]))
+                # Both cameras measure the row: combine them (inverse-variance weights), the right one
+                # corrected by the residual rectification offset the matcher learned for this pair.
+                row_right = rect_right[j, 1] + (observation.row_offset[j] if j < observation.stereo_count else 0.0)
+                w_l, w_r = 1.0 / s_l**2, 1.0 / s_r**2
+                row = (w_l * rect_left[j, 1] + w_r * row_right) / (w_l + w_r)
+                s_v = 1.0 / np.sqrt(w_l + w_r)
+                noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(np.array([s_l, s_r, s_v])))
+                measured = gtsam.StereoPoint2(rect_left[j, 0], rect_right[j, 0], row)
                 graph.add(gtsam.GenericStereoFactor3D(measured, noise, X(k), landmark, self.stereo_calibration,
                                                       self.left_rectified))
             elif seen_left[j]:
-                noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, self._pixel_sigma(obs.sigma_left[j])))
+                noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, float(self._pixel_sigma(obs.sigma_left[j]))))
                 uv = self.rig.left.undistort(obs.uv_left[j : j + 1])[0]
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, X(k), landmark, self.left_calibration))
             elif seen_right[j]:
-                noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, self._pixel_sigma(obs.sigma_right[j])))
+                noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, float(self._pixel_sigma(obs.sigma_right[j]))))
                 uv = self.rig.right.undistort(obs.uv_right[j : j + 1])[0]
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(uv, noise, X(k), landmark, self.right_calibration,
                                                                self.left_right))
 
     # -- track life -------------------------------------------------------------
+    def _fit(self, observation: BodyObservation) -> PoseFit:
+        if observation.fit is not None:
+            return observation.fit
+        return fit_pose(self.rig, observation.observations, observation.initial_rotation,
+                        observation.initial_translation)
+
     def _start(self, body: BodyModel, observation: BodyObservation, t: float) -> _Track:
         settings = self.config.smoother
         params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(0.01)
+        params.setRelinearizeThreshold(_RELINEARIZE)
         params.relinearizeSkip = 1
         track = _Track(gtsam.IncrementalFixedLagSmoother(settings.lag, params), k=0, t=t, t_seen=t)
         graph, values, stamps = gtsam.NonlinearFactorGraph(), gtsam.Values(), {}
-        fit = observation.fit
+        fit = self._fit(observation)
         T_left_body = np.eye(4)
         T_left_body[:3, :3], T_left_body[:3, 3] = fit.R, fit.t
         pose, _ = contract_to_gtsam(T_left_body, fit.covariance)
@@ -203,11 +217,13 @@ class BodySmoothers:
         return track
 
     def _read_back(self, track: _Track, body: BodyModel) -> None:
-        estimate = track.smoother.calculateEstimate()
-        track.pose = estimate.atPose3(X(track.k))
-        track.velocity = estimate.atVector(V(track.k))
+        track.pose = track.smoother.calculateEstimatePose3(X(track.k))
+        track.velocity = track.smoother.calculateEstimateVector(V(track.k))
         track.covariance = track.smoother.marginalCovariance(X(track.k))
-        track.velocity_covariance = track.smoother.marginalCovariance(V(track.k))
+        # The velocity's marginal only feeds the one-frame prediction (times dt^2) and changes slowly
+        # once a track has settled: refreshing it every few frames saves a back-substitution a frame.
+        if track.k % _VELOCITY_COVARIANCE_EVERY == 0 or track.k < _VELOCITY_COVARIANCE_EVERY:
+            track.velocity_covariance = track.smoother.marginalCovariance(V(track.k))
 
     def _predict(self, track: _Track, t: float) -> tuple[gtsam.Pose3, np.ndarray]:
         """Constant-velocity prediction of X at t with a first-order covariance (WNOA process noise)."""
@@ -216,14 +232,28 @@ class BodySmoothers:
         covariance = track.covariance + dt**2 * track.velocity_covariance + np.diag(self.q) * dt**3 / 3.0
         return pose, covariance
 
-    def _gate(self, track: _Track, observation: BodyObservation, t: float) -> float:
-        """Squared Mahalanobis distance of the per-frame pose from the prediction."""
+    def _gate(self, track: _Track, observation: BodyObservation, t: float) -> bool:
+        """Chi-square test of the frame's detections against the prediction: True if they pass.
+
+        Innovation ``y = z - h(T_pred)`` of every detection, whitened by its
+        sigma, with covariance ``S = J C J^T + I`` (``C`` the predicted pose
+        covariance in the contract's convention, ``J`` the whitened Jacobian).
+        One linearisation, no fitting: the per-frame pose is only fitted when
+        this fails.
+        """
         predicted, predicted_cov = self._predict(track, t)
-        T_left_body = np.eye(4)
-        T_left_body[:3, :3], T_left_body[:3, 3] = observation.fit.R, observation.fit.t
-        measured, measured_cov = contract_to_gtsam(T_left_body, observation.fit.covariance)
-        innovation = gtsam.Pose3.Logmap(predicted.between(measured))
-        return float(innovation @ np.linalg.solve(predicted_cov + measured_cov, innovation))
+        R, position, covariance = gtsam_to_contract(predicted, predicted_cov)
+        obs = observation.observations
+        whitened = StereoObservations(obs.model, obs.uv_left, obs.uv_right, self._pixel_sigma(obs.sigma_left),
+                                      self._pixel_sigma(obs.sigma_right))
+        r, J = residuals_and_jacobian(self.rig, whitened, R, position)
+        S = J @ covariance @ J.T + np.eye(len(r))
+        return float(r @ np.linalg.solve(S, r)) <= self._gate_level(len(r))
+
+    def _gate_level(self, dof: int) -> float:
+        if dof not in self._gate_levels:
+            self._gate_levels[dof] = float(chi2.ppf(self.config.tracking.gate_probability, dof))
+        return self._gate_levels[dof]
 
     def _extend(self, track: _Track, body: BodyModel, observation: BodyObservation, t: float) -> list[PoseEstimate]:
         """Add frame t to the graph; returns the frames that leave the window (smoothed, final)."""
@@ -246,6 +276,10 @@ class BodySmoothers:
         stamps = {X(k): t, V(k): t}
         stamps.update({L(i): t for i in range(len(body))})
         track.smoother.update(graph, values, stamps)
+        # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started (the
+        # prediction). Robust weights evaluated there under-count the frame's information, and the pose
+        # is one step short of the optimum: a second, empty update relinearises at the new estimate.
+        track.smoother.update()
         track.k, track.t, track.t_seen = k, t, t
         track.window.append((k, t, observation.marker_index))
         self._read_back(track, body)
@@ -254,10 +288,10 @@ class BodySmoothers:
     def _smoothed(self, track: _Track, body: BodyModel, frames: list) -> list[PoseEstimate]:
         if not frames:
             return []
-        estimate = track.smoother.calculateEstimate()
         out = []
         for k, t, markers in frames:
-            R, position, covariance = gtsam_to_contract(estimate.atPose3(X(k)), track.smoother.marginalCovariance(X(k)))
+            R, position, covariance = gtsam_to_contract(track.smoother.calculateEstimatePose3(X(k)),
+                                                         track.smoother.marginalCovariance(X(k)))
             out.append(estimate_from_pose(body.name, t, R, position, covariance, True, markers, "smoothed"))
         return out
 
@@ -299,8 +333,9 @@ class BodySmoothers:
                 track = self._start(body, observation, t)
                 filtered.append(self._estimate(body, track, t, True, observation.marker_index, "filtered"))
                 continue
-            if self._gate(track, observation, t) > self.gate:
-                consistent = observation.fit.dof <= 0 or observation.fit.chi2 / observation.fit.dof < _CONSISTENT_FIT
+            if not self._gate(track, observation, t):
+                fit = self._fit(observation)
+                consistent = fit.dof <= 0 or fit.chi2 / fit.dof < _CONSISTENT_FIT
                 track.rejections += 1
                 if consistent or track.rejections >= tracking.reset_after_rejections:
                     # the body is elsewhere now (a jump), or the old track has lost it: restart from this frame
@@ -311,7 +346,13 @@ class BodySmoothers:
                     filtered.append(self._estimate(body, track, t, False, np.zeros(0, int), "predicted"))
                 continue
             track.rejections = 0
-            smoothed += self._extend(track, body, observation, t)
+            try:
+                smoothed += self._extend(track, body, observation, t)
+            except RuntimeError:
+                # iSAM2 found the window's system indeterminate (robust weights that silenced every
+                # marker of a frame, say): the window is lost, the body is not. Start again from this frame.
+                smoothed += self._close(name)
+                track = self._start(body, observation, t)
             filtered.append(self._estimate(body, track, t, True, observation.marker_index, "filtered"))
         return filtered, smoothed
 

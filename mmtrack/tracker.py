@@ -32,7 +32,8 @@ class Tracker:
         self.rig = rig
         self.bodies = list(bodies)
         self.config = config or TrackerConfig()
-        self.pipeline = FramePipeline(rig, self.bodies, self.config)
+        # with the smoother the graph does the fitting; per-frame poses are only fitted when it needs them
+        self.pipeline = FramePipeline(rig, self.bodies, self.config, fit_poses=not self.config.smoother.enabled)
         self.smoother = None
         if self.config.smoother.enabled:
             from mmtrack.smoother import BodySmoothers

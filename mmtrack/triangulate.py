@@ -52,9 +52,10 @@ def iterative_ls(
         points = np.linalg.solve(AtA, Atb[:, :, None])[:, :, 0]
         depth = np.stack([points @ P_left[2, :3] + P_left[2, 3], points @ P_right[2, :3] + P_right[2, 3]], axis=1)
         new_weights = 1.0 / np.where(np.abs(depth) < 1e-12, 1e-12, depth)
-        if np.allclose(new_weights, weights, rtol=1e-10, atol=0.0):  # depths settled to 1e-10
-            break
+        settled = np.max(np.abs(new_weights / weights - 1.0)) < 1e-9  # depths settled to 1e-9
         weights = new_weights
+        if settled:
+            break
     return points
 
 
@@ -91,6 +92,8 @@ class MarkerPoints:
         left_index, right_index: (N,) indices of those detections in their frame.
         radius_px: (N,) mean detected blob radius of the two views, pixels.
         covariance: (N, 3, 3) first-order covariance of each point, m^2.
+        row_offset: (N,) the rectified-row offset the matcher learned for each pair
+            (``v_left - v_right`` of a perfect pair there), pixels.
     """
 
     points: np.ndarray
@@ -101,6 +104,7 @@ class MarkerPoints:
     right_index: np.ndarray
     radius_px: np.ndarray
     covariance: np.ndarray | None = None
+    row_offset: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.points)
@@ -151,7 +155,7 @@ def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection
     from the right detection first; the reported pixels stay the raw ones.
     """
     uv_right = matches.uv_right
-    if matches.epipolar_offset is not None and len(uv_right) and np.any(matches.epipolar_offset != 0):
+    if matches.epipolar_offset is not None and len(uv_right) and np.abs(matches.epipolar_offset).max() > 1e-3:
         uv_right = remove_epipolar_offset(rig, uv_right, matches.epipolar_offset)
     points, error = triangulate_pixels(rig, matches.uv_left, uv_right)
     if len(points):
@@ -171,4 +175,5 @@ def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection
         left_index=matches.left_index[keep],
         right_index=matches.right_index[keep],
         radius_px=matches.radius_px[keep],
+        row_offset=matches.epipolar_offset[keep] if matches.epipolar_offset is not None else np.zeros(int(keep.sum())),
     )

@@ -5,14 +5,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from scipy.stats import chi2
 
 from mmtrack.bodies import BodyModel, identify_bodies, load_bodies
 from mmtrack.errors import InputFileError
 from mmtrack.pipeline import FramePipeline
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.testbed import PLATE_MARKERS, get_scenario, paper_rig
-from tests.helpers import rotation_error
 
 RIG = paper_rig()
 SQUARE = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0], [0, 0.1, 0]], float)
@@ -76,10 +74,11 @@ def test_two_bodies_identified_and_never_swapped() -> None:
         measurement = pipeline.process(frame.left, frame.right, frame.t)
         for observation in measurement.bodies:
             truth = frame.truth[observation.body.name]
-            # a swap would put the pose tens of centimetres away; a right one is within its own covariance
+            # a swap puts markers of one body (or the wrong marker of the right body) where they are not
+            model = observation.body.markers[observation.marker_index[: observation.stereo_count]]
+            expected = model @ truth[:3, :3].T + truth[:3, 3]
+            assert np.linalg.norm(observation.points - expected, axis=1).max() < 0.02
             assert np.linalg.norm(observation.fit.t - truth[:3, 3]) < 0.01
-            error = np.concatenate([observation.fit.t - truth[:3, 3], rotation_error(observation.fit.R, truth[:3, :3])])
-            assert error @ np.linalg.solve(observation.fit.covariance, error) < chi2.ppf(1 - 1e-5, 6)
             found[observation.body.name] += 1
     assert min(found.values()) >= 0.99 * len(frames)
 

@@ -32,7 +32,7 @@ def test_every_setting_is_in_the_example() -> None:
         ("detektion: {}\n", "unknown key 'detektion'"),
         ("smoother:\n  lag: fast\n", "smoother.lag must be a number"),
         ("smoother:\n  lag: -1\n", "smoother.lag must be > 0"),
-        ("smoother:\n  robust_kernel: tukey\n", "smoother.robust_kernel must be one of huber, cauchy, none"),
+        ("smoother:\n  robust_kernel: tukey\n", "smoother.robust_kernel must be one of cauchy, huber, geman_mcclure"),
         ("identification:\n  min_markers: 2\n", "identification.min_markers must be at least 3"),
         ("detection:\n  max_blobs: 2.5\n", "detection.max_blobs must be an integer"),
         ("detection:\n  threshold: 300\n", "detection.threshold must be 'auto' or a grey level"),

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mmtrack.pipeline import FramePipeline
-from mmtrack.pose import StereoObservations, _residuals_and_jacobian, gauss_newton, kabsch, mirrored_start
+from mmtrack.pose import StereoObservations, gauss_newton, kabsch, mirrored_start, residuals_and_jacobian
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.testbed import PLATE_MARKERS, get_scenario, paper_rig
 from mmtrack.tracker import estimate_from_pose
@@ -18,7 +18,7 @@ def cramer_rao_bound(body, T, sigma_px: float) -> np.ndarray:
     left, right = true_image_centres(RIG, body, T)
     n = len(body.markers)
     obs = StereoObservations(body.markers, left, right, np.full(n, sigma_px), np.full(n, sigma_px))
-    _, J = _residuals_and_jacobian(RIG, obs, T[:3, :3], T[:3, 3])
+    _, J = residuals_and_jacobian(RIG, obs, T[:3, :3], T[:3, 3])
     return np.linalg.inv(J.T @ J)
 
 

@@ -10,7 +10,7 @@ import pytest
 from mmtrack.config import SmootherConfig, TrackerConfig, load_config
 from mmtrack.detect import Blobs
 from mmtrack.sim.record import render_frames
-from mmtrack.sim.testbed import Motion, Scenario, get_scenario, paper_rig, plate_body
+from mmtrack.sim.testbed import Motion, Scenario, get_scenario, paper_rig, plate_body, wander_scenario
 from mmtrack.smoother import contract_to_gtsam, gtsam_to_contract
 from mmtrack.tracker import Tracker
 from tests.helpers import rotation_error
@@ -76,23 +76,27 @@ def test_smoother_beats_per_frame_poses_on_dynamic_trials(name: str, count: int,
     assert r_smooth <= 0.7 * r_frame
 
 
-def test_covariance_is_honest(linear_trial) -> None:
-    """Mean NEES of the 6-D error (filtered and smoothed): 6 expected for honest covariances.
+def test_covariance_is_honest() -> None:
+    """Mean NEES of the 6-D error, filtered and smoothed: 6 for honest covariances.
 
-    With the default, general-purpose motion model: out to 2.2 m and back, through the turn.
+    On a body that moves as the motion model says (white noise on acceleration, the
+    smoother configured with the same spectral densities), five 3 s runs.
     """
-    scenario, frames = linear_trial
-    filtered, smoothed = run(scenario, frames, TrackerConfig())
-    body = scenario.bodies[0].name
-    for estimates in (filtered, smoothed):
-        nees = []
-        for frame in frames:
-            e = estimates[round(frame.t, 9)]
-            T = frame.truth[body]
-            err = np.concatenate([e.position - T[:3, 3], rotation_error(e.rotation, T[:3, :3])])
-            nees.append(err @ np.linalg.solve(e.covariance, err))
-        print(f"mean NEES {np.mean(nees):.2f}")
-        assert 3.0 <= np.mean(nees) <= 12.0
+    config = TrackerConfig(smoother=SmootherConfig(acceleration_noise=0.05, angular_acceleration_noise=0.1))
+    nees = {"filtered": [], "smoothed": []}
+    for seed in range(5):
+        scenario = wander_scenario(seed, acceleration_noise=0.05, angular_acceleration_noise=0.1)
+        frames = list(render_frames(scenario, RIG, seed=seed))
+        filtered, smoothed = run(scenario, frames, config)
+        for label, estimates in (("filtered", filtered), ("smoothed", smoothed)):
+            for frame in frames:
+                e = estimates[round(frame.t, 9)]
+                T = frame.truth["plate4"]
+                err = np.concatenate([e.position - T[:3, 3], rotation_error(e.rotation, T[:3, :3])])
+                nees[label].append(err @ np.linalg.solve(e.covariance, err))
+    for label, values in nees.items():
+        print(f"{label}: mean NEES {np.mean(values):.2f} over {len(values)} frames")
+        assert 3.0 <= np.mean(values) <= 12.0
 
 
 def epipolar_outliers(rate: float, seed: int):
@@ -114,17 +118,17 @@ def epipolar_outliers(rate: float, seed: int):
 
 
 def test_robust_kernel_bounds_the_damage_of_epipolar_outliers() -> None:
-    scenario = get_scenario("demo")
+    scenario = get_scenario("occlusion")  # four markers, moving, with occlusions of its own
     frames = list(render_frames(scenario, RIG, seed=3))
     body = scenario.bodies[0].name
     results = {}
-    for kernel in ("huber", "none"):
+    for kernel in ("cauchy", "huber", "none"):
         config = TrackerConfig(smoother=SmootherConfig(robust_kernel=kernel))
         clean = rmse(errors(frames, run(scenario, frames, config)[1], body))
         dirty = rmse(errors(frames, run(scenario, frames, config, epipolar_outliers(0.05, 1))[1], body))
         results[kernel] = (dirty[0] / clean[0], dirty[1] / clean[1])
         print(f"{kernel}: RMSE rises x{results[kernel][0]:.2f} (position), x{results[kernel][1]:.2f} (rotation)")
-    assert max(results["huber"]) <= 1.25
+    assert max(results["cauchy"]) <= 1.25  # the default
     assert max(results["none"]) > 1.25
 
 

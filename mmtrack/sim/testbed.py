@@ -296,6 +296,46 @@ def _two_bodies() -> Scenario:
     )
 
 
+def wander_scenario(seed: int = 0, duration: float = 3.0, acceleration_noise: float = 0.05,
+                    angular_acceleration_noise: float = 0.1, distance: float = 1.2) -> Scenario:
+    """A four-marker plate moving as exactly the smoother's motion model says: white noise on acceleration.
+
+    The left camera's pose in the plate frame, ``X = T_body_left``, follows
+    ``dX/dt = X [xi]`` with the twist ``xi`` (angular, linear; X's own frame) a
+    random walk of power spectral density ``q``, integrated at 1 kHz. With the
+    smoother configured with the same ``q`` its covariance must be honest: this
+    is the scenario the NEES check uses.
+    """
+    import gtsam
+
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 77]))
+    step = 1e-3
+    q = np.array([angular_acceleration_noise**2] * 3 + [acceleration_noise**2] * 3)
+    X = gtsam.Pose3(left_from_plate(distance, 0.0)).inverse()
+    twist = np.zeros(6)
+    samples = [X.matrix()]
+    for _ in range(int(np.ceil((duration + 0.1) / step))):
+        X = X.compose(gtsam.Pose3.Expmap(twist * step))
+        twist = twist + np.sqrt(q * step) * rng.standard_normal(6)
+        samples.append(X.matrix())
+    table = np.array(samples)
+
+    def offset(t: float) -> np.ndarray:
+        # the plate relative to its rest pose: T_B_body = T_B_L(rest) T_L_body(t)
+        k = int(np.clip(np.floor(t / step), 0, len(table) - 2))
+        T_body_left = table[k].copy() if t <= 0 else table[k] + (t / step - k) * (table[k + 1] - table[k])
+        u, _, vt = np.linalg.svd(T_body_left[:3, :3])  # linear interpolation of 1 ms neighbours, re-orthonormalised
+        T_body_left[:3, :3] = u @ vt
+        return invert(left_from_plate(distance, 0.0)) @ invert(T_body_left)
+
+    return Scenario(
+        name="wander", description=f"four-marker plate wandering as white noise on acceleration (seed {seed})",
+        motion=static_motion(distance, 0.0), frames=int(duration * FPS), bodies=[plate_body(PLATE4_MARKERS, "plate4")],
+        body_offsets={"plate4": offset}, kind="wander",
+        parameters={"acceleration_noise": acceleration_noise, "angular_acceleration_noise": angular_acceleration_noise},
+    )
+
+
 def _demo() -> Scenario:
     return Scenario(
         name="demo",

@@ -1,0 +1,61 @@
+"""`mmtrack demo`: the paper's testbed rendered, tracked and scored, with no hardware and no downloads."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mmtrack.config import SmootherConfig, TrackerConfig, load_config
+from mmtrack.eval.metrics import nees, pose_error, rmse_position_rotation
+from mmtrack.sim.record import render_frames
+from mmtrack.sim.testbed import get_scenario, paper_rig
+from mmtrack.tracker import Tracker
+
+#: the testbed's motion model (constant-speed rail and servo), shipped beside the hardware description
+TESTBED_CONFIG = Path(__file__).resolve().parent / "data" / "tracker-testbed.yaml"
+
+
+def _line(label: str, errors: list, frames: int, extra: str = "") -> str:
+    position, rotation = rmse_position_rotation(np.array(errors))
+    return (f"  {label:<22s} {len(errors):3d}/{frames} frames  position RMSE {1e3 * position:6.3f} mm  "
+            f"rotation RMSE {np.rad2deg(rotation):6.3f} deg{extra}")
+
+
+def run_demo(scenario_name: str = "demo", seed: int = 0) -> list[str]:
+    """Render, track (per-frame and smoothed), compare with the truth; returns the report lines."""
+    scenario = get_scenario(scenario_name)
+    rig = paper_rig()
+    body = scenario.bodies[0]
+    lines = [f"mmtrack demo: '{scenario.name}': {scenario.description}",
+             f"  640x480 NIR pair, baseline {rig.baseline:.3f} m, exposure 500 us; body '{body.name}' with "
+             f"{len(body)} discs of 30 mm; {scenario.frames} frames at {scenario.fps:.0f} FPS"]
+    start = time.perf_counter()
+    frames = list(render_frames(scenario, rig, seed=seed))
+    render_s = time.perf_counter() - start
+    lines.append(f"  rendered {len(frames)} stereo frames in {render_s:.2f} s "
+                 f"({1e3 * render_s / len(frames):.1f} ms a frame, truth included)")
+    configs = {"per-frame pose": TrackerConfig(smoother=SmootherConfig(enabled=False)),
+               "GTSAM smoother": load_config(TESTBED_CONFIG)}
+    for label, config in configs.items():
+        tracker = Tracker(rig, scenario.bodies, config)
+        latest, smoothed, scores = [], {}, []
+        start = time.perf_counter()
+        for frame in frames:
+            for e in tracker.process(frame.left, frame.right, frame.t):
+                if e.valid:
+                    latest.append(pose_error(e.position, e.rotation, frame.truth[body.name]))
+                    scores.append(nees(latest[-1], e.covariance))
+            smoothed.update({round(e.t, 9): e for e in tracker.smoothed})
+        smoothed.update({round(e.t, 9): e for e in tracker.finish()})
+        rate = len(frames) / (time.perf_counter() - start)
+        name = label if label == "per-frame pose" else "filtered (latest)"
+        lines.append(_line(name, latest, len(frames), f"  mean NEES {np.mean(scores):5.2f} (6 = honest)  "
+                                                      f"{rate:.0f} frames/s"))
+        if label == "GTSAM smoother":
+            lagged = [pose_error(smoothed[round(f.t, 9)].position, smoothed[round(f.t, 9)].rotation, f.truth[body.name])
+                      for f in frames if round(f.t, 9) in smoothed]
+            lines.append(_line(f"smoothed (lag {config.smoother.lag:.1f} s)", lagged, len(frames)))
+    lines.append("  errors against the simulator's exact truth; `mmtrack bench` times each stage on one core")
+    return lines
