@@ -1,0 +1,135 @@
+"""Ground truth against estimates: interpolation in time, clock offsets, frame alignment.
+
+* **Interpolation.** The 120 Hz ground truth is evaluated at each estimate's
+  time: positions linearly, rotations by SLERP (``scipy``'s ``Slerp``), never
+  across a gap in the truth longer than ``max_gap`` (Motive leaves occluded
+  samples empty) — not nearest-stamp.
+* **Clock offset.** With ``truth_time = estimate_time + offset``, the offset
+  minimising the position RMSE of a moving trajectory (bounded scalar search).
+* **Frame alignment.** The mocap tracks a marker tree on the camera assembly
+  (frame M) and one on the target (P), in its world W; the tracker reports
+  ``T_L_B``. Per sample ``T_L_B = X (T_W_M^-1 T_W_P) Y`` with fixed unknowns
+  ``X = T_L_M`` and ``Y = T_P_B``: the robot-world/hand-eye problem, solved by
+  ``cv2.calibrateRobotWorldHandEye``. It needs rotations about two or more
+  axes; the paper's trials turn about one, so in simulation the known
+  transforms are used.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from scipy.optimize import minimize_scalar
+from scipy.spatial.transform import Rotation, Slerp
+
+from mmtrack.io.poses import PoseTrack
+
+
+def as_matrices(track: PoseTrack) -> np.ndarray:
+    """(N, 4, 4) homogeneous poses of a track."""
+    T = np.tile(np.eye(4), (len(track), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(track.quaternion).as_matrix()
+    T[:, :3, 3] = track.position
+    return T
+
+
+def from_matrices(body: str, t: np.ndarray, T: np.ndarray, valid: np.ndarray | None = None) -> PoseTrack:
+    valid = np.ones(len(t), dtype=bool) if valid is None else valid
+    return PoseTrack(body, np.asarray(t, dtype=np.float64), T[:, :3, 3].copy(),
+                     Rotation.from_matrix(T[:, :3, :3]).as_quat(), valid)
+
+
+def interpolate(track: PoseTrack, times: np.ndarray, max_gap: float = 0.05) -> PoseTrack:
+    """The track at ``times``: linear in position, SLERP in rotation; ``valid`` False where it cannot be.
+
+    A time is valid when it lies between two valid samples no more than
+    ``max_gap`` apart.
+    """
+    good = track.valid & np.all(np.isfinite(track.position), axis=1) & np.all(np.isfinite(track.quaternion), axis=1)
+    t = track.t[good]
+    times = np.asarray(times, dtype=np.float64)
+    out_valid = np.zeros(len(times), dtype=bool)
+    position = np.full((len(times), 3), np.nan)
+    quaternion = np.full((len(times), 4), np.nan)
+    if len(t) >= 2:
+        after = np.clip(np.searchsorted(t, times, side="right"), 1, len(t) - 1)
+        before = after - 1
+        inside = (times >= t[0]) & (times <= t[-1]) & (t[after] - t[before] <= max_gap + 1e-12)
+        if inside.any():
+            pos = track.position[good]
+            weight = (times[inside] - t[before[inside]]) / (t[after[inside]] - t[before[inside]])
+            position[inside] = pos[before[inside]] + weight[:, None] * (pos[after[inside]] - pos[before[inside]])
+            slerp = Slerp(t, Rotation.from_quat(track.quaternion[good]))
+            quaternion[inside] = slerp(times[inside]).as_quat()
+            out_valid = inside
+    return PoseTrack(track.body, times.copy(), position, quaternion, out_valid)
+
+
+def relative_truth(camera_body: PoseTrack, target: PoseTrack, T_L_M: np.ndarray, T_P_B: np.ndarray,
+                   times: np.ndarray, clock_offset: float = 0.0, max_gap: float = 0.05) -> PoseTrack:
+    """``T_L_B = X T_W_M^-1 T_W_P Y`` from the mocap's two rigid bodies, at camera ``times``."""
+    mocap_times = np.asarray(times) + clock_offset
+    camera = interpolate(camera_body, mocap_times, max_gap)
+    body = interpolate(target, mocap_times, max_gap)
+    valid = camera.valid & body.valid
+    T = np.tile(np.eye(4), (len(times), 1, 1))
+    if valid.any():
+        A = np.linalg.inv(as_matrices(camera.select(valid))) @ as_matrices(body.select(valid))
+        T[valid] = T_L_M @ A @ T_P_B
+    result = from_matrices(target.body, np.asarray(times), T, valid)
+    result.position[~valid] = np.nan
+    return result
+
+
+def estimate_clock_offset(estimate: PoseTrack, truth_at, search: float = 0.1) -> float:
+    """The offset (s) that minimises the position RMSE between ``estimate`` and ``truth_at(times + offset)``.
+
+    ``truth_at(times)`` returns a :class:`PoseTrack` at those (truth-clock)
+    times. Needs motion: on a static trajectory every offset fits.
+    """
+    valid = estimate.valid
+
+    def cost(offset: float) -> float:
+        truth = truth_at(estimate.t[valid] + offset)
+        both = truth.valid
+        if both.sum() < 3:
+            return 1e9
+        diff = truth.position[both] - estimate.position[valid][both]
+        return float(np.mean(np.sum(diff**2, axis=1)))
+
+    # coarse grid first (the cost has local minima when the motion reverses), then refine
+    grid = np.linspace(-search, search, 81)
+    best = grid[int(np.argmin([cost(g) for g in grid]))]
+    step = grid[1] - grid[0]
+    result = minimize_scalar(cost, bounds=(best - step, best + step), method="bounded",
+                             options={"xatol": 1e-5})
+    return float(result.x)
+
+
+def hand_eye(mocap_relative: np.ndarray, tracked: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Solve ``tracked_i = X mocap_relative_i Y`` for the fixed X (4x4) and Y (4x4).
+
+    ``mocap_relative_i = T_W_M^-1 T_W_P`` and ``tracked_i = T_L_B``. OpenCV's
+    robot-world/hand-eye solver takes ``cTw`` (tracked) and ``gTb``
+    (mocap_relative) and returns ``cTg`` (X) and the inverse of Y (checked in the
+    tests on synthetic poses).
+    """
+    R_c = [np.ascontiguousarray(T[:3, :3]) for T in tracked]
+    t_c = [np.ascontiguousarray(T[:3, 3:4]) for T in tracked]
+    R_g = [np.ascontiguousarray(T[:3, :3]) for T in mocap_relative]
+    t_g = [np.ascontiguousarray(T[:3, 3:4]) for T in mocap_relative]
+    R_bw, t_bw, R_cg, t_cg = cv2.calibrateRobotWorldHandEye(R_c, t_c, R_g, t_g)
+    X, Y_inverse = np.eye(4), np.eye(4)
+    X[:3, :3], X[:3, 3] = R_cg, np.ravel(t_cg)
+    Y_inverse[:3, :3], Y_inverse[:3, 3] = R_bw, np.ravel(t_bw)
+    return X, np.linalg.inv(Y_inverse)
+
+
+def rigid_alignment(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """4x4 rigid transform minimising ``sum |target - T source|^2`` (Umeyama without scale)."""
+    from mmtrack.pose import kabsch
+
+    R, t = kabsch(np.asarray(source), np.asarray(target))
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T

@@ -1,0 +1,198 @@
+"""Metrics, time synchronisation, frame alignment, ground-truth files and the AprilTag baseline."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from mmtrack.eval.apriltag import AprilTagBaseline
+from mmtrack.eval.metrics import geodesic_angle, p_rmse, q_err, summarize
+from mmtrack.eval.sync import (
+    as_matrices,
+    estimate_clock_offset,
+    from_matrices,
+    hand_eye,
+    interpolate,
+    rigid_alignment,
+)
+from mmtrack.io.motive import read_motive_csv
+from mmtrack.io.poses import PoseTrack
+from mmtrack.rig import Camera
+from tests.conftest import shared_data
+
+
+# --- the paper's metrics on hand-computed cases ---------------------------------
+def test_p_rmse_of_known_offsets() -> None:
+    truth = np.zeros((4, 3))
+    estimate = np.array([[0.03, 0.04, 0.0], [0.0, 0.0, 0.05], [-0.03, 0.0, -0.04], [0.0, 0.05, 0.0]])
+    assert p_rmse(truth, estimate) == pytest.approx(0.05)  # every error is 5 cm long
+
+
+def test_q_err_is_half_the_geodesic_angle() -> None:
+    angles = np.array([0.1, 0.2, 0.4])
+    truth = np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))
+    estimate = Rotation.from_rotvec(np.outer(angles, [0.0, 0.0, 1.0])).as_quat()
+    assert q_err(truth, estimate) == pytest.approx(np.mean(angles) / 2)  # arccos|q1.q2| = theta / 2
+    np.testing.assert_allclose(geodesic_angle(truth, estimate), angles)
+    assert q_err(truth, -estimate) == pytest.approx(np.mean(angles) / 2)  # q and -q are one rotation
+
+
+def test_per_axis_mean_and_std() -> None:
+    truth = np.zeros((4, 3))
+    estimate = np.array([[0.01, 0.0, 0.1], [0.03, 0.0, 0.1], [0.01, 0.0, 0.1], [0.03, 0.0, 0.1]])
+    quats = np.tile([0.0, 0.0, 0.0, 1.0], (4, 1))
+    summary = summarize(truth, quats, estimate, quats, detection_rate=0.5)
+    np.testing.assert_allclose(summary.axis_mean, [0.02, 0.0, 0.1])
+    np.testing.assert_allclose(summary.axis_std, [0.01, 0.0, 0.0], atol=1e-12)
+    assert summary.n == 4 and summary.q_err == 0.0 and summary.detection_rate == 0.5
+
+
+# --- interpolation and clock offsets ---------------------------------------------
+def moving(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A smooth trajectory: positions (N, 3) and quaternions (N, 4) at times t."""
+    position = np.stack([0.3 * np.sin(1.3 * t), 0.1 * t, 1.0 + 0.2 * np.cos(0.7 * t)], axis=1)
+    rotation = Rotation.from_rotvec(np.stack([0.2 * np.sin(t), 0.5 * t, 0.1 * t], axis=1))
+    return position, rotation.as_quat()
+
+
+def moving_truth(rate: float, duration: float = 4.0) -> PoseTrack:
+    t = np.arange(0.0, duration, 1.0 / rate)
+    return PoseTrack("body", t, *moving(t), np.ones(len(t), dtype=bool))
+
+
+def test_30hz_samples_against_their_own_120hz_truth() -> None:
+    truth = moving_truth(120.0)
+    samples = np.arange(0.0, 3.9, 1.0 / 30.0)  # every fourth truth sample
+    position, quaternion = moving(samples)
+    at_samples = interpolate(truth, samples)
+    assert at_samples.valid.all()
+    assert p_rmse(position, at_samples.position) < 1e-12 and q_err(quaternion, at_samples.quaternion) < 1e-7
+    # half-way between truth samples, linear + SLERP against the smooth curve: still tiny
+    midway = samples + 1.0 / 240.0
+    position, quaternion = moving(midway)
+    between = interpolate(truth, midway)
+    assert p_rmse(position, between.position) < 2e-5 and q_err(quaternion, between.quaternion) < 1e-5
+
+
+def test_interpolation_does_not_bridge_gaps() -> None:
+    truth = moving_truth(120.0)
+    truth.valid[100:130] = False  # a quarter second occluded
+    result = interpolate(truth, np.array([0.5, 0.95, 1.2]))
+    assert result.valid.tolist() == [True, False, True]
+
+
+def test_a_7ms_clock_offset_is_found_to_1ms() -> None:
+    truth = moving_truth(120.0)
+    camera_times = np.arange(0.2, 3.5, 1.0 / 30.0)
+    offset = 0.007  # truth clock = camera clock + 7 ms
+    estimate = interpolate(truth, camera_times + offset)
+    estimate.t = camera_times
+    estimate.position += np.random.default_rng(0).normal(0, 2e-4, estimate.position.shape)
+    found = estimate_clock_offset(estimate, lambda times: interpolate(truth, times))
+    assert abs(found - offset) < 0.001
+
+
+# --- frame alignment ----------------------------------------------------------------
+def random_pose(rng, scale=0.3) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.6, 3)).as_matrix()
+    T[:3, 3] = rng.normal(0, scale, 3)
+    return T
+
+
+def test_hand_eye_recovers_the_fixed_transforms() -> None:
+    rng = np.random.default_rng(4)
+    X, Y = random_pose(rng), random_pose(rng)
+    relative = np.array([random_pose(rng) for _ in range(25)])
+    tracked = X @ relative @ Y
+    X_found, Y_found = hand_eye(relative, tracked)
+    np.testing.assert_allclose(X_found, X, atol=1e-6)
+    np.testing.assert_allclose(Y_found, Y, atol=1e-6)
+
+
+def test_rigid_alignment() -> None:
+    rng = np.random.default_rng(5)
+    T = random_pose(rng)
+    source = rng.normal(size=(20, 3))
+    target = source @ T[:3, :3].T + T[:3, 3]
+    np.testing.assert_allclose(rigid_alignment(source, target), T, atol=1e-10)
+    track = from_matrices("b", np.arange(3.0), np.array([T, T, T]))
+    np.testing.assert_allclose(as_matrices(track)[0], T, atol=1e-12)
+
+
+# --- ground truth files ---------------------------------------------------------------
+def test_motive_csv_export() -> None:
+    take = read_motive_csv(shared_data("optitrack-motive-csv", "sample_optitrack_take.csv"))
+    assert take.frame_rate == 120.0
+    assert len(take.t) == 250 and take.t[-1] == pytest.approx(2.075)
+    assert list(take.rigid_bodies) == ["Rigid Body 1"]
+    body = take.rigid_bodies["Rigid Body 1"]
+    assert body.valid.all()
+    np.testing.assert_allclose(np.median(body.position, axis=0), [0.0601, 0.0191, 0.0765], atol=5e-4)
+    markers = [take.markers[f"Rigid Body 1:Marker{i}"] for i in (1, 2, 3)]
+    sides = sorted(np.median(np.linalg.norm(a - b, axis=1)) for a, b in
+                   ((markers[0], markers[1]), (markers[0], markers[2]), (markers[1], markers[2])))
+    np.testing.assert_allclose(sides, [0.150, 0.200, 0.250], atol=0.001)  # a 150-200-250 mm right triangle
+    # occluded cells are empty: this marker was never seen
+    assert np.isnan(take.markers["Unlabeled:105"]).all()
+    assert np.isfinite(take.markers["Unlabeled:108"]).all()
+
+
+def test_motive_refuses_other_files(tmp_path: Path) -> None:
+    from mmtrack.errors import InputFileError
+
+    path = tmp_path / "x.csv"
+    path.write_text("t,x\n0,1\n")
+    with pytest.raises(InputFileError, match="not a Motive CSV export"):
+        read_motive_csv(path)
+
+
+# --- the AprilTag baseline ------------------------------------------------------------
+def read_reference(path: Path) -> list[np.ndarray]:
+    corners = []
+    for line in path.read_text().splitlines():
+        numbers = line.replace("(", " ").replace(")", " ").replace(",", " ").split()
+        corners.append(np.array([float(v) for v in numbers[1:]]).reshape(4, 2))
+    return corners
+
+
+@pytest.mark.parametrize("stem, expected, at_least",
+                         [("33369213973_9d9bb4cc96_c", 12, 12), ("34085369442_304b6bafd9_c", 25, 24),
+                          ("34139872896_defdb2f8d9_c", 10, 10)])
+def test_apriltag_detection_matches_the_reference_corners(stem: str, expected: int, at_least: int) -> None:
+    folder = shared_data("apriltag-nasa")
+    image = cv2.imread(str(folder / f"{stem}.jpg"), cv2.IMREAD_GRAYSCALE)
+    reference = read_reference(folder / f"{stem}.txt")
+    assert len(reference) == expected
+    camera = Camera(np.array([[700.0, 0, 399.5], [0, 700.0, 266.0], [0, 0, 1]]), np.zeros(5))
+    baseline = AprilTagBaseline(camera, tag_size=0.1, refine_edges=False)
+    tags = baseline.detect(image)
+    matched = 0
+    for ref in reference:
+        distance = [np.abs(tag.corners - ref).max() for tag in tags]
+        if distance and min(distance) < 0.5:
+            matched += 1
+            assert min(distance) < 0.25
+    assert matched >= at_least
+
+
+def test_apriltag_pose_on_a_simulated_plate() -> None:
+    from mmtrack.sim.record import render_frames
+    from mmtrack.sim.testbed import get_scenario, invert, rgb_camera
+    from tests.helpers import rotation_error
+
+    camera, T_left_rgb = rgb_camera()
+    baseline = AprilTagBaseline(camera)
+    frame = next(render_frames(get_scenario("static-d0.90-a+0.17"), rgb=True, frames=1))
+    tags = baseline.detect(frame.rgb)
+    assert [tag.tag_id for tag in tags] == [0]
+    truth = invert(T_left_rgb) @ frame.truth["plate"]
+    tag = tags[0]
+    # a 16-pixel tag: centimetres and degrees, not metres and the 180-degree flips of a wrong corner order
+    assert np.linalg.norm(tag.t - truth[:3, 3]) < 0.04
+    assert np.rad2deg(np.linalg.norm(rotation_error(tag.R, truth[:3, :3]))) < 10
+    assert tag.alternative_px >= tag.reprojection_px  # both planar solutions were weighed
