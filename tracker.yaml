@@ -17,7 +17,8 @@ detection:                      # frame -> blobs (mmtrack/detect.py)
   green_ratio: 1.25
   canny_low: 50.0               # paper method only
   canny_high: 150.0
-  sigma_floor_px: 0.01          # added to each blob's noise-propagated centroid sigma (pixel locking)
+  sigma_floor_px: 0.01          # added to each blob's noise-propagated centroid sigma (pixel locking)...
+  saturated_floor_px: 0.015     # ...or this for a blob with saturated pixels
 
 matching:                       # blobs L, R -> stereo pairs (mmtrack/match.py)
   method: epipolar              # epipolar: rig geometry + global assignment; paper: the paper's Algorithm 1
@@ -40,6 +41,9 @@ identification:                 # points -> bodies (mmtrack/bodies.py)
   min_markers: 3
   mono_gate_px: 3.0             # a model marker this close to a blob only one camera saw is used monocularly
 
+pose:                           # per-frame pose (mmtrack/pose.py)
+  refine: true                  # Gauss-Newton on the stereo reprojection error after Kabsch; false: Arun's pose only
+
 smoother: # the GTSAM sliding-window graph (mmtrack/smoother.py); write `smoother: none` for per-frame poses
   enabled: true
   lag: 0.3                      # seconds in the window
@@ -54,7 +58,7 @@ smoother: # the GTSAM sliding-window graph (mmtrack/smoother.py); write `smoothe
 
 tracking:                       # track management
   coast_time: 0.5               # seconds an unseen body is predicted (valid = 0) before it is dropped
-  gate_probability: 0.9999      # chi-square gate of a frame's pose against the prediction
+  gate_probability: 0.999999    # chi-square gate of a frame against the prediction (jumps, outlier sets)
   reset_after_rejections: 3     # consecutive rejected frames that restart a track
   max_frame_gap: 0.25           # seconds; a longer gap between frames restarts the track
 

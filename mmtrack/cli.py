@@ -215,6 +215,30 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiment(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from mmtrack.eval.experiment import run_experiment, stderr_progress
+
+    if args.quick:
+        repetitions = {"static": 1, "angular": 1, "linear": 1}
+        caps = {"static": 15, "angular": 75, "linear": 75}
+    else:
+        repetitions = {"static": 30, "angular": 30, "linear": 5}  # the paper's
+        caps = {"static": None, "angular": None, "linear": None}
+    if args.repetitions is not None:
+        if args.repetitions < 1:
+            raise MmtrackError(f"--repetitions must be at least 1, got {args.repetitions}")
+        repetitions = dict.fromkeys(repetitions, args.repetitions)
+    if args.frames is not None:
+        caps = dict.fromkeys(caps, args.frames)
+    start = time.perf_counter()
+    run_experiment(Path(args.out), repetitions, caps, progress=stderr_progress)
+    print(f"\nwrote {args.out}/tables.md, tables.csv, error_vs_distance.png, error_vs_velocity.png, boxplots.png "
+          f"in {time.perf_counter() - start:.0f} s")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from mmtrack import bench
 
@@ -282,6 +306,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("demo", help="render the paper's testbed, track it, print accuracy and speed")
     p.add_argument("--seed", type=int, default=0, help=argparse.SUPPRESS)
     p.set_defaults(run=cmd_demo)
+
+    p = sub.add_parser("experiment", help="the paper's trials through AprilTag and mmtrack: Tables I-IV, figures")
+    p.add_argument("--out", default="experiment", help="folder for tables.md, tables.csv and figures")
+    p.add_argument("--quick", action="store_true", help="one repetition, trials cut to 15/75 frames (about a minute)")
+    p.add_argument("--repetitions", type=int, help="repetitions of every trial (default: the paper's 30/30/5)")
+    p.add_argument("--frames", type=int, help=argparse.SUPPRESS)
+    p.set_defaults(run=cmd_experiment)
 
     p = sub.add_parser("bench", help="time every stage on one core; optionally accuracy and the Cramer-Rao check")
     p.add_argument("--scenario", default="occlusion", help="scenario to time (default: occlusion, 4 markers)")

@@ -34,6 +34,11 @@ class IdentificationConfig:
 
 
 @dataclass(frozen=True)
+class PoseConfig:
+    refine: bool = True  # Gauss-Newton on the reprojection error after Kabsch; false: Arun's pose only, as the paper
+
+
+@dataclass(frozen=True)
 class SmootherConfig:
     """The sliding-window factor graph (see ``mmtrack/smoother.py``)."""
 
@@ -52,7 +57,7 @@ class SmootherConfig:
 @dataclass(frozen=True)
 class TrackingConfig:
     coast_time: float = 0.5  # s a body unseen is predicted (valid = 0) before it is dropped
-    gate_probability: float = 0.9999  # chi-square gate of a measurement set against the prediction
+    gate_probability: float = 0.999999  # chi-square gate of a frame against the prediction: jumps and outlier sets only
     reset_after_rejections: int = 3  # consecutive rejected frames that restart the track
     max_frame_gap: float = 0.25  # s: a longer gap restarts the track (the body may have moved anywhere)
 
@@ -70,6 +75,7 @@ class TrackerConfig:
     matching: MatcherConfig = field(default_factory=MatcherConfig)
     triangulation: TriangulationConfig = field(default_factory=TriangulationConfig)
     identification: IdentificationConfig = field(default_factory=IdentificationConfig)
+    pose: PoseConfig = field(default_factory=PoseConfig)
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     markers: MarkersConfig = field(default_factory=MarkersConfig)

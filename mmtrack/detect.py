@@ -15,8 +15,11 @@ Two methods:
         var(u) = sigma_n^2 sum (x - u)^2 / (sum (I - b))^2
 
     (the sum over unsaturated pixels only: a clipped pixel carries no read
-    noise), which each blob reports (with a small floor for sampling effects)
-    so that later stages can weight it.
+    noise), which each blob reports so that later stages can weight it. A floor
+    is added for what read noise does not explain: the centroid of a sampled
+    blob is biased by a fraction of a pixel that depends on where the blob sits
+    on the pixel grid ("pixel locking"), ~0.01 px for these discs and ~0.02-0.03
+    px once the blob saturates (the clipped edge is sharper than the optics).
 
 ``paper``
     The paper's: global threshold → Canny → fill nested contours (outer
@@ -61,7 +64,8 @@ class DetectorConfig:
     green_ratio: float = 1.25  # green > ratio * max(red, blue) + 8 is a visible light
     canny_low: float = 50.0  # paper method
     canny_high: float = 150.0
-    sigma_floor_px: float = 0.01  # added in quadrature to each blob's centroid sigma
+    sigma_floor_px: float = 0.01  # added in quadrature to each blob's centroid sigma...
+    saturated_floor_px: float = 0.015  # ...or this, for a blob with saturated pixels (their centroids "pixel-lock")
 
 
 @dataclass(frozen=True)
@@ -220,7 +224,8 @@ def _detect_centroid(grey: np.ndarray, config: DetectorConfig, binary: np.ndarra
         mw = cv2.moments(noisy, binaryImage=True)
         n = mw["m00"]
         spread_sum = 0.5 * (mw["m20"] - 2 * cu * mw["m10"] + cu * cu * n + mw["m02"] - 2 * cv * mw["m01"] + cv * cv * n)
-        sigma = np.sqrt(noise**2 * spread_sum / m["m00"] ** 2 + config.sigma_floor_px**2)
+        floor = config.saturated_floor_px if patch.max() >= 255 else config.sigma_floor_px
+        sigma = np.sqrt(noise**2 * spread_sum / m["m00"] ** 2 + floor**2)
         rows.append((x0 + cu, y0 + cv, 2.0 * np.sqrt((mu20 + mu02) / 2), area, peak, m["m00"], sigma))
     return _to_blobs(rows, config, background, noise)
 

@@ -20,7 +20,7 @@ from mmtrack.bodies import BodyMatch, BodyModel, identify_bodies
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import BlobDetector, Blobs
 from mmtrack.match import StereoMatcher, StereoMatches
-from mmtrack.pose import PoseFit, StereoObservations, fit_pose, kabsch
+from mmtrack.pose import PoseFit, StereoObservations, fit_pose, gauss_newton, kabsch
 from mmtrack.rig import StereoRig
 from mmtrack.triangulate import MarkerPoints, triangulate_matches
 
@@ -160,6 +160,11 @@ class FramePipeline:
                                               np.array(sigma_left), np.array(sigma_right))
         else:
             observations = stereo
-        fit = fit_pose(self.rig, observations, R0, t0) if self.fit_poses else None
+        if not self.fit_poses:
+            fit = None
+        elif self.config.pose.refine:
+            fit = fit_pose(self.rig, observations, R0, t0)
+        else:
+            fit = gauss_newton(self.rig, observations, R0, t0, iterations=0)  # Arun's pose, its covariance
         return BodyObservation(body, np.array(markers), observations, stereo_count, stereo_points,
                                points.row_offset[found.point_index], R0, t0, fit)

@@ -92,7 +92,9 @@ def test_a_7ms_clock_offset_is_found_to_1ms() -> None:
     estimate = interpolate(truth, camera_times + offset)
     estimate.t = camera_times
     estimate.position += np.random.default_rng(0).normal(0, 2e-4, estimate.position.shape)
-    found = estimate_clock_offset(estimate, lambda times: interpolate(truth, times))
+    noisy_truth = moving_truth(120.0)
+    noisy_truth.position += np.random.default_rng(1).normal(0, 2e-4, noisy_truth.position.shape)
+    found = estimate_clock_offset(estimate, noisy_truth)
     assert abs(found - offset) < 0.001
 
 
@@ -196,3 +198,28 @@ def test_apriltag_pose_on_a_simulated_plate() -> None:
     assert np.linalg.norm(tag.t - truth[:3, 3]) < 0.04
     assert np.rad2deg(np.linalg.norm(rotation_error(tag.R, truth[:3, :3]))) < 10
     assert tag.alternative_px >= tag.reprojection_px  # both planar solutions were weighed
+
+
+def test_experiment_writes_every_row_of_the_papers_tables(tmp_path: Path) -> None:
+    """A tiny run (one repetition, 3 frames a trial): tables for every row of Tables I-IV, and figures."""
+    from mmtrack.cli import main
+    from mmtrack.eval.experiment import read_paper_tables
+
+    out = tmp_path / "experiment"
+    assert main(["experiment", "--out", str(out), "--repetitions", "1", "--frames", "3"]) == 0
+    markdown = (out / "tables.md").read_text()
+    for title in ("Table I ", "Table II ", "Table III ", "Table IV "):
+        assert title in markdown
+    import csv
+
+    with (out / "tables.csv").open() as handle:
+        rows = list(csv.DictReader(handle))
+    paper = read_paper_tables()
+    assert len([r for r in rows if r["table"] in ("I", "II")]) == len([r for r in paper if r["table"] in ("I", "II")])
+    assert len([r for r in rows if r["table"] == "III"]) == 3 * 4 and len([r for r in rows if r["table"] == "IV"]) == 12
+    # every row of the paper's tables has its figure beside ours
+    assert all(r.get("paper_p_rmse_cm") for r in rows if r["table"] in ("I", "II"))
+    for figure in ("error_vs_distance.png", "error_vs_velocity.png", "boxplots.png"):
+        assert (out / figure).stat().st_size > 10_000
+    # a 52 mm tag 2.23 m away is a few pixels wide: the cell says so instead of inventing a number
+    assert "not detected" in markdown

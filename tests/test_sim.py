@@ -179,12 +179,12 @@ def test_occlusion_hides_markers() -> None:
 
 
 def test_apriltag_visible_in_rgb_frame() -> None:
-    from pupil_apriltags import Detector
-
+    from mmtrack.eval.apriltag import shared_detector
     from mmtrack.sim.record import render_frames
 
     frame = next(render_frames(get_scenario("static-d0.90-a+0.00"), rgb=True, frames=1))
-    detections = Detector(families="tag36h11", quad_decimate=1.0).detect(cv2.cvtColor(frame.rgb, cv2.COLOR_BGR2GRAY))
+    detector = shared_detector("tag36h11", 1, 1.0, True)
+    detections = detector.detect(cv2.cvtColor(frame.rgb, cv2.COLOR_BGR2GRAY))
     assert [d.tag_id for d in detections] == [0]
 
 

@@ -15,12 +15,24 @@ the right, y down, z into the tag, so a tag facing the camera has ``R = I``.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 
 import cv2
 import numpy as np
 from pupil_apriltags import Detector
 
 from mmtrack.rig import Camera
+
+
+@cache
+def shared_detector(family: str, threads: int, quad_decimate: float, refine_edges: bool) -> Detector:
+    """One library detector per setting for the whole process.
+
+    pupil-apriltags can crash in ``Detector.__del__`` when detectors are created
+    and destroyed many times in one process (seen in our test suite), so they
+    are built once and kept.
+    """
+    return Detector(families=family, nthreads=threads, quad_decimate=quad_decimate, refine_edges=int(refine_edges))
 
 
 @dataclass(frozen=True)
@@ -49,11 +61,11 @@ class AprilTagBaseline:
     """Detect tags and estimate their poses for one calibrated camera."""
 
     def __init__(self, camera: Camera, tag_size: float = 0.052, family: str = "tag36h11",
-                 quad_decimate: float = 1.0, refine_edges: bool = True) -> None:
+                 quad_decimate: float = 1.0, refine_edges: bool = True, threads: int = 1) -> None:
         self.camera = camera
         self.tag_size = float(tag_size)
         # full-resolution quads: small, far tags are exactly the paper's hard case
-        self.detector = Detector(families=family, quad_decimate=quad_decimate, refine_edges=int(refine_edges))
+        self.detector = shared_detector(family, int(threads), float(quad_decimate), bool(refine_edges))
         half = self.tag_size / 2
         # the order IPPE_SQUARE requires; the library's corners, rolled by two, land on it with the tag frame
         # x right, y down, z into the tag (checked against the simulator's exact tag pose)

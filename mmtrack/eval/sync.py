@@ -81,28 +81,38 @@ def relative_truth(camera_body: PoseTrack, target: PoseTrack, T_L_M: np.ndarray,
     return result
 
 
-def estimate_clock_offset(estimate: PoseTrack, truth_at, search: float = 0.1) -> float:
-    """The offset (s) that minimises the position RMSE between ``estimate`` and ``truth_at(times + offset)``.
+def estimate_clock_offset(estimate: PoseTrack, truth: PoseTrack, search: float = 0.1, position_scale: float = 1e-3,
+                          rotation_scale: float = 1e-3, max_gap: float = 0.1) -> float:
+    """The offset (s) with ``truth clock = estimate clock + offset`` that best aligns the two.
 
-    ``truth_at(times)`` returns a :class:`PoseTrack` at those (truth-clock)
-    times. Needs motion: on a static trajectory every offset fits.
+    The *estimate* is interpolated at each truth sample's time minus the
+    offset, and compared with that raw sample. (Interpolating the noisy truth
+    instead would average neighbouring samples by an amount that depends on
+    the offset, and bias the search towards offsets half-way between truth
+    samples.) The cost is the mean squared position error over
+    ``position_scale^2`` plus the mean squared rotation angle over
+    ``rotation_scale^2``: a turning camera moves the target's position little
+    but its orientation a lot. Needs motion: on a static trajectory every
+    offset fits.
     """
-    valid = estimate.valid
+    good = truth.valid & np.all(np.isfinite(truth.position), axis=1)
+    truth = truth.select(good)
 
     def cost(offset: float) -> float:
-        truth = truth_at(estimate.t[valid] + offset)
-        both = truth.valid
+        at = interpolate(estimate, truth.t - offset, max_gap=max_gap)
+        both = at.valid
         if both.sum() < 3:
             return 1e9
-        diff = truth.position[both] - estimate.position[valid][both]
-        return float(np.mean(np.sum(diff**2, axis=1)))
+        diff = truth.position[both] - at.position[both]
+        dot = np.abs(np.sum(truth.quaternion[both] * at.quaternion[both], axis=1))
+        angle = 2 * np.arccos(np.clip(dot, 0.0, 1.0))
+        return float(np.mean(np.sum(diff**2, axis=1)) / position_scale**2 + np.mean(angle**2) / rotation_scale**2)
 
     # coarse grid first (the cost has local minima when the motion reverses), then refine
     grid = np.linspace(-search, search, 81)
     best = grid[int(np.argmin([cost(g) for g in grid]))]
     step = grid[1] - grid[0]
-    result = minimize_scalar(cost, bounds=(best - step, best + step), method="bounded",
-                             options={"xatol": 1e-5})
+    result = minimize_scalar(cost, bounds=(best - step, best + step), method="bounded", options={"xatol": 1e-5})
     return float(result.x)
 
 

@@ -72,14 +72,15 @@ MocapStreams = dict[str, tuple[np.ndarray, np.ndarray]]
 
 
 def mocap_stream(scenario: Scenario, seed: int = 0, clock_offset: float = 0.007, position_noise: float = 0.0002,
-                 rotation_noise: float = np.deg2rad(0.05)) -> tuple[np.ndarray, MocapStreams]:
+                 rotation_noise: float = np.deg2rad(0.05),
+                 frames: int | None = None) -> tuple[np.ndarray, MocapStreams]:
     """The 120 Hz mocap view of the trial, in the mocap's world frame and clock.
 
     Rigid bodies: ``assembly`` (frame M on the camera assembly) and one per
     tracked body (its mocap frame P). ``mocap time = camera time + clock_offset``.
     """
     rng = np.random.default_rng(np.random.SeedSequence([seed, 120]))
-    duration = scenario.frames / scenario.fps
+    duration = (scenario.frames if frames is None else min(frames, scenario.frames)) / scenario.fps
     mocap_t = np.arange(0.0, duration + clock_offset, 1.0 / MOCAP_RATE)
     camera_t = mocap_t - clock_offset
     streams: MocapStreams = {}
@@ -123,7 +124,7 @@ def write_recording(scenario: Scenario, out: str | Path, seed: int = 0, frames: 
             truth_rows.append((frame.t, body, *pose_to_xyzw(T)))
     (out / "stamps.csv").write_text("frame,t\n" + "".join(f"{i},{t!r}\n" for i, t in stamps))
     write_truth_csv(out / "truth.csv", truth_rows)
-    mocap_t, streams = mocap_stream(scenario, seed=seed, clock_offset=clock_offset)
+    mocap_t, streams = mocap_stream(scenario, seed=seed, clock_offset=clock_offset, frames=frames)
     write_motive_csv(out / "mocap.csv", mocap_t, streams, MOCAP_RATE, take_name=scenario.name)
     camera, T_L_rgb = rgb_camera()
     meta = {

@@ -115,6 +115,17 @@ def _converged_normalize(camera: Camera, uv: np.ndarray) -> np.ndarray:
     return cv2.undistortPoints(uv.reshape(-1, 1, 2), camera.K, camera.D, criteria=criteria).reshape(-1, 2)
 
 
+_RAY_TABLES: dict[tuple, RayTable] = {}
+
+
+def ray_table(camera: Camera, image_size: tuple[int, int]) -> RayTable:
+    """The camera's :class:`RayTable`, computed once per process (it takes ~0.2 s)."""
+    key = (camera.K.tobytes(), camera.D.tobytes(), tuple(image_size))
+    if key not in _RAY_TABLES:
+        _RAY_TABLES[key] = RayTable(camera, image_size)
+    return _RAY_TABLES[key]
+
+
 class RayTable:
     """Normalised rays (x/z, y/z) of one camera at every pixel node, with a margin."""
 
@@ -234,7 +245,7 @@ class NirRenderer:
 
     @cached_property
     def _rays(self) -> tuple[RayTable, RayTable]:
-        return RayTable(self.rig.left, self.rig.image_size), RayTable(self.rig.right, self.rig.image_size)
+        return ray_table(self.rig.left, self.rig.image_size), ray_table(self.rig.right, self.rig.image_size)
 
     # -- motion sampling ----------------------------------------------------
     def _sample_count(self, scene: Scene, t: float) -> int:
@@ -441,7 +452,7 @@ class RgbRenderer:
 
     @cached_property
     def _rays(self) -> RayTable:
-        return RayTable(self.camera, self.size)
+        return ray_table(self.camera, self.size)
 
     def render(self, pose_at: Callable[[float], Pose], t: float, frame: int = 0) -> np.ndarray:
         """BGR image of the plate moving as ``pose_at`` (T_rgb_body) around mid-exposure ``t``."""

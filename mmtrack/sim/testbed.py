@@ -297,7 +297,7 @@ def _two_bodies() -> Scenario:
 
 
 def wander_scenario(seed: int = 0, duration: float = 3.0, acceleration_noise: float = 0.05,
-                    angular_acceleration_noise: float = 0.1, distance: float = 1.2) -> Scenario:
+                    angular_acceleration_noise: float = 0.1, distance: float = 1.4) -> Scenario:
     """A four-marker plate moving as exactly the smoother's motion model says: white noise on acceleration.
 
     The left camera's pose in the plate frame, ``X = T_body_left``, follows

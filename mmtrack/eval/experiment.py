@@ -1,0 +1,390 @@
+"""The paper's comparison, regenerated: its trials through AprilTag and through mmtrack, Tables I–IV.
+
+Each trial of the testbed (the simulator's scenarios) is rendered — the NIR
+pair and the RGB camera — with the 120 Hz mocap stream as the paper's
+OptiTrack gave it (its own world frame, its own clock 7 ms off, sub-millimetre
+noise). Three systems see it:
+
+* ``apriltag``: the AprilTag 3 library on the RGB frames, pose from undistorted corners (IPPE);
+* ``paper``: the paper's pipeline re-implemented — threshold/Canny/ellipse
+  detection, Algorithm 1, iterative-LS triangulation, Arun's pose, no smoother;
+* ``mmtrack``: this project's default tracker (sub-pixel detection, epipolar
+  matching, GTSAM smoother; the testbed's motion model).
+
+Ground truth for each estimate is the mocap's ``T_W_M^-1 T_W_P`` interpolated
+(linear/SLERP) at the estimate's time plus the clock offset, taken into the
+tracked frames by the fixed ``T_L_M`` and ``T_P_B`` (known in simulation). The
+clock offset is estimated on the dynamic trials from mmtrack's estimates and
+applied to all systems. Metrics per condition as the paper's tables:
+``p_rmse`` averaged over repetitions, per-axis mean ± std of the error over
+all samples, ``q_err`` (mean of arccos|q1.q2|), and the detection rate.
+"""
+
+from __future__ import annotations
+
+import csv
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmtrack.config import PoseConfig, SmootherConfig, TrackerConfig, load_config
+from mmtrack.detect import DetectorConfig
+from mmtrack.estimate import quaternion_xyzw
+from mmtrack.eval.apriltag import AprilTagBaseline
+from mmtrack.eval.metrics import quaternion_angles
+from mmtrack.eval.sync import estimate_clock_offset, relative_truth
+from mmtrack.io.poses import PoseTrack
+from mmtrack.match import MatcherConfig
+from mmtrack.sim.record import MOCAP_RATE, mocap_stream, render_frames
+from mmtrack.sim.testbed import (
+    ANGULAR_SPEEDS,
+    LINEAR_SPEEDS_CM,
+    STATIC_DISTANCES,
+    STATIC_YAWS,
+    T_A_L,
+    T_A_M,
+    T_B_P,
+    Scenario,
+    get_scenario,
+    invert,
+    paper_rig,
+    rgb_camera,
+)
+from mmtrack.tracker import Tracker
+
+PAPER_TABLES = Path(__file__).resolve().parents[1] / "data" / "paper_tables.csv"
+TESTBED_CONFIG = Path(__file__).resolve().parents[1] / "data" / "tracker-testbed.yaml"
+SYSTEMS = ("apriltag", "paper", "mmtrack")
+CLOCK_OFFSET = 0.007
+
+
+@dataclass
+class TrialResult:
+    """One trial, one system: its estimates beside the interpolated truth."""
+
+    system: str
+    frames: int
+    t: np.ndarray
+    position: np.ndarray
+    quaternion: np.ndarray
+    truth_position: np.ndarray
+    truth_quaternion: np.ndarray
+
+    @property
+    def detection_rate(self) -> float:
+        return len(self.t) / max(self.frames, 1)
+
+    @property
+    def p_rmse(self) -> float:
+        if len(self.t) == 0:
+            return float("nan")
+        return float(np.sqrt(np.mean(np.sum((self.position - self.truth_position) ** 2, axis=1))))
+
+
+@dataclass
+class Condition:
+    """One row of a table: a scenario and its repetitions."""
+
+    table: str
+    key: dict
+    scenario: str
+    results: dict[str, list[TrialResult]] = field(default_factory=dict)
+    clock_offsets: list[float] = field(default_factory=list)
+
+    def row(self, system: str) -> dict:
+        trials = self.results.get(system, [])
+        frames = sum(r.frames for r in trials)
+        detected = [r for r in trials if len(r.t)]
+        out = {"system": system, **self.key, "detection_rate": sum(len(r.t) for r in trials) / max(frames, 1),
+               "samples": sum(len(r.t) for r in trials)}
+        if not detected:
+            return out
+        error = np.vstack([r.position - r.truth_position for r in detected]) * 100.0
+        angles = np.concatenate([quaternion_angles(r.truth_quaternion, r.quaternion) for r in detected])
+        out.update({
+            "p_rmse_cm": 100.0 * float(np.mean([r.p_rmse for r in detected])),
+            "x_cm": float(error[:, 0].mean()), "x_sd": float(error[:, 0].std()),
+            "y_cm": float(error[:, 1].mean()), "y_sd": float(error[:, 1].std()),
+            "z_cm": float(error[:, 2].mean()), "z_sd": float(error[:, 2].std()),
+            "q_err": float(angles.mean()), "q_err_sd": float(angles.std()),
+            "geodesic": float(2 * angles.mean()),
+        })
+        return out
+
+
+def paper_pipeline_config() -> TrackerConfig:
+    """The paper's method: ellipse-fit detection, Algorithm 1, iterative LS, Arun's pose; per frame."""
+    return TrackerConfig(detection=DetectorConfig(method="paper", threshold="auto"),
+                         matching=MatcherConfig(method="paper"), pose=PoseConfig(refine=False),
+                         smoother=SmootherConfig(enabled=False))
+
+
+def _mocap_tracks(scenario: Scenario, seed: int, frames: int | None = None) -> tuple[PoseTrack, PoseTrack]:
+    mocap_t, streams = mocap_stream(scenario, seed=seed, clock_offset=CLOCK_OFFSET, frames=frames)
+    body = scenario.bodies[0].name
+    tracks = {name: PoseTrack(name, mocap_t, p, q, np.ones(len(mocap_t), dtype=bool)) for name, (p, q) in
+              streams.items()}
+    return tracks["assembly"], tracks[body]
+
+
+def run_trial(scenario: Scenario, seed: int, frames: int | None = None) -> tuple[dict[str, TrialResult], float]:
+    """All systems on one rendered trial; returns their results and the clock offset found."""
+    rig = paper_rig()
+    camera, T_left_rgb = rgb_camera()
+    apriltag = AprilTagBaseline(camera, tag_size=scenario.tag_plate().tag_size, threads=2)
+    trackers = {"paper": Tracker(rig, scenario.bodies, paper_pipeline_config()),
+                "mmtrack": Tracker(rig, scenario.bodies, load_config(TESTBED_CONFIG))}
+    body = scenario.bodies[0].name
+    estimates: dict[str, list] = {name: [] for name in SYSTEMS}
+    smoothed: list = []  # mmtrack's lag-delayed estimates: no filter lag, so they fix the clock offset
+    count = 0
+    for frame in render_frames(scenario, rig, seed=seed, frames=frames, rgb=True):
+        count += 1
+        tags = [tag for tag in apriltag.detect(frame.rgb) if tag.tag_id == scenario.tag_plate().tag_id]
+        if tags:
+            T_rgb_tag = np.eye(4)
+            T_rgb_tag[:3, :3], T_rgb_tag[:3, 3] = tags[0].R, tags[0].t
+            T = T_left_rgb @ T_rgb_tag  # the tag frame is the plate's body frame
+            estimates["apriltag"].append((frame.t, T[:3, 3], quaternion_xyzw(T[:3, :3])))
+        for name, tracker in trackers.items():
+            for e in tracker.process(frame.left, frame.right, frame.t):
+                if e.body == body and e.valid:
+                    estimates[name].append((e.t, e.position, e.quaternion))
+            if name == "mmtrack":
+                smoothed += [(e.t, e.position, e.quaternion) for e in tracker.smoothed if e.body == body]
+    smoothed += [(e.t, e.position, e.quaternion) for e in trackers["mmtrack"].finish() if e.body == body]
+    camera_body, target = _mocap_tracks(scenario, seed, frames)
+    T_L_M, T_P_B = invert(T_A_L) @ T_A_M, invert(T_B_P)
+
+    def as_track(rows: list) -> PoseTrack:
+        if not rows:
+            return PoseTrack(body, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, dtype=bool))
+        return PoseTrack(body, np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                         np.array([r[2] for r in rows]), np.ones(len(rows), dtype=bool))
+
+    offset = CLOCK_OFFSET
+    reference = as_track(sorted(smoothed, key=lambda row: row[0]))
+    if scenario.kind != "static" and len(reference) > 10:
+        # the mocap's clock runs ahead of the cameras': find by how much from the tracker's own poses
+        samples = relative_truth(camera_body, target, T_L_M, T_P_B, camera_body.t, clock_offset=0.0)
+        offset = estimate_clock_offset(reference, samples)
+    results = {}
+    for name in SYSTEMS:
+        track = as_track(estimates[name])
+        truth = relative_truth(camera_body, target, T_L_M, T_P_B, track.t, clock_offset=offset,
+                               max_gap=2.5 / MOCAP_RATE) if len(track) else track
+        keep = truth.valid if len(track) else np.zeros(0, dtype=bool)
+        results[name] = TrialResult(name, count, track.t[keep], track.position[keep], track.quaternion[keep],
+                                    truth.position[keep], truth.quaternion[keep])
+    return results, offset
+
+
+def conditions(repetitions: dict[str, int]) -> list[Condition]:
+    out = []
+    for d in STATIC_DISTANCES:
+        for a in STATIC_YAWS:
+            out.append(Condition("static", {"d_m": d, "a_rad": a}, f"static-d{d:.2f}-a{a:+.2f}"))
+    for w in ANGULAR_SPEEDS:
+        out.append(Condition("angular", {"vel": w}, f"angular-w{w:.2f}"))
+    for v in LINEAR_SPEEDS_CM:
+        out.append(Condition("linear", {"vel": v}, f"linear-v{v}"))
+    for c in out:
+        c.key["repetitions"] = repetitions[c.table]
+    return out
+
+
+def run_experiment(out: Path, repetitions: dict[str, int], frame_cap: dict[str, int | None],
+                   progress: Callable[[str], None] | None = None) -> list[Condition]:
+    out.mkdir(parents=True, exist_ok=True)
+    rows = conditions(repetitions)
+    total = sum(c.key["repetitions"] for c in rows)
+    done = 0
+    start = time.perf_counter()
+    for condition in rows:
+        scenario = get_scenario(condition.scenario)
+        for repetition in range(condition.key["repetitions"]):
+            results, offset = run_trial(scenario, seed=1000 * repetition + 17, frames=frame_cap[condition.table])
+            condition.clock_offsets.append(offset)
+            for name, result in results.items():
+                condition.results.setdefault(name, []).append(result)
+            done += 1
+            if progress is not None:
+                elapsed = time.perf_counter() - start
+                progress(f"[{done}/{total}] {condition.scenario} rep {repetition + 1}  "
+                         f"{elapsed:.0f} s elapsed, ~{elapsed / done * (total - done):.0f} s to go")
+    write_tables(rows, out)
+    write_figures(rows, out)
+    return rows
+
+
+# ------------------------------------------------------------------------------
+# tables
+# ------------------------------------------------------------------------------
+def read_paper_tables(path: Path = PAPER_TABLES) -> list[dict]:
+    with path.open(encoding="utf-8") as handle:
+        lines = [line for line in handle if not line.startswith("#")]
+    return list(csv.DictReader(lines))
+
+
+def _paper_row(paper: list[dict], table: str, system: str, key: dict) -> dict | None:
+    for row in paper:
+        if row["table"] != table or row["system"] != system:
+            continue
+        if table in ("I", "II"):
+            # the paper rounds the distances to one decimal (1.34 -> 1.3)
+            if abs(float(row["d_m"]) - key["d_m"]) < 0.06 and abs(float(row["a_rad"]) - key["a_rad"]) < 1e-6:
+                return row
+        elif float(row["vel"]) == float(key["vel"]):
+            return row
+    return None
+
+
+def _cell(value: float | None, paper: str | None, digits: int = 2, spread: float | None = None,
+          paper_spread: str | None = None) -> str:
+    if value is None or not np.isfinite(value):
+        ours = "n/a"
+    else:
+        ours = f"{value:.{digits}f}" + (f" ± {spread:.{digits}f}" if spread is not None else "")
+    theirs = "—" if not paper else paper + (f" ± {paper_spread}" if paper_spread else "")
+    return f"{ours} ({theirs})"
+
+
+def _detected(row: dict) -> bool:
+    return "p_rmse_cm" in row
+
+
+def write_tables(rows: list[Condition], out: Path) -> None:
+    paper = read_paper_tables()
+    markdown = ["# Tables I–IV regenerated in simulation",
+                "",
+                "Each cell: **ours** (the paper's figure). Positions in cm, angles in rad; x, y, z are the mean error",
+                "± its standard deviation; q_err is the paper's mean arccos|q1·q2| (half the rotation angle).",
+                "Where a system detected nothing the cell says so with its detection rate.", ""]
+    csv_rows = []
+    specs = [("I", "static", "apriltag", "Table I — AprilTag, static trials"),
+             ("II", "static", "mmtrack", "Table II — Mobile MoCap (mmtrack), static trials"),
+             ("II-p", "static", "paper", "Table II-p — the paper's own pipeline re-implemented, static trials")]
+    for label, kind, system, title in specs:
+        paper_system = "apriltag" if system == "apriltag" else "mobile_mocap"
+        paper_table = "I" if system == "apriltag" else "II"
+        markdown += [f"## {title}", "", "| d (m) | a (rad) | p_rmse (cm) | x (cm) | y (cm) | z (cm) | q_err (rad) |"
+                     " detected |", "|---|---|---|---|---|---|---|---|"]
+        for condition in (c for c in rows if c.table == kind):
+            row = condition.row(system)
+            ref = _paper_row(paper, paper_table, paper_system, condition.key) or {}
+            csv_rows.append({"table": label, **row, **{f"paper_{k}": v for k, v in ref.items()
+                                                       if k not in ("table", "system", "d_m", "a_rad", "vel")}})
+            rate = f"{100 * row['detection_rate']:.0f} %"
+            if not _detected(row):
+                markdown.append(f"| {condition.key['d_m']} | {condition.key['a_rad']} | not detected "
+                                f"({ref.get('p_rmse_cm', '—')}) | | | | | {rate} |")
+                continue
+            axes = [_cell(row[f"{a}_cm"], ref.get(f"{a}_cm"), spread=row[f"{a}_sd"], paper_spread=ref.get(f"{a}_sd"))
+                    for a in "xyz"]
+            markdown.append(f"| {condition.key['d_m']} | {condition.key['a_rad']} | "
+                            f"{_cell(row['p_rmse_cm'], ref.get('p_rmse_cm'))} | {' | '.join(axes)} | "
+                            f"{_cell(row['q_err'], ref.get('q_err'), digits=3)} | {rate} |")
+        markdown.append("")
+    for label, kind, unit in (("III", "angular", "a_vel (rad/s)"), ("IV", "linear", "l_vel (cm/s)")):
+        title = "Dynamic angular velocity trials" if kind == "angular" else "Dynamic linear velocity trials"
+        header = (f"| {unit} | AprilTag p_rmse (cm) | AprilTag q_err (rad) | mmtrack p_rmse (cm) | mmtrack q_err (rad) "
+                  "| paper pipeline p_rmse (cm) | paper pipeline q_err (rad) | detected (AprilTag / mmtrack / paper) "
+                  "| clock offset found (ms) |")
+        markdown += [f"## Table {label} — {title}", "", header, "|---|---|---|---|---|---|---|---|---|"]
+        for condition in (c for c in rows if c.table == kind):
+            cells, rates = [], []
+            for system in ("apriltag", "mmtrack", "paper"):
+                row = condition.row(system)
+                paper_system = "apriltag" if system == "apriltag" else "mobile_mocap"
+                ref = _paper_row(paper, label, paper_system, condition.key) or {}
+                if system == "paper":
+                    ref = {}  # the paper's figures are its own system's: compared under mmtrack
+                csv_rows.append({"table": label, **row, **{f"paper_{k}": v for k, v in ref.items()
+                                                           if k not in ("table", "system", "d_m", "a_rad", "vel")}})
+                rates.append(f"{100 * row['detection_rate']:.0f} %")
+                if not _detected(row):
+                    cells += [f"not detected ({ref.get('p_rmse_cm', '—')})", f"— ({ref.get('q_err', '—')})"]
+                    continue
+                cells += [_cell(row["p_rmse_cm"], ref.get("p_rmse_cm")),
+                          _cell(row["q_err"], ref.get("q_err"), digits=3, spread=row["q_err_sd"],
+                                paper_spread=ref.get("q_err_sd"))]
+            offsets = 1e3 * np.array(condition.clock_offsets)
+            markdown.append(f"| {condition.key['vel']} | " + " | ".join(cells) + f" | {' / '.join(rates)} | "
+                            f"{offsets.mean():.1f} (true {1e3 * CLOCK_OFFSET:.0f}) |")
+        markdown.append("")
+    (out / "tables.md").write_text("\n".join(markdown), encoding="utf-8")
+    columns = sorted({k for r in csv_rows for k in r}, key=lambda k: (k != "table", k != "system", k))
+    with (out / "tables.csv").open("w", newline="", encoding="utf-8") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns)
+        writer.writeheader()
+        writer.writerows(csv_rows)
+
+
+# ------------------------------------------------------------------------------
+# figures
+# ------------------------------------------------------------------------------
+def write_figures(rows: list[Condition], out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    colours = {"apriltag": "tab:red", "paper": "tab:orange", "mmtrack": "tab:blue"}
+    static = [c for c in rows if c.table == "static"]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for system in SYSTEMS:
+        for yaw, style in zip(STATIC_YAWS, ("-", "--", ":"), strict=True):
+            cs = [c for c in static if c.key["a_rad"] == yaw]
+            d = [c.key["d_m"] for c in cs]
+            p = [c.row(system).get("p_rmse_cm", np.nan) for c in cs]
+            q = [c.row(system).get("q_err", np.nan) for c in cs]
+            axes[0].plot(d, p, style, marker="o", color=colours[system], label=f"{system}, a={yaw}")
+            axes[1].plot(d, q, style, marker="o", color=colours[system])
+    axes[0].set(xlabel="distance (m)", ylabel="p_rmse (cm)", yscale="log", title="static: error vs distance and angle")
+    axes[1].set(xlabel="distance (m)", ylabel="q_err (rad)", yscale="log", title="static: rotation error")
+    axes[0].legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(out / "error_vs_distance.png", dpi=120)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, kind, unit in ((axes[0], "angular", "rad/s"), (axes[1], "linear", "cm/s")):
+        cs = [c for c in rows if c.table == kind]
+        for system in SYSTEMS:
+            ax.plot([c.key["vel"] for c in cs], [c.row(system).get("p_rmse_cm", np.nan) for c in cs], marker="o",
+                    color=colours[system], label=system)
+        ax.set(xlabel=f"velocity ({unit})", ylabel="p_rmse (cm)", yscale="log", title=f"{kind} trials")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "error_vs_velocity.png", dpi=120)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(14, 4.5))
+    data, labels, colors = [], [], []
+    for c in rows:
+        for system in SYSTEMS:
+            errors = [np.linalg.norm(r.position - r.truth_position, axis=1) * 100 for r in c.results.get(system, [])]
+            errors = np.concatenate(errors) if errors else np.zeros(0)
+            data.append(errors if len(errors) else [np.nan])
+            labels.append(f"{c.scenario} {system}")
+            colors.append(colours[system])
+    boxes = ax.boxplot(data, patch_artist=True, showfliers=False)
+    for patch, colour in zip(boxes["boxes"], colors, strict=True):
+        patch.set_facecolor(colour)
+    ax.set_xticks(range(1, len(labels) + 1), labels, rotation=90, fontsize=5)
+    ax.set(ylabel="position error (cm)", yscale="log", title="per-frame position error per condition")
+    fig.tight_layout()
+    fig.savefig(out / "boxplots.png", dpi=120)
+    plt.close(fig)
+
+
+def stderr_progress(message: str) -> None:
+    if sys.stderr.isatty():
+        sys.stderr.write("\r" + message[:120].ljust(120))
+    else:
+        sys.stderr.write(message + "\n")
+    sys.stderr.flush()
