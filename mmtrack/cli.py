@@ -239,6 +239,21 @@ def cmd_experiment(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_eval(args: argparse.Namespace) -> int:
+    from mmtrack.eval.evaluate import evaluate_files
+
+    offset: float | str = "auto" if args.offset == "auto" else 0.0
+    if args.offset != "auto":
+        try:
+            offset = float(args.offset)
+        except ValueError:
+            raise MmtrackError(f"--offset must be 'auto' or seconds, got {args.offset!r}") from None
+    for line in evaluate_files(args.estimate, args.truth, body=args.body, truth_body=args.truth_body, offset=offset,
+                               align=args.align, max_gap=args.max_gap):
+        print(line)
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from mmtrack import bench
 
@@ -313,6 +328,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repetitions", type=int, help="repetitions of every trial (default: the paper's 30/30/5)")
     p.add_argument("--frames", type=int, help=argparse.SUPPRESS)
     p.set_defaults(run=cmd_experiment)
+
+    p = sub.add_parser("eval", help="an estimated trajectory against ground truth: the paper's metrics")
+    p.add_argument("estimate", help="poses: our CSV or a TUM file")
+    p.add_argument("--truth", required=True, help="ground truth: TUM, our CSV / truth.csv, or an OptiTrack Motive CSV")
+    p.add_argument("--body", help="the body to evaluate (default: every body in the estimate)")
+    p.add_argument("--truth-body", help="the ground truth's body or rigid body name, when it differs")
+    p.add_argument("--offset", default="0", help="truth clock minus estimate clock, seconds, or 'auto' (default 0)")
+    p.add_argument("--align", choices=["none", "rigid"], default="none",
+                   help="rigid: align the estimate to the truth first (their frames differ)")
+    p.add_argument("--max-gap", type=float, default=0.05, help="no interpolation across truth gaps longer (s)")
+    p.set_defaults(run=cmd_eval)
 
     p = sub.add_parser("bench", help="time every stage on one core; optionally accuracy and the Cramer-Rao check")
     p.add_argument("--scenario", default="occlusion", help="scenario to time (default: occlusion, 4 markers)")

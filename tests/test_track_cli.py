@@ -177,3 +177,32 @@ def test_ps3eye_real_recording(tmp_path: Path) -> None:
     print(f"3 markers in {np.mean(counts == 3):.4f} of frames; median Sampson {np.median(sampson):.3f} px; "
           f"sides {sides.mean(axis=0).round(4)} m, std/mean {spread.round(4)}")
     assert np.all(spread <= 0.02)
+
+
+def test_eval_command_against_truth(recording: Path, tmp_path: Path, capsys) -> None:
+    config = tmp_path / "tracker.yaml"
+    config.write_text(PER_FRAME)
+    out = tmp_path / "poses.csv"
+    assert main(track_args(recording, out, "--config", str(config))) == 0
+    capsys.readouterr()
+    assert main(["eval", str(out), "--truth", str(recording / "truth.csv"), "--body", "plate"]) == 0
+    report = capsys.readouterr().out
+    assert "plate: 30 poses matched" in report and "p_rmse" in report and "q_err" in report
+    p_rmse_cm = float(report.split("p_rmse")[1].split("cm")[0])
+    assert 0 < p_rmse_cm < 0.5  # sub-millimetre tracking in simulation, in centimetres
+    # the truth as TUM, shifted by 7 ms on its own clock: --offset auto finds it
+    truth = read_pose_csv(recording / "truth.csv")["wand"]
+    tum = tmp_path / "truth.tum"
+    tum.write_text("".join(f"{t + 0.007} {' '.join(map(str, p))} {' '.join(map(str, q))}\n"
+                           for t, p, q in zip(truth.t, truth.position, truth.quaternion, strict=True)))
+    assert main(["eval", str(out), "--truth", str(tum), "--body", "wand", "--offset", "auto"]) == 0
+    report = capsys.readouterr().out
+    offset_ms = float(report.split("clock offset")[1].split("ms")[0])
+    # one second of a slow wand with per-frame noise (0.3 mm, 0.3 deg) fixes the offset to ~1.5 ms (1 sigma);
+    # the 1 ms check is test_eval.py's, on a longer trajectory
+    assert abs(offset_ms - 7.0) < 4.0
+
+
+def test_eval_bad_inputs(tmp_path: Path, capsys) -> None:
+    assert main(["eval", str(tmp_path / "none.csv"), "--truth", str(tmp_path / "t.tum")]) == 2
+    assert "no such file" in capsys.readouterr().err

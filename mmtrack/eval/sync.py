@@ -86,10 +86,12 @@ def estimate_clock_offset(estimate: PoseTrack, truth: PoseTrack, search: float =
     """The offset (s) with ``truth clock = estimate clock + offset`` that best aligns the two.
 
     The *estimate* is interpolated at each truth sample's time minus the
-    offset, and compared with that raw sample. (Interpolating the noisy truth
-    instead would average neighbouring samples by an amount that depends on
-    the offset, and bias the search towards offsets half-way between truth
-    samples.) The cost is the mean squared position error over
+    offset and compared with that raw sample. Interpolating between two noisy
+    samples with weights ``w, 1 - w`` averages their noise down to a variance
+    of ``(w^2 + (1 - w)^2)`` times one sample's, by an amount that depends on the
+    offset; each residual is therefore divided by that factor, or the search
+    would prefer offsets that put the samples half-way between the estimate's.
+    The cost is the weighted mean squared position error over
     ``position_scale^2`` plus the mean squared rotation angle over
     ``rotation_scale^2``: a turning camera moves the target's position little
     but its orientation a lot. Needs motion: on a static trajectory every
@@ -97,16 +99,22 @@ def estimate_clock_offset(estimate: PoseTrack, truth: PoseTrack, search: float =
     """
     good = truth.valid & np.all(np.isfinite(truth.position), axis=1)
     truth = truth.select(good)
+    sample_times = estimate.t[estimate.valid]
 
     def cost(offset: float) -> float:
-        at = interpolate(estimate, truth.t - offset, max_gap=max_gap)
+        times = truth.t - offset
+        at = interpolate(estimate, times, max_gap=max_gap)
         both = at.valid
         if both.sum() < 3:
             return 1e9
+        after = np.clip(np.searchsorted(sample_times, times[both], side="right"), 1, len(sample_times) - 1)
+        w = (times[both] - sample_times[after - 1]) / (sample_times[after] - sample_times[after - 1])
+        weight = 1.0 / (w**2 + (1.0 - w) ** 2)
         diff = truth.position[both] - at.position[both]
         dot = np.abs(np.sum(truth.quaternion[both] * at.quaternion[both], axis=1))
         angle = 2 * np.arccos(np.clip(dot, 0.0, 1.0))
-        return float(np.mean(np.sum(diff**2, axis=1)) / position_scale**2 + np.mean(angle**2) / rotation_scale**2)
+        squared = np.sum(diff**2, axis=1) / position_scale**2 + angle**2 / rotation_scale**2
+        return float(np.sum(weight * squared) / np.sum(weight))
 
     # coarse grid first (the cost has local minima when the motion reverses), then refine
     grid = np.linspace(-search, search, 81)
