@@ -18,6 +18,7 @@ import numpy as np
 import yaml
 
 from mmtrack.errors import InputFileError
+from mmtrack.io.files import read_yaml
 
 #: default tolerance on a pairwise distance when identifying markers, metres
 DEFAULT_DISTANCE_TOLERANCE = 0.006
@@ -137,14 +138,7 @@ def _parse_body(path: Path, index: int, entry: object) -> BodyModel:
 def load_bodies(path: str | Path, tolerance: float = DEFAULT_DISTANCE_TOLERANCE) -> list[BodyModel]:
     """Load ``bodies.yaml``; refuse malformed bodies and bodies that cannot be told apart."""
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputFileError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read: {exc}") from None
-    except yaml.YAMLError:
-        raise InputFileError(path, "not valid YAML") from None
+    data = read_yaml(path)
     if not isinstance(data, dict) or not isinstance(data.get("bodies"), list) or not data["bodies"]:
         raise InputFileError(path, "expected a mapping with a non-empty list 'bodies'")
     bodies = [_parse_body(path, i, entry) for i, entry in enumerate(data["bodies"])]

@@ -13,10 +13,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from mmtrack.detect import DetectorConfig
 from mmtrack.errors import ConfigError
+from mmtrack.io.files import read_yaml
 from mmtrack.match import MatcherConfig
 
 
@@ -185,12 +184,4 @@ def load_config(path: str | Path | None) -> TrackerConfig:
     if path is None:
         return TrackerConfig()
     path = Path(path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise ConfigError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(path, f"cannot read: {exc}") from None
-    except yaml.YAMLError:
-        raise ConfigError(path, "not valid YAML") from None
-    return config_from_dict(data, path)
+    return config_from_dict(read_yaml(path, ConfigError), path)

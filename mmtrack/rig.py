@@ -25,6 +25,7 @@ import numpy as np
 import yaml
 
 from mmtrack.errors import InputFileError
+from mmtrack.io.files import read_yaml
 
 #: distortion vector lengths OpenCV's plumb-bob/rational/thin-prism models use
 DISTORTION_LENGTHS = (4, 5, 8, 12)
@@ -272,21 +273,6 @@ def rig_from_arrays(
 # --------------------------------------------------------------------------
 # files
 # --------------------------------------------------------------------------
-def _read_yaml(path: Path) -> object:
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputFileError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read: {exc}") from None
-    try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise InputFileError(path, f"not valid YAML{where}") from None
-
-
 def _require(path: Path, mapping: dict, key: str, within: str = "") -> object:
     if key not in mapping:
         raise InputFileError(path, f"missing key '{within}{key}'")
@@ -319,7 +305,7 @@ def load_rig(path: str | Path) -> StereoRig:
         raise InputFileError(path, "no such file or folder")
     if _is_opencv_storage(path):
         return load_opencv_storage(path)
-    data = _read_yaml(path)
+    data = read_yaml(path)
     if not isinstance(data, dict):
         raise InputFileError(path, "expected a mapping with image_size, left, right, R, T")
     for side in ("left", "right"):
@@ -405,7 +391,7 @@ def load_ros_camera_info_pair(folder: str | Path) -> StereoRig:
         path = folder / f"{side}.yaml"
         if not path.exists():
             raise InputFileError(path, "no such file (a ROS camera_info folder needs left.yaml and right.yaml)")
-        info = _read_yaml(path)
+        info = read_yaml(path)
         if not isinstance(info, dict):
             raise InputFileError(path, "expected a ROS camera_info mapping")
         infos[side] = (path, info)

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from mmtrack.errors import InputFileError
+from mmtrack.io.files import read_csv_rows
 from mmtrack.io.poses import PoseTrack
 
 _UNITS = {"meters": 1.0, "metres": 1.0, "centimeters": 0.01, "millimeters": 0.001}
@@ -50,13 +51,7 @@ def _cell(text: str) -> float:
 
 def read_motive_csv(path: str | Path) -> MotiveTake:
     path = Path(path)
-    try:
-        with path.open(newline="", encoding="utf-8-sig") as handle:
-            rows = list(csv.reader(handle))
-    except FileNotFoundError:
-        raise InputFileError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read: {exc}") from None
+    rows = read_csv_rows(path, encoding="utf-8-sig")
     if not rows or not rows[0] or rows[0][0].strip() != "Format Version":
         raise InputFileError(path, "not a Motive CSV export (first cell is not 'Format Version')")
     first = rows[0]

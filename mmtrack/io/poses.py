@@ -23,6 +23,7 @@ from typing import IO, Protocol
 import numpy as np
 
 from mmtrack.errors import InputFileError, MmtrackError
+from mmtrack.io.files import read_csv_rows, read_text
 
 POSE_COLUMNS = ["t", "body", "x", "y", "z", "qx", "qy", "qz", "qw"]
 COVARIANCE_COLUMNS = [f"c{i}{j}" for i in range(6) for j in range(6)]
@@ -149,13 +150,7 @@ def _float(path: Path, line: int, text: str) -> float:
 def read_pose_csv(path: str | Path) -> dict[str, PoseTrack]:
     """Read a pose CSV (ours, or a truth file without valid/covariance) by body."""
     path = Path(path)
-    try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            rows = list(csv.reader(handle))
-    except FileNotFoundError:
-        raise InputFileError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read: {exc}") from None
+    rows = read_csv_rows(path)
     if not rows:
         raise InputFileError(path, "empty file")
     header = [c.strip() for c in rows[0]]
@@ -187,12 +182,7 @@ def read_pose_csv(path: str | Path) -> dict[str, PoseTrack]:
 def read_tum(path: str | Path, body: str | None = None) -> PoseTrack:
     """Read a TUM trajectory (``t x y z qx qy qz qw``; '#' comments allowed)."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise InputFileError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read: {exc}") from None
+    lines = read_text(path).splitlines()
     values = []
     for number, line in enumerate(lines, start=1):
         text = line.strip()

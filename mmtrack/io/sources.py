@@ -7,7 +7,6 @@ of images (taken in name order) or a quoted glob. Times come from a stamps CSV
 
 from __future__ import annotations
 
-import csv
 import glob
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -17,6 +16,7 @@ import cv2
 import numpy as np
 
 from mmtrack.errors import InputFileError, SourceError
+from mmtrack.io.files import read_csv_rows
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
 
@@ -103,13 +103,7 @@ def open_source(spec: str | Path) -> FrameSource:
 def read_stamps(path: str | Path) -> np.ndarray:
     """Read a stamps CSV (header ``frame,t``): returns times indexed by frame."""
     path = Path(path)
-    try:
-        with path.open(newline="", encoding="utf-8") as handle:
-            rows = list(csv.reader(handle))
-    except FileNotFoundError:
-        raise InputFileError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputFileError(path, f"cannot read: {exc}") from None
+    rows = read_csv_rows(path)
     if not rows:
         raise InputFileError(path, "empty; expected a header 'frame,t' and one row per frame")
     header = [cell.strip() for cell in rows[0]]
