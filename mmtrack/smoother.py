@@ -62,6 +62,8 @@ _FIRST_VELOCITY_SIGMA = np.array([2.0, 2.0, 2.0, 3.0, 3.0, 3.0])  # rad/s, m/s
 _CONSISTENT_FIT = 4.0
 #: iSAM2 relinearises a variable whose update moved it further than this (tangent units)
 _RELINEARIZE = 1e-4
+#: whitened residual at the prediction below which one iSAM2 step is converged
+_ONE_STEP_RESIDUAL = 3.0
 #: frames between refreshes of the velocity's marginal covariance
 _VELOCITY_COVARIANCE_EVERY = 5
 
@@ -232,8 +234,11 @@ class BodySmoothers:
         covariance = track.covariance + dt**2 * track.velocity_covariance + np.diag(self.q) * dt**3 / 3.0
         return pose, covariance
 
-    def _gate(self, track: _Track, observation: BodyObservation, t: float) -> bool:
-        """Chi-square test of the frame's detections against the prediction: True if they pass.
+    def _gate(self, track: _Track, observation: BodyObservation, t: float) -> tuple[bool, float]:
+        """Chi-square test of the frame's detections against the prediction.
+
+        Returns whether they pass, and the largest whitened residual at the
+        prediction (how far the graph's first linearisation point is from them).
 
         Innovation ``y = z - h(T_pred)`` of every detection, whitened by its
         sigma, with covariance ``S = J C J^T + I`` (``C`` the predicted pose
@@ -248,14 +253,15 @@ class BodySmoothers:
                                       self._pixel_sigma(obs.sigma_right))
         r, J = residuals_and_jacobian(self.rig, whitened, R, position)
         S = J @ covariance @ J.T + np.eye(len(r))
-        return float(r @ np.linalg.solve(S, r)) <= self._gate_level(len(r))
+        return float(r @ np.linalg.solve(S, r)) <= self._gate_level(len(r)), float(np.abs(r).max())
 
     def _gate_level(self, dof: int) -> float:
         if dof not in self._gate_levels:
             self._gate_levels[dof] = float(chi2.ppf(self.config.tracking.gate_probability, dof))
         return self._gate_levels[dof]
 
-    def _extend(self, track: _Track, body: BodyModel, observation: BodyObservation, t: float) -> list[PoseEstimate]:
+    def _extend(self, track: _Track, body: BodyModel, observation: BodyObservation, t: float,
+                residual_at_prediction: float = np.inf) -> list[PoseEstimate]:
         """Add frame t to the graph; returns the frames that leave the window (smoothed, final)."""
         lag = self.config.smoother.lag
         leaving = []
@@ -277,9 +283,12 @@ class BodySmoothers:
         stamps.update({L(i): t for i in range(len(body))})
         track.smoother.update(graph, values, stamps)
         # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started (the
-        # prediction). Robust weights evaluated there under-count the frame's information, and the pose
-        # is one step short of the optimum: a second, empty update relinearises at the new estimate.
-        track.smoother.update()
+        # prediction). When the prediction misses the detections by more than their noise, the robust
+        # weights evaluated there under-count the frame's information and the pose is a step short of
+        # the optimum: a second, empty update relinearises at the new estimate. Within a sigma the
+        # problem is linear to well below the noise and the weights are those of the optimum.
+        if residual_at_prediction > _ONE_STEP_RESIDUAL:
+            track.smoother.update()
         track.k, track.t, track.t_seen = k, t, t
         track.window.append((k, t, observation.marker_index))
         self._read_back(track, body)
@@ -333,7 +342,8 @@ class BodySmoothers:
                 track = self._start(body, observation, t)
                 filtered.append(self._estimate(body, track, t, True, observation.marker_index, "filtered"))
                 continue
-            if not self._gate(track, observation, t):
+            passed, residual = self._gate(track, observation, t)
+            if not passed:
                 fit = self._fit(observation)
                 consistent = fit.dof <= 0 or fit.chi2 / fit.dof < _CONSISTENT_FIT
                 track.rejections += 1
@@ -347,7 +357,7 @@ class BodySmoothers:
                 continue
             track.rejections = 0
             try:
-                smoothed += self._extend(track, body, observation, t)
+                smoothed += self._extend(track, body, observation, t, residual)
             except RuntimeError:
                 # iSAM2 found the window's system indeterminate (robust weights that silenced every
                 # marker of a frame, say): the window is lost, the body is not. Start again from this frame.
