@@ -123,7 +123,7 @@ def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,
                  config: TrackerConfig | None = None) -> list[str]:
     """Per-frame, filtered and smoothed RMSE against the simulator's truth, and the mean NEES."""
     from mmtrack.config import SmootherConfig
-    from mmtrack.eval.metrics import rotation_vector_error
+    from mmtrack.eval.metrics import nees, pose_error, rmse_position_rotation
 
     rig = paper_rig()
     lines = ["accuracy (RMSE against the simulator's exact truth; NEES: 6 is honest)"]
@@ -147,30 +147,30 @@ def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,
                 del results["smoother"]
         lines.append(f"  {name} ({len(sim_frames)} frames)")
         for label, estimates in results.items():
-            errors, nees = [], []
+            errors, scores = [], []
             for frame in sim_frames:
                 e = estimates.get((body, frame.index))
-                if e is None or not e.valid:
-                    continue
-                truth = frame.truth[body]
-                error = np.concatenate([e.position - truth[:3, 3], rotation_vector_error(e.rotation, truth[:3, :3])])
-                errors.append(error)
-                nees.append(error @ np.linalg.solve(e.covariance, error))
+                if e is not None and e.valid:
+                    errors.append(pose_error(e.position, e.rotation, frame.truth[body]))
+                    scores.append(nees(errors[-1], e.covariance))
             if not errors:
                 lines.append(f"    {label:<10s} no valid estimate")
                 continue
-            errors = np.array(errors)
-            position = 1e3 * np.sqrt(np.mean(np.sum(errors[:, :3] ** 2, axis=1)))
-            rotation = np.rad2deg(np.sqrt(np.mean(np.sum(errors[:, 3:] ** 2, axis=1))))
-            lines.append(f"    {label:<10s} {len(errors):4d} valid  position {position:7.3f} mm  rotation "
-                         f"{rotation:6.3f} deg  mean NEES {np.mean(nees):6.2f}")
+            position, rotation = rmse_position_rotation(np.array(errors))
+            lines.append(f"    {label:<10s} {len(errors):4d} valid  position {1e3 * position:7.3f} mm  rotation "
+                         f"{np.rad2deg(rotation):6.3f} deg  mean NEES {np.mean(scores):6.2f}")
     return lines
 
 
 def run_cramer_rao(seed: int = 11) -> list[str]:
-    """Per-frame pose error against the Cramér–Rao bound on every static trial."""
-    from mmtrack.eval.metrics import rotation_vector_error
-    from mmtrack.sim.render import marker_image_centre
+    """Per-frame pose error against the Cramér–Rao bound on every static trial.
+
+    The bound is ``sigma^2 (J^T J)^-1`` with J the stereo reprojection Jacobian at
+    the true pose and sigma the centroid error measured on the trial itself.
+    """
+    from mmtrack.config import SmootherConfig
+    from mmtrack.eval.metrics import pose_error
+    from mmtrack.sim.render import marker_image_centres
     from mmtrack.sim.testbed import scenarios
 
     rig = paper_rig()
@@ -178,37 +178,25 @@ def run_cramer_rao(seed: int = 11) -> list[str]:
     for name in (n for n in scenarios() if n.startswith("static")):
         scenario = get_scenario(name)
         body = scenario.bodies[0]
-        tracker = Tracker(rig, scenario.bodies, TrackerConfig(smoother=TrackerConfig().smoother.__class__(
-            enabled=False)))
+        tracker = Tracker(rig, scenario.bodies, TrackerConfig(smoother=SmootherConfig(enabled=False)))
         errors, pixel = [], []
-        T = None
+        truth_left = truth_right = T = None
         for frame in render_frames(scenario, rig, seed=seed):
             T = frame.truth[body.name]
+            truth_left, truth_right = marker_image_centres(rig, body.markers, np.asarray(body.normal),
+                                                           body.marker_diameter / 2, body.marker_type, T)
             estimates = tracker.process(frame.left, frame.right, frame.t)
             m = tracker.last_measurement
-            centres = body.markers @ T[:3, :3].T + T[:3, 3]
-            normal = T[:3, :3] @ np.asarray(body.normal)
-            truth_l = np.array([marker_image_centre(rig.left, c, normal, body.marker_diameter / 2) for c in centres])
-            truth_r = np.array([marker_image_centre(rig.right, c, rig.R @ normal, body.marker_diameter / 2)
-                                for c in rig.to_right_frame(centres)])
-            for detected, truth in ((m.blobs_left.uv, truth_l), (m.blobs_right.uv, truth_r)):
+            for detected, truth in ((m.blobs_left.uv, truth_left), (m.blobs_right.uv, truth_right)):
                 for target in truth:
                     if len(detected):
-                        d = detected - target
-                        k = int(np.argmin(np.linalg.norm(d, axis=1)))
-                        if np.linalg.norm(d[k]) < 2:
-                            pixel.append(d[k])
-            for e in estimates:
-                errors.append(np.concatenate([e.position - T[:3, 3], rotation_vector_error(e.rotation, T[:3, :3])]))
+                        d = detected[int(np.argmin(np.linalg.norm(detected - target, axis=1)))] - target
+                        if np.linalg.norm(d) < 2:
+                            pixel.append(d)
+            errors += [pose_error(e.position, e.rotation, T) for e in estimates]
         sigma = float(np.sqrt(np.mean(np.array(pixel) ** 2)))
-        truth_l = np.array([marker_image_centre(rig.left, c, T[:3, :3] @ np.asarray(body.normal),
-                                                body.marker_diameter / 2)
-                            for c in body.markers @ T[:3, :3].T + T[:3, 3]])
-        truth_r = np.array([marker_image_centre(rig.right, c, rig.R @ T[:3, :3] @ np.asarray(body.normal),
-                                                body.marker_diameter / 2)
-                            for c in rig.to_right_frame(body.markers @ T[:3, :3].T + T[:3, 3])])
         n = len(body.markers)
-        obs = StereoObservations(body.markers, truth_l, truth_r, np.full(n, sigma), np.full(n, sigma))
+        obs = StereoObservations(body.markers, truth_left, truth_right, np.full(n, sigma), np.full(n, sigma))
         _, J = residuals_and_jacobian(rig, obs, T[:3, :3], T[:3, 3])
         bound = np.sqrt(np.diag(np.linalg.inv(J.T @ J)))
         rms = np.sqrt(np.mean(np.array(errors) ** 2, axis=0))

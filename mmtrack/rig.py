@@ -171,13 +171,17 @@ class StereoRig:
         points_right = points_left @ self.R.T + self.T
         return self.left.project(points_left), self.right.project(points_right)
 
+    def _rectifying(self, side: str) -> tuple[np.ndarray, np.ndarray]:
+        """(R, P) of one camera's rectification."""
+        rect = self.rectification
+        return (rect.R1, rect.P1) if side == "left" else (rect.R2, rect.P2)
+
     def rectify_points(self, uv: np.ndarray, side: str) -> np.ndarray:
         """Distorted pixels of one camera → (N, 2) rectified pixels (rows agree across cameras)."""
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
-        rect = self.rectification
-        R_rect, P_rect = (rect.R1, rect.P1) if side == "left" else (rect.R2, rect.P2)
+        R_rect, P_rect = self._rectifying(side)
         cam = self.camera(side)
         out = cv2.undistortPoints(_points2(uv), cam.K, cam.D, R=R_rect, P=P_rect, criteria=_UNDISTORT_CRITERIA)
         return out.reshape(-1, 2)
@@ -187,8 +191,7 @@ class StereoRig:
         uv_rect = np.asarray(uv_rect, dtype=np.float64).reshape(-1, 2)
         if len(uv_rect) == 0:
             return np.zeros((0, 2))
-        rect = self.rectification
-        R_rect, P_rect = (rect.R1, rect.P1) if side == "left" else (rect.R2, rect.P2)
+        R_rect, P_rect = self._rectifying(side)
         rays_rect = np.hstack([uv_rect, np.ones((len(uv_rect), 1))]) @ np.linalg.inv(P_rect[:, :3]).T
         return self.camera(side).project(rays_rect @ R_rect)  # R^T applied to each row
 

@@ -6,20 +6,13 @@ import numpy as np
 
 from mmtrack.bodies import BodyModel
 from mmtrack.rig import StereoRig
-from mmtrack.sim.render import marker_image_centre
+from mmtrack.sim.render import marker_image_centres
 
 
 def true_image_centres(rig: StereoRig, body: BodyModel, T_left_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(M, 2) left and right pixel positions an ideal detector would give for each marker."""
-    R, t = T_left_body[:3, :3], T_left_body[:3, 3]
-    centres = body.markers @ R.T + t
-    normal = R @ np.asarray(body.normal)
-    radius = body.marker_diameter / 2
-    left = np.array([marker_image_centre(rig.left, c, normal, radius, body.marker_type) for c in centres])
-    right_centres = rig.to_right_frame(centres)
-    right_normal = rig.R @ normal
-    right = np.array([marker_image_centre(rig.right, c, right_normal, radius, body.marker_type) for c in right_centres])
-    return left, right
+    return marker_image_centres(rig, body.markers, np.asarray(body.normal), body.marker_diameter / 2,
+                                body.marker_type, T_left_body)
 
 
 def nearest_errors(detected: np.ndarray, truth: np.ndarray, gate: float = 2.0) -> np.ndarray:

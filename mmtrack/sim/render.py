@@ -223,6 +223,18 @@ def marker_image_centre(camera: Camera, centre: np.ndarray, normal: np.ndarray, 
     return camera.project(np.array([[ray[0], ray[1], 1.0]]))[0]
 
 
+def marker_image_centres(rig: StereoRig, markers: np.ndarray, normal: np.ndarray, radius: float, kind: str,
+                         T_left_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) left and right pixels where an ideal detector puts each marker of a body at T_left_body."""
+    R, t = T_left_body[:3, :3], T_left_body[:3, 3]
+    centres = np.asarray(markers) @ R.T + t
+    normal_left = R @ np.asarray(normal)
+    left = np.array([marker_image_centre(rig.left, c, normal_left, radius, kind) for c in centres])
+    right = np.array([marker_image_centre(rig.right, c, rig.R @ normal_left, radius, kind)
+                      for c in rig.to_right_frame(centres)])
+    return left, right
+
+
 def exposure_times(t_mid: float, exposure: float, samples: int) -> np.ndarray:
     """Sample times spread uniformly across an exposure centred on ``t_mid``."""
     return t_mid + exposure * ((np.arange(samples) + 0.5) / samples - 0.5)
