@@ -91,7 +91,7 @@ class NirSettings:
     """
 
     exposure: float = 500e-6
-    supersample: int = 6  # 36 rays a pixel: centroids exact to ~0.01 px
+    supersample: int = 6  # 36 rays a pixel: disc centroids exact to ~0.01 px
     gain: float = 400.0
     angle_exponent: float = 1.0
     background: float = 6.0
