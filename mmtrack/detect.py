@@ -204,29 +204,37 @@ def _detect_centroid(grey: np.ndarray, config: DetectorConfig, binary: np.ndarra
         if area < config.min_area or area > config.max_area:
             continue
         window = cv2.dilate(blob, _RING, iterations=2)
-        weights = (grey[y0:y1, x0:x1].astype(np.float32) - np.float32(background)) * (window > 0)
-        m = cv2.moments(weights)
-        if m["m00"] <= 0:
+        patch = grey[y0:y1, x0:x1]
+        # Moments of (I - b) over the window, from the raw moments of the masked image and of the
+        # mask itself (the mask's are needed for the noise sum anyway): no float image is made.
+        mi = cv2.moments(cv2.bitwise_and(patch, window))
+        mw = cv2.moments(window, binaryImage=True)
+        m00 = mi["m00"] - background * mw["m00"]
+        if m00 <= 0:
             continue
-        cu, cv = m["m10"] / m["m00"], m["m01"] / m["m00"]
-        mu20, mu02, mu11 = m["mu20"] / m["m00"], m["mu02"] / m["m00"], m["mu11"] / m["m00"]
+        m10, m01 = mi["m10"] - background * mw["m10"], mi["m01"] - background * mw["m01"]
+        cu, cv = m10 / m00, m01 / m00
+        mu20 = (mi["m20"] - background * mw["m20"]) / m00 - cu * cu
+        mu02 = (mi["m02"] - background * mw["m02"]) / m00 - cv * cv
+        mu11 = (mi["m11"] - background * mw["m11"]) / m00 - cu * cv
         spread = np.sqrt(((mu20 - mu02) / 2) ** 2 + mu11**2)
         major, minor = (mu20 + mu02) / 2 + spread, (mu20 + mu02) / 2 - spread
         if minor <= 0 or np.sqrt(major / minor) > config.max_elongation:
             continue
-        peak = float(weights.max())
+        patch_max = int(patch.max())
+        peak = float(patch_max - background)
         if peak < config.min_peak:
             continue
         # sum over the window of (x - u)^2, per axis, from the window's own moments; saturated
         # pixels are left out: clipped at full scale, they carry no read noise
-        patch = grey[y0:y1, x0:x1]
-        noisy = window if patch.max() < 255 else cv2.bitwise_and(window, (patch < 255).view(np.uint8) * 255)
-        mw = cv2.moments(noisy, binaryImage=True)
+        saturated = patch_max >= 255
+        if saturated:
+            mw = cv2.moments(cv2.bitwise_and(window, (patch < 255).view(np.uint8) * 255), binaryImage=True)
         n = mw["m00"]
         spread_sum = 0.5 * (mw["m20"] - 2 * cu * mw["m10"] + cu * cu * n + mw["m02"] - 2 * cv * mw["m01"] + cv * cv * n)
-        floor = config.saturated_floor_px if patch.max() >= 255 else config.sigma_floor_px
-        sigma = np.sqrt(noise**2 * spread_sum / m["m00"] ** 2 + floor**2)
-        rows.append((x0 + cu, y0 + cv, 2.0 * np.sqrt((mu20 + mu02) / 2), area, peak, m["m00"], sigma))
+        floor = config.saturated_floor_px if saturated else config.sigma_floor_px
+        sigma = np.sqrt(noise**2 * spread_sum / m00**2 + floor**2)
+        rows.append((x0 + cu, y0 + cv, 2.0 * np.sqrt((mu20 + mu02) / 2), area, peak, m00, sigma))
     return _to_blobs(rows, config, background, noise)
 
 
