@@ -30,8 +30,8 @@ def _stereo_input_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rig", required=True, help="rig.yaml, an OpenCV FileStorage stereo file, or a ROS camera_info folder"
     )
-    parser.add_argument("--left", required=True, help="left video, image folder or quoted glob")
-    parser.add_argument("--right", required=True, help="right video, image folder or quoted glob")
+    parser.add_argument("--left", required=True, help="left video, image folder, quoted glob, or ROS 2 BAG:/topic")
+    parser.add_argument("--right", required=True, help="right video, image folder, quoted glob, or ROS 2 BAG:/topic")
     parser.add_argument("--stamps", help="CSV with columns frame,t (mid-exposure seconds)")
     parser.add_argument("--fps", type=float, help="frame rate when there are no stamps and the input has none")
     parser.add_argument("--config", help="tracker.yaml with settings (see tracker.yaml in the repository)")
@@ -151,7 +151,14 @@ def cmd_track(args: argparse.Namespace) -> int:
     frames = tracked = 0
     progress = _Progress(source.count)
     start = time.perf_counter()
-    with PoseSink(args.out, [b.name for b in bodies], fmt=args.format) as sink:
+    names = [b.name for b in bodies]
+    if args.format == "rosbag" or (args.format is None and args.out.endswith(".bag")):
+        from mmtrack.io.rosbag import BagPoseSink
+
+        sink_context = BagPoseSink(args.out, names)
+    else:
+        sink_context = PoseSink(args.out, names, fmt=args.format)
+    with sink_context as sink:
         try:
             for index, estimates in tracker.track(source):
                 sink.write(estimates)
@@ -284,8 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("track", help="track rigid bodies in a recorded stereo sequence")
     _stereo_input_args(p)
     p.add_argument("--bodies", required=True, help="bodies.yaml")
-    p.add_argument("--out", required=True, help="poses: FILE.csv (default) or FILE.tum")
-    p.add_argument("--format", choices=["csv", "tum"], help="output format (default: by the ending of --out)")
+    p.add_argument("--out", required=True, help="poses: FILE.csv (default), FILE.tum, or FILE.bag (a ROS 2 bag)")
+    p.add_argument("--format", choices=["csv", "tum", "rosbag"], help="output format (default: by the ending of --out)")
     p.add_argument("--estimate", choices=["filtered", "smoothed"],
                    help="the latest (filtered) or lag-delayed smoothed estimate (default: from the config)")
     p.set_defaults(run=cmd_track)

@@ -50,6 +50,11 @@ class FrameSource:
     def frames(self) -> Iterator[np.ndarray]:  # pragma: no cover - interface
         raise NotImplementedError
 
+    def timed_frames(self) -> Iterator[tuple[float | None, np.ndarray]]:
+        """Frames with the source's own time stamps, where it has them (ROS bags), else None."""
+        for frame in self.frames():
+            yield None, frame
+
 
 class ImageFolderSource(FrameSource):
     def __init__(self, spec: str | Path) -> None:
@@ -92,7 +97,14 @@ class VideoSource(FrameSource):
 
 
 def open_source(spec: str | Path) -> FrameSource:
+    from mmtrack.io.rosbag import BagImageSource, split_bag_topic
+
+    bag_topic = split_bag_topic(str(spec))
+    if bag_topic is not None:
+        return BagImageSource(*bag_topic)
     path = Path(str(spec))
+    if path.is_dir() and (path / "metadata.yaml").exists():
+        raise InputFileError(path, "is a ROS 2 bag: name the image topic too, as BAG:/topic")
     if path.is_file():
         if path.suffix.lower() in IMAGE_SUFFIXES:
             raise InputFileError(path, "a single image is not a sequence; give its folder or a glob")
@@ -161,7 +173,8 @@ class StereoSource:
         if fps is not None and fps <= 0:
             raise SourceError(f"--fps must be positive, got {fps}")
         self.fps = fps or self.left.fps or self.right.fps
-        if self.stamps is None and self.fps is None:
+        self.stamped = hasattr(self.left, "messages")  # ROS bags carry each frame's header stamp
+        if self.stamps is None and self.fps is None and not self.stamped:
             raise SourceError(f"{self.left.name}: no frame rate known; give --fps or --stamps")
 
     @property
@@ -178,11 +191,12 @@ class StereoSource:
     def __iter__(self) -> Iterator[StereoFrame]:
         right_frames = self.right.frames()
         index = -1
-        for index, left in enumerate(self.left.frames()):
+        for index, (stamp, left) in enumerate(self.left.timed_frames()):
             right = next(right_frames, None)
             if right is None:
                 raise SourceError(f"{self.right.name} ended after {index} frames, before {self.left.name}")
-            yield StereoFrame(index, self.time_of(index), left, right)
+            t = stamp if stamp is not None and self.stamps is None else self.time_of(index)
+            yield StereoFrame(index, t, left, right)
         if next(right_frames, None) is not None:
             raise SourceError(f"{self.left.name} ended after {index + 1} frames, before {self.right.name}")
         if self.stamps is not None and len(self.stamps) != index + 1:
