@@ -214,11 +214,11 @@ class BodySmoothers:
         stamps[V(0)] = t
         track.smoother.update(graph, values, stamps)
         track.window.append((0, t, observation.marker_index))
-        self._read_back(track, body)
+        self._read_back(track)
         self.tracks[body.name] = track
         return track
 
-    def _read_back(self, track: _Track, body: BodyModel) -> None:
+    def _read_back(self, track: _Track) -> None:
         track.pose = track.smoother.calculateEstimatePose3(X(track.k))
         track.velocity = track.smoother.calculateEstimateVector(V(track.k))
         track.covariance = track.smoother.marginalCovariance(X(track.k))
@@ -291,7 +291,7 @@ class BodySmoothers:
             track.smoother.update()
         track.k, track.t, track.t_seen = k, t, t
         track.window.append((k, t, observation.marker_index))
-        self._read_back(track, body)
+        self._read_back(track)
         return smoothed
 
     def _smoothed(self, track: _Track, body: BodyModel, frames: list) -> list[PoseEstimate]:

@@ -71,6 +71,8 @@ def image_from_message(message, path: str | Path) -> np.ndarray:
 class BagImageSource:
     """One camera's frames from one topic of a rosbag2, with header stamps as times."""
 
+    has_stamps = True
+
     def __init__(self, bag: Path, topic: str) -> None:
         from rosbags.rosbag2 import Reader
 

@@ -46,6 +46,7 @@ class FrameSource:
     name: str
     fps: float | None = None
     count: int | None = None
+    has_stamps = False  # True where each frame carries its own time (ROS bags)
 
     def frames(self) -> Iterator[np.ndarray]:  # pragma: no cover - interface
         raise NotImplementedError
@@ -173,8 +174,7 @@ class StereoSource:
         if fps is not None and fps <= 0:
             raise SourceError(f"--fps must be positive, got {fps}")
         self.fps = fps or self.left.fps or self.right.fps
-        self.stamped = hasattr(self.left, "messages")  # ROS bags carry each frame's header stamp
-        if self.stamps is None and self.fps is None and not self.stamped:
+        if self.stamps is None and self.fps is None and not self.left.has_stamps:
             raise SourceError(f"{self.left.name}: no frame rate known; give --fps or --stamps")
 
     @property
