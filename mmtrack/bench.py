@@ -170,7 +170,7 @@ def run_cramer_rao(seed: int = 11) -> list[str]:
     """
     from mmtrack.config import SmootherConfig
     from mmtrack.eval.metrics import pose_error
-    from mmtrack.sim.render import marker_image_centres
+    from mmtrack.marker_image import marker_image_centres
     from mmtrack.sim.testbed import scenarios
 
     rig = paper_rig()

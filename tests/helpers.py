@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from mmtrack.bodies import BodyModel
+from mmtrack.marker_image import marker_image_centres
 from mmtrack.rig import StereoRig
-from mmtrack.sim.render import marker_image_centres
 
 
 def true_image_centres(rig: StereoRig, body: BodyModel, T_left_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -12,6 +12,7 @@ import pytest
 
 from mmtrack.io.motive import read_motive_csv
 from mmtrack.io.poses import read_pose_csv
+from mmtrack.marker_image import disc_image_rays
 from mmtrack.rig import Camera, StereoRig
 from mmtrack.sim.render import (
     NirRenderer,
@@ -20,13 +21,17 @@ from mmtrack.sim.render import (
     Scene,
     SceneBody,
     SimMarker,
-    disc_image_centroid,
     transform,
 )
 from mmtrack.sim.testbed import get_scenario, make_pose, paper_rig
 
 K = np.array([[286.0, 0.0, 319.5], [0.0, 286.0, 239.5], [0.0, 0.0, 1.0]])
 NOISE_FREE = NirSettings(noise_sigma=0.0, background=0.0, gain=120.0)
+
+
+def disc_image_centroid(K: np.ndarray, centre, normal, radius: float) -> np.ndarray:
+    """Pixels of the exact image centroid of a disc under an undistorted camera K."""
+    return K[:2, :2] @ disc_image_rays(centre, normal, radius)[0] + K[:2, 2]
 
 
 def pinhole_rig(D: np.ndarray | None = None) -> StereoRig:

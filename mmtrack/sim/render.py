@@ -174,67 +174,6 @@ def _coverage_sphere(rays: np.ndarray, centre: np.ndarray, radius: float) -> np.
     return (float(centre @ centre) - d_dot_c * d_dot_c / d_dot_d <= radius * radius) & (d_dot_c > 0)
 
 
-def disc_image_centroid(K: np.ndarray, centre: np.ndarray, normal: np.ndarray, radius: float) -> np.ndarray:
-    """Exact centroid, in pixels of an undistorted camera K, of a disc's image.
-
-    The disc ``{c + a e1 + b e2 : a^2 + b^2 <= r^2}`` maps to the normalised
-    image plane by the homography ``H = [e1 e2 c]``, so its image is the conic
-    ``C' = H^-T diag(1, 1, -r^2) H^-1``, an ellipse whose centre
-    ``-A^-1 b`` (with ``C' = [[A, b], [b^T, c]]``) is its area centroid. Under
-    perspective this is *not* the projection of the disc's centre. Pixels are an
-    affine map of normalised coordinates, which keeps centroids.
-    """
-    normal = np.asarray(normal, dtype=np.float64) / np.linalg.norm(normal)
-    helper = np.array([1.0, 0.0, 0.0]) if abs(normal[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(normal, helper)
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(normal, e1)
-    H_inv = np.linalg.inv(np.column_stack([e1, e2, np.asarray(centre, dtype=np.float64)]))
-    conic = H_inv.T @ np.diag([1.0, 1.0, -radius**2]) @ H_inv
-    xy = -np.linalg.solve(conic[:2, :2], conic[:2, 2])
-    return K[:2, :2] @ xy + K[:2, 2]
-
-
-def sphere_image_centroid(K: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
-    """Exact centroid, in pixels of an undistorted camera K, of a sphere's image.
-
-    Rays x inside the cone tangent to the sphere satisfy
-    ``(x.c)^2 >= |x|^2 (|c|^2 - r^2)``: the conic ``C = c c^T - (|c|^2 - r^2) I``,
-    whose centre is the image's centroid as for a disc.
-    """
-    centre = np.asarray(centre, dtype=np.float64)
-    conic = np.outer(centre, centre) - (centre @ centre - radius**2) * np.eye(3)
-    xy = -np.linalg.solve(conic[:2, :2], conic[:2, 2])
-    return K[:2, :2] @ xy + K[:2, 2]
-
-
-def marker_image_centre(camera: Camera, centre: np.ndarray, normal: np.ndarray, radius: float,
-                        kind: str = "disc") -> np.ndarray:
-    """Where an ideal detector should put a marker's image: the true image centroid, distorted.
-
-    The centroid is exact on the undistorted image plane and mapped through the
-    lens distortion with ``cv2.projectPoints``; the distorted image's own
-    centroid differs from that by a second-order term (~1e-3 px for our discs).
-    """
-    if kind == "sphere":
-        ray = sphere_image_centroid(np.eye(3), centre, radius)
-    else:
-        ray = disc_image_centroid(np.eye(3), centre, normal, radius)
-    return camera.project(np.array([[ray[0], ray[1], 1.0]]))[0]
-
-
-def marker_image_centres(rig: StereoRig, markers: np.ndarray, normal: np.ndarray, radius: float, kind: str,
-                         T_left_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(M, 2) left and right pixels where an ideal detector puts each marker of a body at T_left_body."""
-    R, t = T_left_body[:3, :3], T_left_body[:3, 3]
-    centres = np.asarray(markers) @ R.T + t
-    normal_left = R @ np.asarray(normal)
-    left = np.array([marker_image_centre(rig.left, c, normal_left, radius, kind) for c in centres])
-    right = np.array([marker_image_centre(rig.right, c, rig.R @ normal_left, radius, kind)
-                      for c in rig.to_right_frame(centres)])
-    return left, right
-
-
 def exposure_times(t_mid: float, exposure: float, samples: int) -> np.ndarray:
     """Sample times spread uniformly across an exposure centred on ``t_mid``."""
     return t_mid + exposure * ((np.arange(samples) + 0.5) / samples - 0.5)

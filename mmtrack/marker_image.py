@@ -1,0 +1,91 @@
+"""Where a marker's image lies: the exact centroid of the image of a disc or a sphere.
+
+A detector measures the centroid of a marker's image, and under perspective that
+is *not* the projection of the marker's centre: a disc seen obliquely and near
+projects to an ellipse whose centre sits away from the projected disc centre
+(0.18 px at 0.5 m and 34 degrees for a 30 mm disc; 0.6 px at 0.4 m and 52
+degrees), and a sphere off the optical axis images as an ellipse pushed
+outwards. The pose solver and the smoother predict what the detector measures,
+so they use these centroids, not plain projections.
+
+Both images are conics on the normalised image plane ``x = (X/Z, Y/Z, 1)``:
+
+* a disc ``{c + a e1 + b e2 : a^2 + b^2 <= r^2}`` maps to the plane by the
+  homography ``H = [e1 e2 c]``, so its image is ``C = H^-T diag(1, 1, -r^2) H^-1``;
+* a sphere's image is the cone tangent to it, ``(x.c)^2 >= |x|^2 (|c|^2 - r^2)``:
+  ``C = c c^T - (|c|^2 - r^2) I``.
+
+An ellipse ``C = [[A, b], [b^T, c]]`` has its area centroid at ``-A^-1 b``;
+pixels are an affine map of normalised coordinates, which keeps centroids, and
+the lens distortion is applied to that point (the distorted image's own
+centroid differs by a second-order term, ~1e-3 px for these markers).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mmtrack.rig import Camera, StereoRig
+
+
+def _conic_centres(conics: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) conics → (N, 2) centres ``-A^-1 b`` on the normalised plane."""
+    return -np.linalg.solve(conics[:, :2, :2], conics[:, :2, 2:3])[:, :, 0]
+
+
+def disc_image_rays(centres: np.ndarray, normals: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
+    """(N, 2) normalised image coordinates of the image centroids of discs (camera frame)."""
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    normals = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    helper = np.where(np.abs(normals[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(normals, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(normals, e1)
+    H_inv = np.linalg.inv(np.stack([e1, e2, centres], axis=2))
+    radius2 = np.broadcast_to(np.asarray(radius, dtype=np.float64) ** 2, (len(centres),))
+    middle = np.zeros((len(centres), 3, 3))
+    middle[:, 0, 0] = middle[:, 1, 1] = 1.0
+    middle[:, 2, 2] = -radius2
+    conics = np.transpose(H_inv, (0, 2, 1)) @ middle @ H_inv
+    return _conic_centres(conics)
+
+
+def sphere_image_rays(centres: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
+    """(N, 2) normalised image coordinates of the image centroids of spheres (camera frame)."""
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    radius2 = np.broadcast_to(np.asarray(radius, dtype=np.float64) ** 2, (len(centres),))
+    conics = centres[:, :, None] * centres[:, None, :]
+    conics -= (np.einsum("ni,ni->n", centres, centres) - radius2)[:, None, None] * np.eye(3)
+    return _conic_centres(conics)
+
+
+def marker_image_rays(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str) -> np.ndarray:
+    """(N, 2) normalised image centroids of markers of one kind (``"disc"`` or ``"sphere"``)."""
+    if kind == "sphere":
+        return sphere_image_rays(centres, radius)
+    return disc_image_rays(centres, normals, radius)
+
+
+def image_centroid_offset(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str) -> np.ndarray:
+    """(N, 2) normalised-plane offset of each marker's image centroid from its projected centre."""
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    return marker_image_rays(centres, normals, radius, kind) - centres[:, :2] / centres[:, 2:3]
+
+
+def project_image_centroids(camera: Camera, centres: np.ndarray, normals: np.ndarray, radius: float,
+                            kind: str) -> np.ndarray:
+    """(N, 2) distorted pixels where an ideal detector puts each marker (camera-frame centres and normals)."""
+    rays = marker_image_rays(centres, normals, radius, kind)
+    return camera.project(np.hstack([rays, np.ones((len(rays), 1))]))
+
+
+def marker_image_centres(rig: StereoRig, markers: np.ndarray, normal: np.ndarray, radius: float, kind: str,
+                         T_left_body: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) left and right pixels where an ideal detector puts each marker of a body at T_left_body."""
+    R, t = T_left_body[:3, :3], T_left_body[:3, 3]
+    centres = np.asarray(markers, dtype=np.float64) @ R.T + t
+    normals = np.broadcast_to(R @ np.asarray(normal, dtype=np.float64), centres.shape)
+    left = project_image_centroids(rig.left, centres, normals, radius, kind)
+    right = project_image_centroids(rig.right, rig.to_right_frame(centres), normals @ rig.R.T, radius, kind)
+    return left, right
