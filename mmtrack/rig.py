@@ -30,9 +30,38 @@ from mmtrack.io.files import read_yaml
 #: distortion vector lengths OpenCV's plumb-bob/rational/thin-prism models use
 DISTORTION_LENGTHS = (4, 5, 8, 12)
 
-# Undistortion is a fixed-point iteration inside OpenCV; the default 5 steps
-# leave ~1e-4 px of error for wide-angle lenses, so iterate to convergence.
-_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 200, 1e-15)
+# OpenCV's undistortion is a fixed-point iteration. On a strong wide-angle lens it has not converged near
+# the image corners after hundreds of steps (0.8 px off after 200 at k1 = -0.29, 1280x800, f = 428), so a
+# few of its steps only seed Newton's method on the forward model, which converges quadratically.
+_UNDISTORT_CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 1e-15)
+_NEWTON_STEPS = 8
+_NEWTON_TOLERANCE_PX = 1e-9
+
+
+def distort_normalized(K: np.ndarray, D: np.ndarray, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) pixels of normalised points through K and D, and (N, 2, 2) d(pixel)/d(xy).
+
+    The plumb-bob model (4 or 5 terms, what nearly every rig uses) is written
+    out so that it costs a few array operations for any N; longer models go
+    through ``cv2.projectPoints`` and its Jacobian.
+    """
+    x, y = xy[:, 0], xy[:, 1]
+    if len(D) > 5:
+        uv, jac = cv2.projectPoints(np.column_stack([x, y, np.ones(len(x))]), np.zeros(3), np.zeros(3), K, D)
+        return uv.reshape(-1, 2), jac[:, 3:5].reshape(-1, 2, 2)
+    k1, k2, p1, p2, k3 = np.pad(np.asarray(D, dtype=np.float64), (0, 5 - len(D)))
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    slope = 2 * k1 + r2 * (4 * k2 + 6 * k3 * r2)  # d(radial)/dx = slope * x
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    J = np.empty((len(x), 2, 2))
+    J[:, 0, 0] = radial + slope * x * x + 2 * p1 * y + 6 * p2 * x
+    J[:, 0, 1] = J[:, 1, 0] = slope * x * y + 2 * p1 * x + 2 * p2 * y
+    J[:, 1, 1] = radial + slope * y * y + 6 * p1 * y + 2 * p2 * x
+    uv = np.column_stack([K[0, 0] * xd + K[0, 1] * yd + K[0, 2], K[1, 1] * yd + K[1, 2]])
+    J_pixels = np.einsum("ij,njk->nik", K[:2, :2], J)
+    return uv, J_pixels
 
 
 def _points2(points: np.ndarray) -> np.ndarray:
@@ -59,12 +88,32 @@ class Camera:
         uv, _ = cv2.projectPoints(points_cam, np.zeros(3), np.zeros(3), self.K, self.D)
         return uv.reshape(-1, 2)
 
-    def normalize(self, uv: np.ndarray) -> np.ndarray:
-        """Undistort (N, 2) pixels to (N, 2) normalised image coordinates (x/z, y/z)."""
+    def normalize(self, uv: np.ndarray, initial: np.ndarray | None = None) -> np.ndarray:
+        """Undistort (N, 2) pixels to (N, 2) normalised image coordinates (x/z, y/z).
+
+        Converged to 1e-9 px of reprojection (Newton's method from OpenCV's
+        estimate, or from ``initial``); a pixel outside the lens's one-to-one
+        range keeps the best point found.
+        """
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
-        return cv2.undistortPoints(_points2(uv), self.K, self.D, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+        if initial is None:
+            xy = cv2.undistortPoints(_points2(uv), self.K, self.D, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
+        else:
+            xy = np.array(initial, dtype=np.float64).reshape(-1, 2)
+        for _ in range(_NEWTON_STEPS):
+            projected, J = distort_normalized(self.K, self.D, xy)
+            residual = uv - projected
+            if np.abs(residual).max() < _NEWTON_TOLERANCE_PX:
+                break
+            det = J[:, 0, 0] * J[:, 1, 1] - J[:, 0, 1] * J[:, 1, 0]
+            safe = np.abs(det) > 1e-12
+            det = np.where(safe, det, 1.0)
+            step_x = (J[:, 1, 1] * residual[:, 0] - J[:, 0, 1] * residual[:, 1]) / det
+            step_y = (J[:, 0, 0] * residual[:, 1] - J[:, 1, 0] * residual[:, 0]) / det
+            xy = xy + np.where(safe[:, None], np.column_stack([step_x, step_y]), 0.0)
+        return xy
 
     def undistort(self, uv: np.ndarray) -> np.ndarray:
         """Undistort (N, 2) pixels to (N, 2) ideal pinhole pixels of the same K."""
@@ -182,9 +231,8 @@ class StereoRig:
         if len(uv) == 0:
             return np.zeros((0, 2))
         R_rect, P_rect = self._rectifying(side)
-        cam = self.camera(side)
-        out = cv2.undistortPoints(_points2(uv), cam.K, cam.D, R=R_rect, P=P_rect, criteria=_UNDISTORT_CRITERIA)
-        return out.reshape(-1, 2)
+        rays = np.hstack([self.camera(side).normalize(uv), np.ones((len(uv), 1))]) @ (P_rect[:, :3] @ R_rect).T
+        return rays[:, :2] / rays[:, 2:]
 
     def unrectify_points(self, uv_rect: np.ndarray, side: str) -> np.ndarray:
         """Rectified pixels of one camera → its raw (distorted) pixels; inverse of :meth:`rectify_points`."""

@@ -95,7 +95,11 @@ class NirSettings:
     gain: float = 400.0
     angle_exponent: float = 1.0
     background: float = 6.0
-    noise_sigma: float = 3.0
+    noise_sigma: float = 3.0  # read noise, grey levels
+    #: shot noise: variance added per grey level of light (1 / the sensor's electrons per grey level); 0: none
+    shot_noise: float = 0.0
+    #: background slope in grey levels per pixel along u and v, about the image centre (vignetting, ambient light)
+    background_slope: tuple[float, float] = (0.0, 0.0)
     optical_blur_px: float = 0.6
     saturation: float = 255.0
     colour: bool = False
@@ -110,16 +114,31 @@ def transform(pose: Pose, points: np.ndarray) -> np.ndarray:
     return np.asarray(points) @ pose[:3, :3].T + pose[:3, 3]
 
 
-def _converged_normalize(camera: Camera, uv: np.ndarray) -> np.ndarray:
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-15)
-    return cv2.undistortPoints(uv.reshape(-1, 1, 2), camera.K, camera.D, criteria=criteria).reshape(-1, 2)
+def _node_rays(camera: Camera, us: np.ndarray, vs: np.ndarray) -> np.ndarray:
+    """Converged normalised rays at a grid of pixel nodes, (len(vs), len(us), 2).
+
+    Undistorting a million nodes one by one costs seconds on a strong lens;
+    rays vary smoothly, so they are undistorted on a coarse grid, interpolated
+    (cubic) between, and that guess is converged by the camera's own Newton steps.
+    """
+    grid = np.stack(np.meshgrid(us, vs), axis=-1).reshape(-1, 2)
+    if len(us) < 16 or len(vs) < 16:
+        return camera.normalize(grid).reshape(len(vs), len(us), 2)
+    from scipy.interpolate import RectBivariateSpline
+
+    coarse_u = np.unique(np.append(us[::8], us[-1]))
+    coarse_v = np.unique(np.append(vs[::8], vs[-1]))
+    coarse = np.stack(np.meshgrid(coarse_u, coarse_v), axis=-1).reshape(-1, 2)
+    rays = camera.normalize(coarse).reshape(len(coarse_v), len(coarse_u), 2)
+    guess = np.stack([RectBivariateSpline(coarse_v, coarse_u, rays[..., k])(vs, us) for k in range(2)], axis=-1)
+    return camera.normalize(grid, initial=guess.reshape(-1, 2)).reshape(len(vs), len(us), 2)
 
 
 _RAY_TABLES: dict[tuple, RayTable] = {}
 
 
 def ray_table(camera: Camera, image_size: tuple[int, int]) -> RayTable:
-    """The camera's :class:`RayTable`, computed once per process (it takes ~0.2 s)."""
+    """The camera's :class:`RayTable`, computed once per process."""
     key = (camera.K.tobytes(), camera.D.tobytes(), tuple(image_size))
     if key not in _RAY_TABLES:
         _RAY_TABLES[key] = RayTable(camera, image_size)
@@ -134,9 +153,9 @@ class RayTable:
     def __init__(self, camera: Camera, image_size: tuple[int, int]) -> None:
         width, height = image_size
         m = self.MARGIN
-        us, vs = np.meshgrid(np.arange(-m, width + m, dtype=np.float64), np.arange(-m, height + m, dtype=np.float64))
-        rays = _converged_normalize(camera, np.stack([us.ravel(), vs.ravel()], axis=1))
-        self.table = rays.reshape(height + 2 * m, width + 2 * m, 2).astype(np.float32)
+        rays = _node_rays(camera, np.arange(-m, width + m, dtype=np.float64),
+                          np.arange(-m, height + m, dtype=np.float64))
+        self.table = rays.astype(np.float32)
         self.camera = camera
         self.size = image_size
 
@@ -302,19 +321,33 @@ class NirRenderer:
         rng = np.random.default_rng(rng_seed)
         channels = 3 if st.colour else 1
         out = []
+        background = self._background()
         for channel in range(channels):
-            plane = signal + np.float32(st.background)
+            plane = signal + background
             if layers is not None:
                 white, green = layers
                 # Visible light passes the (removed-filter) Bayer's green most: green-dominant in
                 # colour; a grey camera sums the channels as luma does.
                 green_weight = (0.3, 1.0, 0.3)[channel] if st.colour else 0.5
                 plane = plane + white + np.float32(green_weight) * green
-            if st.noise_sigma > 0:
+            if st.shot_noise > 0:
+                sigma = np.sqrt(np.float32(st.noise_sigma**2) + np.float32(st.shot_noise) * np.maximum(plane, 0.0))
+                plane = plane + sigma * rng.standard_normal(plane.shape, dtype=np.float32)
+            elif st.noise_sigma > 0:
                 plane = plane + np.float32(st.noise_sigma) * rng.standard_normal(plane.shape, dtype=np.float32)
             np.clip(plane + np.float32(0.5), 0, st.saturation, out=plane)
             out.append(plane.astype(np.uint8))
         return out[0] if channels == 1 else np.dstack(out)
+
+    def _background(self) -> np.ndarray | np.float32:
+        """The background level: a constant, or a plane through it at the image centre."""
+        st = self.settings
+        if st.background_slope == (0.0, 0.0):
+            return np.float32(st.background)
+        width, height = self.rig.image_size
+        u = (np.arange(width, dtype=np.float32) - (width - 1) / 2) * np.float32(st.background_slope[0])
+        v = (np.arange(height, dtype=np.float32) - (height - 1) / 2) * np.float32(st.background_slope[1])
+        return np.float32(st.background) + u[None, :] + v[:, None]
 
     def render_signal(self, scene: Scene, t: float, frame: int = 0) -> tuple[np.ndarray, np.ndarray]:
         """The noise-free, unsaturated float signal of both cameras (for tests and truth)."""

@@ -1,0 +1,549 @@
+"""A seeded, randomized family of scenes: any rig, any body, the whole working range.
+
+The paper's testbed is one rig (10 cm, rectified, mild distortion), one flat
+plate of 30 mm discs and 0.9-2.2 m. A user brings their own; every draw here is
+one such user:
+
+* **rig**: 640x480 to 1280x800, focal 250-900 px (at most a 120 degree field),
+  off-centre principal points, distortion k1 -0.35..+0.1 with k2 and tangential
+  terms (monotonic over the whole image, as a real lens is), baseline 5-15 cm,
+  toe-in and roll up to +-2 degrees;
+* **bodies**: one or two, 3-6 markers, flat or raised (non-planar), discs or
+  spheres of 10-40 mm, the body frame's origin up to 10 cm from the markers'
+  centroid and its axes turned at random; every body is asymmetric (no two
+  orderings of its markers share their distances within 1 cm) and the bodies
+  of a scene are told apart at that margin too;
+* **range**: from 0.4 m (or where the body still fits the image) out to where a
+  marker is 3 px wide (or its disparity 4 px), with brightness falling as 1/Z^2
+  from a camera exposed so that markers at the far end are dim (peak 18-50 grey
+  levels); read noise 1-4, shot noise in half the scenes, background 0-30 with
+  a gradient, optical blur 0.4-1.0 px, static glints in some scenes;
+* **motion**: ``hold`` (three held poses, jumps between them) or ``smooth``
+  (sums of sinusoids in position and rotation, exposure up to 4 ms: blur).
+
+:class:`GeneratedScene` offers what :func:`mmtrack.sim.record.render_frames`
+needs, with the rig it was drawn with. :func:`pose_cramer_rao` is the
+Cramér–Rao bound of a body's pose given the frame's images themselves (the
+Fisher information of every pixel, from the renderer's own noise-free signal).
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+from scipy.stats import norm
+
+from mmtrack.bodies import BodyModel, check_distinguishable
+from mmtrack.errors import InputFileError
+from mmtrack.rig import Camera, StereoRig
+from mmtrack.sim.render import NirRenderer, NirSettings, Scene, SceneBody, SimMarker
+
+IMAGE_SIZES = ((640, 480), (752, 480), (800, 600), (1024, 768), (1280, 720), (1280, 800))
+MAX_FIELD_OF_VIEW = np.deg2rad(120.0)
+FPS_CHOICES = (30.0, 50.0, 60.0, 90.0, 120.0)
+#: two orderings of a body's markers (or two bodies) must differ by this much in some distance
+ASYMMETRY = 0.010
+#: the far end of the range: a marker this many pixels wide...
+MIN_MARKER_PX = 3.0
+#: ...or this disparity, whichever comes first
+MIN_DISPARITY_PX = 4.0
+MIN_DISTANCE = 0.4
+#: markers stay this far inside the image (pixels beyond their radius)
+IMAGE_MARGIN_PX = 4.0
+
+
+def _rotation(rotvec: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64).reshape(3, 1))[0]
+
+
+def _random_rotation(rng: np.random.Generator) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+# --------------------------------------------------------------------------
+# rigs
+# --------------------------------------------------------------------------
+def _corner_radius(K: np.ndarray, size: tuple[int, int]) -> float:
+    """Largest normalised (distorted) radius over the image corners."""
+    width, height = size
+    corners = np.array([[0, 0], [width - 1, 0], [0, height - 1], [width - 1, height - 1]], dtype=np.float64)
+    xy = (corners - K[:2, 2]) / np.diag(K)[:2]
+    return float(np.linalg.norm(xy, axis=1).max())
+
+
+def _lens_is_sane(K: np.ndarray, D: np.ndarray, size: tuple[int, int]) -> bool:
+    """Radial mapping monotonic out past the image corners, and undistortion converging there."""
+    k1, k2, p1, p2, k3 = D
+    r = np.linspace(0.0, 3.0, 3001)
+    distorted = r * (1 + k1 * r**2 + k2 * r**4 + k3 * r**6)
+    slope = np.diff(distorted)
+    reach = _corner_radius(K, size) * 1.05
+    rising = np.flatnonzero(slope <= 0)
+    if len(rising) and distorted[rising[0]] <= reach:
+        return False  # the lens folds back before the image corner
+    if distorted[-1] < reach:
+        return False
+    camera = Camera(K, D)
+    width, height = size
+    grid = np.array([[u, v] for u in (0, width / 2, width - 1) for v in (0, height / 2, height - 1)], dtype=np.float64)
+    back = camera.project(np.hstack([camera.normalize(grid), np.ones((len(grid), 1))]))
+    return bool(np.abs(back - grid).max() < 1e-4)
+
+
+def _random_lens(rng: np.random.Generator, size: tuple[int, int], focal: float) -> tuple[np.ndarray, np.ndarray]:
+    width, height = size
+    for _ in range(200):
+        fx = focal * (1 + rng.normal(0, 0.01))
+        fy = fx * (1 + rng.normal(0, 0.003))
+        cx = (width - 1) / 2 + rng.uniform(-0.06, 0.06) * width
+        cy = (height - 1) / 2 + rng.uniform(-0.06, 0.06) * height
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        k1 = rng.uniform(-0.35, 0.10)
+        k2 = rng.uniform(0.2, 0.9) * k1**2 if k1 < 0 else rng.uniform(-0.02, 0.02)
+        D = np.array([k1, k2, rng.uniform(-0.002, 0.002), rng.uniform(-0.002, 0.002), 0.0])
+        if _lens_is_sane(K, D, size):
+            return K, D
+    raise RuntimeError("no sane lens drawn")  # pragma: no cover - 200 draws never all fail
+
+
+def random_rig(rng: np.random.Generator) -> StereoRig:
+    """A stereo pair from the ranges in the module docstring."""
+    size = IMAGE_SIZES[rng.integers(len(IMAGE_SIZES))]
+    min_focal = max(250.0, 0.5 * size[0] / np.tan(MAX_FIELD_OF_VIEW / 2))
+    focal = rng.uniform(min_focal, max(900.0, min_focal + 50.0))
+    K_left, D_left = _random_lens(rng, size, focal)
+    while True:
+        K_right, D_right = K_left.copy(), D_left.copy()
+        K_right[0, 0] *= 1 + rng.normal(0, 0.015)
+        K_right[1, 1] = K_right[0, 0] * (1 + rng.normal(0, 0.003))
+        K_right[:2, 2] += rng.uniform(-8, 8, 2)
+        D_right[:2] *= 1 + rng.normal(0, 0.08, 2)
+        D_right[2:4] = rng.uniform(-0.002, 0.002, 2)
+        if _lens_is_sane(K_right, D_right, size):
+            break
+    baseline = rng.uniform(0.05, 0.15)
+    toe_in, roll, pitch = np.deg2rad(rng.uniform(-2, 2)), np.deg2rad(rng.uniform(-2, 2)), np.deg2rad(rng.normal(0, 0.3))
+    R = _rotation([pitch, toe_in, roll])
+    right_centre = np.array([baseline, rng.normal(0, 0.002), rng.normal(0, 0.003)])
+    return StereoRig(size, Camera(K_left, D_left), Camera(K_right, D_right), R, -R @ right_centre,
+                     source="generated")
+
+
+# --------------------------------------------------------------------------
+# bodies
+# --------------------------------------------------------------------------
+def self_ambiguity(markers: np.ndarray) -> float:
+    """The smallest, over every other ordering of the markers, of the largest change of a pairwise distance.
+
+    Zero for a body with a symmetry (an isosceles triangle, a square): no
+    distance-based identification can tell its markers apart.
+    """
+    distances = np.linalg.norm(markers[:, None] - markers[None], axis=2)
+    n = len(markers)
+    best = np.inf
+    for order in itertools.permutations(range(n)):
+        if order == tuple(range(n)):
+            continue
+        change = np.abs(distances[np.ix_(order, order)] - distances).max()
+        best = min(best, float(change))
+    return best
+
+
+def random_body(rng: np.random.Generator, name: str, body_id: int,
+                others: list[BodyModel] | None = None) -> BodyModel:
+    """An asymmetric body of 3-6 markers, distinguishable from ``others`` by :data:`ASYMMETRY`."""
+    others = others or []
+    for _ in range(2000):
+        count = int(rng.integers(3, 7))
+        kind = "sphere" if rng.random() < 0.3 else "disc"
+        diameter = rng.uniform(0.010, 0.040)
+        separation = max(2.5 * diameter, 0.02)
+        smallest = max(0.07, 1.6 * separation * np.sqrt(count))
+        extent = rng.uniform(smallest, max(0.36, smallest + 0.05))
+        layout = np.zeros((count, 3))
+        layout[:, :2] = rng.uniform(-extent / 2, extent / 2, (count, 2))
+        if rng.random() < 0.5:  # raised markers, on posts towards the cameras (-z)
+            layout[:, 2] = -rng.uniform(0.0, 0.06, count)
+            layout[rng.integers(count), 2] = 0.0
+        centred = layout - layout.mean(axis=0)
+        singular = np.linalg.svd(centred, compute_uv=False)
+        if singular[1] < 0.25 * singular[0]:
+            continue  # nearly collinear: a poorly conditioned pose
+        gaps = np.linalg.norm(layout[:, None] - layout[None], axis=2) + np.eye(count)
+        if gaps.min() < separation or self_ambiguity(layout) < ASYMMETRY:
+            continue
+        frame = _random_rotation(rng)
+        origin = rng.normal(size=3)
+        origin *= rng.uniform(0.02, 0.10) / np.linalg.norm(origin)
+        markers = centred @ frame.T + origin
+        body = BodyModel(name=name, id=body_id, markers=markers, marker_diameter=float(diameter), marker_type=kind,
+                         normal=tuple(float(v) for v in frame @ np.array([0.0, 0.0, -1.0])))
+        try:
+            check_distinguishable([*others, body], ASYMMETRY)
+        except InputFileError:
+            continue
+        return body
+    raise RuntimeError("no body drawn")  # pragma: no cover
+
+
+# --------------------------------------------------------------------------
+# poses
+# --------------------------------------------------------------------------
+def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a to unit vector b."""
+    axis = np.cross(a, b)
+    sine, cosine = float(np.linalg.norm(axis)), float(a @ b)
+    if sine > 1e-9:
+        return _rotation(axis / sine * np.arctan2(sine, cosine))
+    if cosine > 0:
+        return np.eye(3)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    perpendicular = np.cross(a, helper)
+    return _rotation(perpendicular / np.linalg.norm(perpendicular) * np.pi)
+
+
+def _facing_rotation(rng: np.random.Generator, body: BodyModel, sight: np.ndarray, max_tilt: float) -> np.ndarray:
+    """A rotation turning the body's marker normal towards the camera, tilted by at most ``max_tilt``."""
+    target = -sight / np.linalg.norm(sight)
+    align = _rotation_between(np.asarray(body.normal), target)
+    spin = _rotation(target * rng.uniform(-np.pi, np.pi))
+    tilt_axis = np.cross(target, rng.normal(size=3))
+    tilt = _rotation(tilt_axis / np.linalg.norm(tilt_axis) * rng.uniform(0, max_tilt))
+    return tilt @ spin @ align
+
+
+@dataclass(frozen=True)
+class Visibility:
+    """Which markers of a body an ideal pair of cameras sees at a pose."""
+
+    left: np.ndarray  # (M,) bool
+    right: np.ndarray
+
+    @property
+    def both(self) -> int:
+        return int(np.sum(self.left & self.right))
+
+
+def marker_visibility(rig: StereoRig, body: BodyModel, T: np.ndarray, margin_px: float = IMAGE_MARGIN_PX,
+                      min_facing: float = 0.15) -> Visibility:
+    """Markers inside each image (with their radius and a margin) and facing it (discs)."""
+    R, t = T[:3, :3], T[:3, 3]
+    centres = body.markers @ R.T + t
+    normal = R @ np.asarray(body.normal)
+    out = []
+    for camera, points, n in ((rig.left, centres, normal), (rig.right, rig.to_right_frame(centres), rig.R @ normal)):
+        ahead = points[:, 2] > 0.05
+        uv = camera.project(points)
+        radius_px = camera.focal * body.marker_diameter / 2 / np.maximum(points[:, 2], 1e-6)
+        width, height = rig.image_size
+        inside = ((uv[:, 0] >= radius_px + margin_px) & (uv[:, 0] <= width - 1 - radius_px - margin_px)
+                  & (uv[:, 1] >= radius_px + margin_px) & (uv[:, 1] <= height - 1 - radius_px - margin_px))
+        if body.marker_type == "disc":
+            facing = -(points @ n) / np.linalg.norm(points, axis=1) >= min_facing
+        else:
+            facing = np.ones(len(points), dtype=bool)
+        out.append(ahead & inside & facing)
+    return Visibility(*out)
+
+
+def working_range(rig: StereoRig, body: BodyModel) -> tuple[float, float]:
+    """(near, far): where the body still fits half the image, and where a marker is 3 px wide (or d = 4 px)."""
+    focal = min(rig.left.focal, rig.right.focal)
+    span = 2 * np.linalg.norm(body.markers - body.markers.mean(axis=0), axis=1).max() + body.marker_diameter
+    near = max(MIN_DISTANCE, focal * span / (0.5 * min(rig.image_size)))
+    far = min(focal * body.marker_diameter / MIN_MARKER_PX, focal * rig.baseline / MIN_DISPARITY_PX)
+    return near, far
+
+
+def _place(rng: np.random.Generator, rig: StereoRig, body: BodyModel, distance: float, max_tilt: float,
+           region: tuple[float, float, float, float] = (0.2, 0.8, 0.2, 0.8)) -> np.ndarray | None:
+    """T_left_body with the markers' centroid at ``distance`` inside an image region, every marker seen."""
+    width, height = rig.image_size
+    for _ in range(60):
+        uv = np.array([[rng.uniform(region[0], region[1]) * width, rng.uniform(region[2], region[3]) * height]])
+        ray = np.append(rig.left.normalize(uv)[0], 1.0)
+        centre = ray * distance
+        R = _facing_rotation(rng, body, centre, max_tilt)
+        T = _pose(R, centre - R @ body.markers.mean(axis=0))
+        seen = marker_visibility(rig, body, T, margin_px=IMAGE_MARGIN_PX + 6)
+        if seen.both == len(body):
+            return T
+    return None
+
+
+# --------------------------------------------------------------------------
+# scenes
+# --------------------------------------------------------------------------
+@dataclass
+class GeneratedScene:
+    """One generated sequence: rig, bodies, their motion and the cameras' settings.
+
+    Offers what :func:`mmtrack.sim.record.render_frames` needs (``scene()``,
+    ``body_pose``, ``nir_settings()``, ``times``, ``frames``, ``bodies``).
+    """
+
+    name: str
+    description: str
+    seed: int
+    rig: StereoRig
+    bodies: list[BodyModel]
+    poses: dict[str, Callable[[float], np.ndarray]]
+    settings: NirSettings
+    fps: float
+    frames: int
+    kind: str  # "hold" or "smooth"
+    glints: list[SimMarker] = field(default_factory=list)
+    #: frame index -> True at the first frame of each new held pose
+    jumps: set[int] = field(default_factory=set)
+    parameters: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def times(self) -> np.ndarray:
+        return np.arange(self.frames) / self.fps
+
+    def body_pose(self, name: str, t: float) -> np.ndarray:
+        return self.poses[name](t)
+
+    def nir_settings(self) -> NirSettings:
+        return self.settings
+
+    def scene_bodies(self, poses: dict[str, Callable[[float], np.ndarray]] | None = None) -> list[SceneBody]:
+        poses = poses or self.poses
+        out = []
+        for body in self.bodies:
+            markers = [SimMarker(tuple(m), body.marker_diameter / 2, kind=body.marker_type, normal=tuple(body.normal),
+                                 reflectivity=float(self.parameters.get(f"reflectivity_{body.name}_{i}", 1.0)))
+                       for i, m in enumerate(body.markers)]
+            out.append(SceneBody(body.name, markers, poses[body.name]))
+        return out
+
+    def scene(self) -> Scene:
+        bodies = self.scene_bodies()
+        if self.glints:
+            bodies.append(SceneBody("glints", self.glints, lambda t: np.eye(4)))
+        return Scene(bodies)
+
+    def visibility(self, name: str, t: float) -> Visibility:
+        body = next(b for b in self.bodies if b.name == name)
+        return marker_visibility(self.rig, body, self.poses[name](t))
+
+
+def _hold_motion(rng: np.random.Generator, rig: StereoRig, bodies: list[BodyModel], ranges: list[tuple[float, float]],
+                 frames: int, fps: float, holds: int = 3) -> tuple[dict[str, Callable], set[int]]:
+    """Piecewise-constant poses: ``holds`` held poses per body, jumps between frames."""
+    length = frames // holds
+    starts = [k * length for k in range(holds)]
+    poses = {}
+    regions = _regions(len(bodies))
+    for body, (near, far), region in zip(bodies, ranges, regions, strict=True):
+        held = []
+        for _ in range(holds):
+            T = None
+            while T is None:
+                T = _place(rng, rig, body, float(np.exp(rng.uniform(np.log(near), np.log(far)))),
+                           _max_tilt(body), region)
+            held.append(T)
+        boundaries = np.array(starts[1:]) - 0.5  # jumps half-way between frames
+
+        def pose_at(t: float, held=held, boundaries=boundaries) -> np.ndarray:
+            return held[int(np.searchsorted(boundaries, t * fps))]
+
+        poses[body.name] = pose_at
+    return poses, set(starts[1:])
+
+
+def _max_tilt(body: BodyModel) -> float:
+    return np.deg2rad(50.0 if body.marker_type == "disc" else 60.0)
+
+
+def _regions(count: int) -> list[tuple[float, float, float, float]]:
+    """Image regions for the bodies' centroids: the middle for one, the two halves for two."""
+    if count == 1:
+        return [(0.25, 0.75, 0.25, 0.75)]
+    return [(0.2, 0.4, 0.25, 0.75), (0.6, 0.8, 0.25, 0.75)]
+
+
+def _smooth_motion(rng: np.random.Generator, rig: StereoRig, bodies: list[BodyModel],
+                   ranges: list[tuple[float, float]], frames: int, fps: float) -> dict[str, Callable]:
+    """Sums of two sinusoids per axis about a random nominal pose, kept in view over the whole sequence."""
+    duration = frames / fps
+    poses = {}
+    regions = _regions(len(bodies))
+    for body, (near, far), region in zip(bodies, ranges, regions, strict=True):
+        for _attempt in range(100):
+            distance = float(np.exp(rng.uniform(np.log(near), np.log(far))))
+            base = None
+            while base is None:
+                base = _place(rng, rig, body, distance, 0.6 * _max_tilt(body), region)
+            field_m = distance * min(rig.image_size) / (2 * rig.left.focal)  # half the view's width at the body
+            amplitude = rng.uniform(0.05, 0.25) * field_m * rng.uniform(0.3, 1.0, (2, 3))
+            amplitude[:, 2] *= distance / max(field_m, 1e-9) * 0.3
+            frequency = rng.uniform(0.2, 0.8, (2, 3))
+            phase = rng.uniform(0, 2 * np.pi, (2, 3))
+            spin = rng.uniform(0.05, 0.3) * rng.uniform(0.3, 1.0, (2, 3))
+            spin_frequency = rng.uniform(0.2, 0.8, (2, 3))
+            spin_phase = rng.uniform(0, 2 * np.pi, (2, 3))
+            R0, t0 = base[:3, :3], base[:3, 3]
+            centroid = R0 @ body.markers.mean(axis=0) + t0
+
+            def pose_at(t: float, R0=R0, centroid=centroid, a=amplitude, f=frequency, p=phase, s=spin,
+                        g=spin_frequency, q=spin_phase, body=body) -> np.ndarray:
+                offset = np.sum(a * (np.sin(2 * np.pi * f * t + p) - np.sin(p)), axis=0)
+                rotvec = np.sum(s * (np.sin(2 * np.pi * g * t + q) - np.sin(q)), axis=0)
+                R = _rotation(rotvec) @ R0
+                return _pose(R, centroid + offset - R @ body.markers.mean(axis=0))
+
+            samples = np.linspace(0, duration, 25)
+            if all(marker_visibility(rig, body, pose_at(float(t))).both == len(body) for t in samples):
+                poses[body.name] = pose_at
+                break
+        else:  # pragma: no cover - 100 attempts always find a path in view
+            raise RuntimeError("no smooth path in view")
+    return poses
+
+
+def generate_scene(seed: int, frames: int = 30, kind: str | None = None, bodies: int | None = None) -> GeneratedScene:
+    """The scene of one seed: rig, bodies, range, motion, camera settings (see the module docstring)."""
+    rng = np.random.default_rng(np.random.SeedSequence([seed, 9001]))
+    rig = random_rig(rng)
+    count = bodies if bodies is not None else (2 if rng.random() < 0.3 else 1)
+    models: list[BodyModel] = []
+    ranges: list[tuple[float, float]] = []
+    while len(models) < count:
+        body = random_body(rng, f"body{len(models) + 1}", len(models) + 1, models)
+        near, far = working_range(rig, body)
+        if near < 0.85 * far:
+            models.append(body)
+            ranges.append((near, far))
+    if count == 2:  # side by side at one depth range: the overlap of the two
+        common = (max(r[0] for r in ranges), min(r[1] for r in ranges))
+        if common[0] >= 0.85 * common[1]:
+            return generate_scene(seed + 100_000, frames, kind, bodies)
+        ranges = [common, common]
+    kind = kind or ("hold" if rng.random() < 0.5 else "smooth")
+    fps = float(FPS_CHOICES[rng.integers(len(FPS_CHOICES))])
+    jumps: set[int] = set()
+    if kind == "hold":
+        poses, jumps = _hold_motion(rng, rig, models, ranges, frames, fps)
+    else:
+        poses = _smooth_motion(rng, rig, models, ranges, frames, fps)
+    far = max(r[1] for r in ranges)
+    far_peak = rng.uniform(18.0, 50.0)
+    # a head-on marker's peak is about gain / Z^2 for a blob several pixels wide; a 3 px one loses ~30 % to the
+    # optics, which the dim end of the range is meant to include
+    settings = NirSettings(
+        exposure=500e-6 if kind == "hold" else float(rng.uniform(0.5e-3, 4e-3)),
+        gain=float(far_peak * far**2 / 0.7),
+        background=float(rng.uniform(0.0, 30.0)),
+        noise_sigma=float(rng.uniform(1.0, 4.0)),
+        shot_noise=float(rng.uniform(0.1, 0.5)) if rng.random() < 0.5 else 0.0,
+        background_slope=(float(rng.normal(0, 0.01)), float(rng.normal(0, 0.01))),
+        optical_blur_px=float(rng.uniform(0.4, 1.0)),
+        supersample=4,
+    )
+    parameters = {"far_peak": far_peak, "far": far}
+    for body in models:
+        for i in range(len(body)):
+            parameters[f"reflectivity_{body.name}_{i}"] = float(rng.uniform(0.8, 1.0))
+    glints = []
+    if rng.random() < 0.3:
+        reference = poses[models[0].name](0.0)
+        centre = reference[:3, :3] @ models[0].markers.mean(axis=0) + reference[:3, 3]
+        for _ in range(int(rng.integers(1, 4))):
+            spot = centre + rng.uniform(-0.3, 0.3, 3) * np.array([1.0, 1.0, 0.5]) * centre[2]
+            glints.append(SimMarker(tuple(spot), 0.0015, kind="sphere", reflectivity=float(rng.uniform(2.0, 6.0))))
+    description = (f"{kind}, {len(models)} bod{'y' if len(models) == 1 else 'ies'} "
+                   f"({', '.join(f'{len(b)} {b.marker_type}s of {1e3 * b.marker_diameter:.0f} mm' for b in models)}), "
+                   f"{ranges[0][0]:.2f}-{ranges[0][1]:.2f} m, rig {rig.image_size[0]}x{rig.image_size[1]} "
+                   f"f {rig.left.focal:.0f} px b {100 * rig.baseline:.1f} cm k1 {rig.left.D[0]:+.2f}, {fps:.0f} fps")
+    return GeneratedScene(name=f"gen-{seed:04d}", description=description, seed=seed, rig=rig, bodies=models,
+                          poses=poses, settings=settings, fps=fps, frames=frames, kind=kind, glints=glints,
+                          jumps=jumps, parameters=parameters)
+
+
+def generate_scenes(count: int, frames: int = 30, first_seed: int = 0) -> Iterator[GeneratedScene]:
+    for seed in range(first_seed, first_seed + count):
+        yield generate_scene(seed, frames)
+
+
+# --------------------------------------------------------------------------
+# the Cramér–Rao bound of a pose, from the images
+# --------------------------------------------------------------------------
+def pixel_information_weight(mean: np.ndarray, settings: NirSettings) -> np.ndarray:
+    """Per pixel ``1 / variance`` of the grey level, times the share of information saturation leaves.
+
+    Variance: read noise, shot noise and quantisation (1/12). A pixel clipped
+    at full scale is a censored observation: its Fisher information about the
+    mean is ``(1/s^2) [Phi(z) - z phi(z) + phi(z)^2 / (1 - Phi(z))]`` with
+    ``z = (full scale - mean) / s`` (the Tobit model), which falls to zero once
+    the pixel is always saturated.
+    """
+    variance = settings.noise_sigma**2 + settings.shot_noise * np.maximum(mean, 0.0) + 1.0 / 12.0
+    sigma = np.sqrt(variance)
+    z = (settings.saturation - 0.5 - mean) / sigma
+    tail = norm.sf(z)
+    share = norm.cdf(z) - z * norm.pdf(z) + np.where(tail > 1e-300, norm.pdf(z) ** 2 / np.maximum(tail, 1e-300), 0.0)
+    return np.clip(share, 0.0, 1.0) / variance
+
+
+def pose_cramer_rao(scene: GeneratedScene, name: str, t: float, step: float = 2e-5) -> np.ndarray:
+    """(6, 6) Cramér–Rao bound of one body's pose at time t, order (x, y, z, rot_x, rot_y, rot_z), left frame.
+
+    ``F = sum_pixels (d mu / d xi)(d mu / d xi)^T w`` over both images, with
+    ``mu`` the renderer's noise-free expected grey level (the same optics,
+    motion blur and radiometry as the frames), ``xi`` a left perturbation of
+    ``T_left_body`` and ``w`` :func:`pixel_information_weight`. Derivatives are
+    central differences of the rendered signal. The bound assumes the image
+    model known (markers' size and brightness); those are nearly orthogonal to
+    the pose for symmetric blobs, so estimating them costs little.
+    """
+    renderer = NirRenderer(scene.rig, scene.settings)
+    background = renderer._background()
+    base_pose = scene.poses[name]
+    only = [b for b in scene.scene_bodies() if b.name == name]
+
+    def signal(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        rotate = _rotation(delta[3:])
+
+        def moved(tk: float) -> np.ndarray:
+            # the contract's perturbation: t + dt, exp(dtheta) R (the same over the exposure)
+            T = base_pose(tk).copy()
+            T[:3, :3] = rotate @ T[:3, :3]
+            T[:3, 3] += delta[:3]
+            return T
+
+        return renderer.render_signal(Scene([SceneBody(b.name, b.markers, moved) for b in only]), t)
+
+    mean_left, mean_right = signal(np.zeros(6))
+    weights = [pixel_information_weight(mean + background, scene.settings) for mean in (mean_left, mean_right)]
+    body = next(b for b in scene.bodies if b.name == name)
+    # a rotation about the body's origin moves its markers by dtheta times their distance from it
+    lever = max(float(np.linalg.norm(body.markers, axis=1).max()), 0.02)
+    derivatives: list[list[np.ndarray]] = [[], []]
+    for axis in range(6):
+        delta = np.zeros(6)
+        delta[axis] = step if axis < 3 else step / lever
+        plus, minus = signal(delta), signal(-delta)
+        for side in range(2):
+            derivatives[side].append((plus[side].astype(np.float64) - minus[side]) / (2 * delta[axis]))
+    information = np.zeros((6, 6))
+    for side in range(2):
+        stacked = np.stack([d.ravel() for d in derivatives[side]])
+        weighted = stacked * weights[side].ravel()
+        information += weighted @ stacked.T
+    return np.linalg.inv(information)
