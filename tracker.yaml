@@ -3,11 +3,12 @@
 # Unknown keys, wrong types and out-of-range values are refused with a message naming the key.
 
 detection:                      # frame -> blobs (mmtrack/detect.py)
-  method: centroid              # centroid: background-subtracted intensity-weighted centroid (sub-pixel, unbiased)
+  method: fit                   # fit: weighted fit of a blurred-disc model per blob (at the noise limit)
+                                # centroid: plain floor-subtracted centroid of the pixels above the threshold
                                 # paper: threshold -> Canny -> outer contours -> ellipse fit, as the paper
   threshold: auto               # auto: background + max(threshold_sigmas * noise, min_contrast); or a grey level
   threshold_sigmas: 6.0
-  min_contrast: 14.0            # grey levels above the background, at least
+  min_contrast: 8.0             # grey levels above the background, at least
   min_area: 2                   # pixels above the threshold
   max_area: 5000                # larger blobs (the sun, a lamp) are not markers
   max_elongation: 4.0           # sqrt of the second-moment ratio; motion blur elongates markers a little
@@ -17,8 +18,10 @@ detection:                      # frame -> blobs (mmtrack/detect.py)
   green_ratio: 1.25
   canny_low: 50.0               # paper method only
   canny_high: 150.0
-  sigma_floor_px: 0.01          # added to each blob's noise-propagated centroid sigma (pixel locking)...
-  saturated_floor_px: 0.015     # ...or this for a blob with saturated pixels
+  psf_sigma_px: 0.7             # fit: the optics' blur the model expects (Gaussian sigma, px); a loose prior
+  fit_margin_px: 3              # fit: background pixels around each blob's box
+  sigma_floor_px: 0.002         # added to each blob's sigma: the sampled disc is not exactly the model...
+  saturated_floor_px: 0.003     # ...or this for a blob with saturated pixels
 
 matching:                       # blobs L, R -> stereo pairs (mmtrack/match.py)
   method: epipolar              # epipolar: rig geometry + global assignment; paper: the paper's Algorithm 1

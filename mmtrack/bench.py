@@ -203,3 +203,175 @@ def run_cramer_rao(seed: int = 11) -> list[str]:
         ratio = " ".join(f"{v:4.2f}" for v in rms / bound)
         lines.append(f"  {name:<22s} found {len(errors):2d}/60  centroid sigma {sigma:.4f} px  ratio {ratio}")
     return lines
+
+
+# --------------------------------------------------------------------------
+# detection at the noise limit
+# --------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BlobCell:
+    """One cell of the detection grid: a synthetic blob and its camera."""
+
+    diameter: float  # px, the disc's
+    contrast: float  # peak grey levels over the background
+    read_noise: float
+    background: float
+    slope: tuple[float, float]  # background gradient, grey levels per px
+    blur: tuple[float, float]  # motion over the exposure, px
+    shot_noise: float
+    psf_sigma: float
+
+    @property
+    def in_target(self) -> bool:
+        """The issue's target region: blobs >= 2.5 px wide with a contrast of at least 10 noise sigmas."""
+        return self.diameter >= 2.5 and self.contrast >= 10 * self.read_noise
+
+    def label(self) -> str:
+        return (f"d {self.diameter:5.1f} px  contrast {self.contrast:5.0f}  noise {self.read_noise:3.1f}"
+                f"{' +shot' if self.shot_noise else '      '}  bg {self.background:4.0f}  "
+                f"blur {np.hypot(*self.blur):4.1f}  psf {self.psf_sigma:.2f}")
+
+
+def detection_cells(count: int, seed: int = 5) -> list[BlobCell]:
+    """A seeded sample of the grid: contrast 20-250, diameters 2-20 px, read noise 1-5, background 0-80, blur."""
+    rng = np.random.default_rng(seed)
+    cells = []
+    for _ in range(count):
+        diameter = float(np.exp(rng.uniform(np.log(2.0), np.log(20.0))))
+        blur_length = rng.uniform(0.0, diameter) if rng.random() < 0.4 else 0.0
+        angle = rng.uniform(0, np.pi)
+        cells.append(BlobCell(
+            diameter=diameter, contrast=float(np.exp(rng.uniform(np.log(20.0), np.log(250.0)))),
+            read_noise=float(rng.uniform(1.0, 5.0)), background=float(rng.uniform(0.0, 80.0)),
+            slope=(float(rng.normal(0, 0.03)), float(rng.normal(0, 0.03))),
+            blur=(float(blur_length * np.cos(angle)), float(blur_length * np.sin(angle))),
+            shot_noise=float(rng.uniform(0.1, 0.5)) if rng.random() < 0.4 else 0.0,
+            psf_sigma=float(rng.uniform(0.4, 1.0))))
+    return cells
+
+
+def plain_centroid(image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The reference: a plain floor-subtracted centroid (threshold ~11 sigma, floor 3 sigma above the background).
+
+    What a practitioner writes first: one global threshold well clear of the
+    noise, and the background plus a floor taken off before weighting.
+    """
+    from mmtrack.detect import background_and_noise
+
+    background, noise = background_and_noise(image)
+    peak = float(image.max()) - background
+    floor = background + 3 * noise
+    level = background + max(3 * noise, min(11 * noise, 0.5 * peak))
+    count, labels = cv2.connectedComponents((image > level).astype(np.uint8))
+    centres = []
+    for label in range(1, count):
+        v, u = np.nonzero(labels == label)
+        w = image[v, u].astype(np.float64) - floor
+        w = np.maximum(w, 0.0)
+        if w.sum() > 0:
+            centres.append([(u * w).sum() / w.sum(), (v * w).sum() / w.sum()])
+    return np.array(centres).reshape(-1, 2), np.zeros(len(centres))
+
+
+@dataclass
+class CellResult:
+    cell: BlobCell
+    crb: float  # px per axis
+    scatter: dict[str, float]
+    bias: dict[str, float]
+    sigma_ratio: dict[str, float]
+    found: dict[str, float]
+
+
+def measure_cell(cell: BlobCell, rng: np.random.Generator, positions: int = 4, realisations: int = 30) -> CellResult:
+    """Scatter (per-position std), bias (per-position mean error) and reported sigma of each method in one cell."""
+    from mmtrack.detect import BlobDetector, DetectorConfig
+    from mmtrack.sim.cramer_rao import blob_cramer_rao, expose
+
+    # the blob in a 240 x 240 frame: a detector reads its background and noise off a frame, not a crop
+    side = 240
+    yy, xx = np.mgrid[0:side, 0:side]
+    background = cell.background + cell.slope[0] * (xx - side / 2) + cell.slope[1] * (yy - side / 2)
+    methods: dict[str, Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]] = {}
+    for name in ("fit", "centroid"):
+        detector = BlobDetector(DetectorConfig(method=name))
+        methods[name] = lambda image, d=detector: (lambda b: (b.uv, b.sigma))(d.detect(image))
+    methods["plain"] = plain_centroid
+    per: dict[str, list] = {name: [] for name in methods}
+    bounds = []
+    for _ in range(positions):
+        centre = (side / 2 + rng.uniform(-0.5, 0.5), side / 2 + rng.uniform(-0.5, 0.5))
+        bound, mean = blob_cramer_rao((side, side), centre, cell.diameter, cell.psf_sigma, cell.contrast, background,
+                                      cell.read_noise, cell.shot_noise, cell.blur)
+        bounds.append(np.trace(bound) / 2)
+        images = [expose(mean, cell.read_noise, cell.shot_noise, rng) for _ in range(realisations)]
+        for name, method in methods.items():
+            errors, sigmas = [], []
+            for image in images:
+                uv, sigma = method(image)
+                if len(uv) == 0:
+                    continue
+                nearest = int(np.argmin(np.linalg.norm(uv - centre, axis=1)))
+                if np.linalg.norm(uv[nearest] - centre) < 2.0:
+                    errors.append(uv[nearest] - centre)
+                    sigmas.append(sigma[nearest])
+            per[name].append((np.array(errors).reshape(-1, 2), np.array(sigmas)))
+    crb = float(np.sqrt(np.mean(bounds)))
+    scatter, bias, sigma_ratio, found = {}, {}, {}, {}
+    for name, runs in per.items():
+        variances = [e.var(axis=0).mean() for e, _ in runs if len(e) > 3]
+        means = [np.mean(e.mean(axis=0) ** 2) for e, _ in runs if len(e) > 3]
+        scatter[name] = float(np.sqrt(np.mean(variances))) if variances else float("nan")
+        bias[name] = float(np.sqrt(np.mean(means))) if means else float("nan")
+        reported = np.concatenate([s for _, s in runs]) if runs else np.zeros(0)
+        sigma_ratio[name] = float(np.sqrt(np.mean(reported**2)) / scatter[name]) if len(reported) else float("nan")
+        found[name] = float(sum(len(e) for e, _ in runs) / (positions * realisations))
+    return CellResult(cell, crb, scatter, bias, sigma_ratio, found)
+
+
+def detection_timing(frames: int = 60) -> list[str]:
+    """Median time to detect one 640x480 image of the occlusion scenario (one core), per method."""
+    from mmtrack.detect import BlobDetector, DetectorConfig
+
+    scenario = get_scenario("occlusion")
+    images = [f.left for f in render_frames(scenario, paper_rig(), seed=1, frames=frames)]
+    lines = []
+    for name in ("fit", "centroid", "paper"):
+        detector = BlobDetector(DetectorConfig(method=name))
+        detector.detect(images[0])
+        ms = 1e3 * np.array([_times(lambda image=image, d=detector: d.detect(image), 1)[0] for image in images])
+        lines.append(StageTiming(f"detect one 640x480 image ({name})", ms).line())
+    return lines
+
+
+def run_detection(cells: int = 150, seed: int = 5) -> list[str]:
+    """The detection grid: scatter / CRB, bias and reported sigma / scatter per cell, then the summary."""
+    lines = [f"detection at the noise limit: {cells} cells of a seeded grid (contrast 20-250, diameter 2-20 px, "
+             f"read noise 1-5, background 0-80 with a gradient, motion blur, shot noise), 4 positions x 30 frames",
+             f"  {pin_to_one_core()}",
+             "  per cell: the Cramer-Rao bound per axis, then for the fit, our centroid and a plain floor-subtracted "
+             "centroid: scatter/CRB; for the fit its bias and reported sigma / scatter"]
+    rng = np.random.default_rng(seed)
+    results = [measure_cell(cell, rng) for cell in detection_cells(cells, seed)]
+    for r in sorted(results, key=lambda r: (r.cell.diameter, r.cell.contrast)):
+        lines.append(f"  {r.cell.label()}  CRB {r.crb:.4f}  fit {r.scatter['fit'] / r.crb:5.2f}  "
+                     f"centroid {r.scatter['centroid'] / r.crb:5.2f}  plain {r.scatter['plain'] / r.crb:5.2f}  |  "
+                     f"fit bias {r.bias['fit']:.4f}  sigma/scatter {r.sigma_ratio['fit']:4.2f}  "
+                     f"found {100 * r.found['fit']:3.0f}%{'' if r.cell.in_target else '  (outside the target region)'}")
+    target = [r for r in results if r.cell.in_target and r.found["fit"] > 0.9]
+    efficiency = np.array([r.scatter["fit"] / r.crb for r in target])
+    ratio = np.array([r.sigma_ratio["fit"] for r in target])
+    worse = sum(1 for r in target if r.scatter["fit"] > r.scatter["plain"])
+    blurred = np.array([np.hypot(*r.cell.blur) > 0 for r in target])
+    lines.append(f"  target region (>= 2.5 px wide, contrast >= 10 sigma): {len(target)} cells")
+    for label, mask in (("all", np.ones(len(target), bool)), ("no motion blur", ~blurred), ("motion blur", blurred)):
+        if mask.any():
+            lines.append(f"    {label:<15s} scatter/CRB median {np.median(efficiency[mask]):.2f}  90% "
+                         f"{np.percentile(efficiency[mask], 90):.2f}  max {efficiency[mask].max():.2f}  "
+                         f"<= 1.3 in {np.mean(efficiency[mask] <= 1.3) * 100:.0f}%  |  sigma/scatter median "
+                         f"{np.median(ratio[mask]):.2f}  in 0.8-1.25 in "
+                         f"{np.mean((ratio[mask] >= 0.8) & (ratio[mask] <= 1.25)) * 100:.0f}%")
+    lines.append(f"    fit worse than the plain centroid in {worse} of {len(target)} cells; "
+                 f"found in every frame of {sum(1 for r in results if r.found['fit'] > 0.99)} of {len(results)} cells")
+    lines += detection_timing()
+    return lines

@@ -82,16 +82,18 @@ class TrackerConfig:
 
 #: allowed values and ranges: key -> (check, description)
 _CHOICES = {
-    "detection.method": ("centroid", "paper"),
+    "detection.method": ("fit", "centroid", "paper"),
     "matching.method": ("epipolar", "paper"),
     "smoother.estimate": ("filtered", "smoothed"),
     "smoother.robust_kernel": ("cauchy", "huber", "geman_mcclure", "none"),
 }
-_NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "matching.radius_weight",
+_NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "detection.saturated_floor_px",
+                 "matching.radius_weight",
                  "matching.tie_tolerance_px",
                  "smoother.pixel_sigma_floor", "tracking.coast_time", "detection.min_contrast",
                  "smoother.landmark_sigma"}
-_AT_LEAST_ONE = {"detection.max_blobs", "detection.min_area", "tracking.reset_after_rejections"}
+_AT_LEAST_ONE = {"detection.max_blobs", "detection.min_area", "detection.fit_margin_px",
+                 "tracking.reset_after_rejections"}
 
 
 def _check_range(key: str, value: Any) -> None:

@@ -1,30 +1,35 @@
 """Frame → blobs: find the images of retroreflectors in one camera frame.
 
-Two methods:
+Three methods:
 
-``centroid`` (default)
-    Threshold, then per blob the background-subtracted intensity-weighted
-    centroid over the blob and a two-pixel ring around it::
+``fit`` (default)
+    Threshold, connected components of the pixels above it, then per blob the
+    weighted least-squares fit of an image model — a disc blurred by the optics,
+    on an elliptical metric (oblique discs, motion blur), over a local plane of
+    background — whose centre is the blob's position (``mmtrack/blob_kernels.py``
+    has the model). Each pixel is weighted by its own noise (read noise and the
+    shot noise of its light), so the centre reaches the Cramér–Rao bound of the
+    image (``mmtrack bench --detection``: 0.9-1.2x over blobs 2.5-20 px wide),
+    on any background level and gradient, where an intensity-weighted centroid is
+    1.5-4x above it: a centroid weights every pixel of its window alike, and on a
+    small dim blob most of them are noise. The inverse of the fit's information
+    is the centre's covariance, which each blob reports as ``sigma`` so that later
+    stages can weight it. The shot-noise level is learned from the fits' own
+    residuals as frames arrive.
 
-        u = sum (I - b) x / sum (I - b)
-
-    Background subtraction without clipping keeps the estimate unbiased, and
-    the ring keeps the blur tails that a threshold would cut. Its standard
-    deviation under white read noise sigma_n follows from the same sums::
-
-        var(u) = sigma_n^2 sum (x - u)^2 / (sum (I - b))^2
-
-    (the sum over unsaturated pixels only: a clipped pixel carries no read
-    noise), which each blob reports so that later stages can weight it. A floor
-    is added for what read noise does not explain: the centroid of a sampled
-    blob is biased by a fraction of a pixel that depends on where the blob sits
-    on the pixel grid ("pixel locking"), ~0.01 px for these discs and ~0.02-0.03
-    px once the blob saturates (the clipped edge is sharper than the optics).
+``centroid``
+    The plain floor-subtracted centroid of the pixels above the threshold,
+    ``u = sum (I - b) x / sum (I - b)``, with its read-noise sigma
+    ``sigma_n^2 sum (x - u)^2 / (sum (I - b))^2``: cheaper, 1.5-4x less precise.
 
 ``paper``
     The paper's: global threshold → Canny → fill nested contours (outer
     contours only) → ellipse fit; centre = ellipse centre, radius = mean of the
     semi-axes.
+
+A small floor is added to every sigma for what the noise does not explain: the
+sampled image of a disc is not exactly the model ("pixel locking"), a bias of a
+few thousandths of a pixel for the fit (~0.01 px for centroids).
 
 The threshold is either fixed (``threshold: 100``, the paper's global threshold)
 or ``auto``: ``b + max(k sigma_n, min_contrast)`` from each image's own
@@ -41,20 +46,20 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mmtrack import blob_kernels
+
 #: spacing of the pixels sampled for background and noise
 _SAMPLE_STRIDE = 8
-_MAD_TO_SIGMA = 1.4826
-_RING = np.ones((3, 3), np.uint8)
 
 
 @dataclass(frozen=True)
 class DetectorConfig:
     """Settings of the blob detector (``detection:`` in tracker.yaml)."""
 
-    method: str = "centroid"  # "centroid" or "paper"
+    method: str = "fit"  # "fit", "centroid" or "paper"
     threshold: str | float = "auto"  # "auto" or a fixed grey level
     threshold_sigmas: float = 6.0  # auto: this many noise sigmas above the background...
-    min_contrast: float = 14.0  # ...but at least this many grey levels
+    min_contrast: float = 8.0  # ...but at least this many grey levels
     min_area: int = 2  # pixels above the threshold
     max_area: int = 5000
     max_elongation: float = 4.0  # sqrt of the ratio of the principal second moments
@@ -64,8 +69,10 @@ class DetectorConfig:
     green_ratio: float = 1.25  # green > ratio * max(red, blue) + 8 is a visible light
     canny_low: float = 50.0  # paper method
     canny_high: float = 150.0
-    sigma_floor_px: float = 0.01  # added in quadrature to each blob's centroid sigma...
-    saturated_floor_px: float = 0.015  # ...or this, for a blob with saturated pixels (their centroids "pixel-lock")
+    psf_sigma_px: float = 0.7  # fit: the optics' blur (Gaussian sigma, pixels) the model expects, loosely
+    fit_margin_px: int = 3  # fit: background pixels around each blob's box
+    sigma_floor_px: float = 0.002  # added in quadrature to each blob's sigma (the model is not the sampled disc)...
+    saturated_floor_px: float = 0.003  # ...or this, for a blob with saturated pixels
 
 
 @dataclass(frozen=True)
@@ -123,28 +130,45 @@ def to_grey(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
     return grey
 
 
-def _histogram_median(counts: np.ndarray) -> float:
-    cumulative = np.cumsum(counts)
-    return float(np.searchsorted(cumulative, cumulative[-1] / 2.0))
+#: standard-normal quantiles: z(0.90) - z(0.75), and z(0.75)
+_UPPER_QUANTILE_SPAN = 0.6071
+_Z75 = 0.6745
+_IQR_TO_SIGMA = 1.349
+_LEVEL_EDGES = np.arange(257) - 0.5
+_DIFFERENCE_EDGES = np.arange(512) - 255.5
+
+
+def _quantiles(counts: np.ndarray, edges: np.ndarray, levels: list[float]) -> np.ndarray:
+    """Quantiles of integer data from its histogram, each value spread over its unit bin."""
+    cumulative = np.concatenate([[0.0], np.cumsum(counts, dtype=np.float64)])
+    return np.interp(levels, cumulative / cumulative[-1], edges)
 
 
 def background_and_noise(grey: np.ndarray) -> tuple[float, float]:
-    """Median and MAD-derived sigma of a sparse pixel sample (robust to the few bright blobs).
+    """Background level and noise sigma of a frame, from a sparse sample of pixels and their right neighbours.
 
-    Computed on the sample's grey-level histogram, which is much cheaper than
-    sorting; the median is then a whole grey level, plenty for a threshold.
+    Noise: the interquartile range of neighbour differences, ``IQR / 1.349 / sqrt 2``,
+    which a smooth background gradient does not reach and the few bright blobs
+    do not move. Where the background is clipped at zero (more than a tenth of
+    the sample is black) differences shrink with the clipping, so the upper
+    middle of the grey levels serves instead: ``(q90 - q75) / 0.607``.
+    Background: ``q75 - 0.674 sigma``, which clipping at zero does not distort.
+    Quantiles are read off histograms with each integer spread over its bin, so
+    that they are not rounded to whole grey levels (25 % off at sigma ~2). The
+    noise is the background's, quantisation included; never below half a grey level.
     """
-    counts = np.bincount(grey[::_SAMPLE_STRIDE, ::_SAMPLE_STRIDE].ravel(), minlength=256)
-    background = _histogram_median(counts)
-    levels = np.arange(256)
-    deviation_counts = np.bincount(np.abs(levels - int(background)), weights=counts, minlength=256)
-    noise = _MAD_TO_SIGMA * _histogram_median(deviation_counts)
-    if noise < 0.5:
-        # quantisation: a MAD of 0 means the noise is below one grey level
-        near = np.abs(levels - background) <= 3
-        mean = np.sum(levels[near] * counts[near]) / max(np.sum(counts[near]), 1)
-        noise = float(np.sqrt(np.sum((levels[near] - mean) ** 2 * counts[near]) / max(np.sum(counts[near]), 1))) or 0.5
-    return background, noise
+    sample = grey[::_SAMPLE_STRIDE, : grey.shape[1] - 1 : _SAMPLE_STRIDE]
+    neighbour = grey[::_SAMPLE_STRIDE, 1::_SAMPLE_STRIDE][:, : sample.shape[1]]
+    counts = np.bincount(sample.ravel(), minlength=256)
+    q75, q90 = _quantiles(counts, _LEVEL_EDGES, [0.75, 0.90])
+    if counts[0] > 0.1 * sample.size:
+        noise = float(q90 - q75) / _UPPER_QUANTILE_SPAN
+    else:
+        difference = sample.astype(np.int16).ravel() - neighbour.astype(np.int16).ravel()
+        q25, q75_d = _quantiles(np.bincount(difference + 255, minlength=511), _DIFFERENCE_EDGES, [0.25, 0.75])
+        noise = float(q75_d - q25) / _IQR_TO_SIGMA / np.sqrt(2.0)
+    noise = max(noise, 0.5)
+    return float(q75) - _Z75 * noise, noise
 
 
 def threshold_level(grey: np.ndarray, config: DetectorConfig) -> tuple[float, float, float]:
@@ -159,87 +183,81 @@ def threshold_level(grey: np.ndarray, config: DetectorConfig) -> tuple[float, fl
 class BlobDetector:
     """Configured once, then asked for the blobs of each frame of one camera.
 
-    Keeps its threshold buffer between frames: contour tracing on a buffer
-    that stays in cache is several times faster than on a fresh allocation.
+    Keeps what is worth keeping between frames: the threshold buffer, the
+    label buffer the fit uses, and the estimate of the camera's shot noise
+    (``kappa``, grey levels of variance per grey level of light) learned from
+    the fits' residuals.
     """
+
+    #: each frame's shot-noise sums are added to the previous ones' times this (memory of ~20 frames)
+    SHOT_NOISE_MEMORY = 0.95
 
     def __init__(self, config: DetectorConfig | None = None) -> None:
         self.config = config or DetectorConfig()
         self._binary: np.ndarray | None = None
+        self._owner: np.ndarray | None = None
+        self._shot_sums = np.zeros(2)
+        self.kappa = 0.0
 
     def detect(self, image: np.ndarray) -> Blobs:
         grey = to_grey(image, self.config)
         if self._binary is None or self._binary.shape != grey.shape:
             self._binary = np.empty_like(grey)
+            self._owner = np.full(grey.shape, -1, np.int64)
         if self.config.method == "paper":
             return _detect_paper(grey, self.config)
-        return _detect_centroid(grey, self.config, self._binary)
+        return self._detect_components(grey)
+
+    def _detect_components(self, grey: np.ndarray) -> Blobs:
+        config = self.config
+        level, background, noise = threshold_level(grey, config)
+        cv2.threshold(grey, min(level, 254.0), 255, cv2.THRESH_BINARY, dst=self._binary)
+        found = cv2.findNonZero(self._binary)
+        if found is None:
+            return Blobs.empty(background, noise)
+        points = found.reshape(-1, 2).astype(np.int64)
+        labels, count = blob_kernels.label_foreground(points)
+        moments = blob_kernels.component_moments(grey, points, labels, count, background)
+        area, flux, peak = moments[:, 0], moments[:, 1], moments[:, 2]
+        mu20, mu02, mu11 = moments[:, 5], moments[:, 6], moments[:, 7]
+        spread = np.sqrt(((mu20 - mu02) / 2) ** 2 + mu11**2)
+        major, minor = (mu20 + mu02) / 2 + spread, (mu20 + mu02) / 2 - spread
+        elongation = np.sqrt(np.maximum(major, 0.0) / np.maximum(minor, 1e-12))
+        keep = (area >= config.min_area) & (area <= config.max_area) & (peak >= config.min_peak) & (flux > 0)
+        keep &= (minor > 0) | (area <= 2)  # a blob of one or two pixels has no second moment to speak of
+        keep &= elongation <= config.max_elongation
+        chosen = np.flatnonzero(keep)
+        chosen = chosen[np.argsort(-flux[chosen], kind="stable")][: config.max_blobs]
+        if len(chosen) == 0:
+            return Blobs.empty(background, noise)
+        saturated = peak[chosen] + background >= 255
+        floor = np.where(saturated, config.saturated_floor_px, config.sigma_floor_px)
+        radius = 2.0 * np.sqrt(np.maximum(0.5 * (mu20 + mu02), 0.0))[chosen]
+        if config.method == "centroid":
+            uv = moments[chosen, 3:5]
+            sigma = np.sqrt(noise**2 * moments[chosen, 13] / flux[chosen] ** 2 + floor**2)
+        else:
+            params, stats = blob_kernels.fit_blobs(
+                grey, points, labels, moments, chosen, float(background), float(noise**2), float(self.kappa),
+                float(config.psf_sigma_px), int(config.fit_margin_px), 255.0, self._owner)
+            uv = params[:, :2]
+            sigma = np.sqrt(0.5 * (stats[:, 0] + stats[:, 1]) + floor**2)
+            radius = 2.0 * np.sqrt(params[:, 6] ** 2 / 4 + params[:, 7] ** 2)
+            self._learn_shot_noise(stats)
+        return Blobs(uv, radius, area[chosen], peak[chosen], flux[chosen], sigma, background, noise)
+
+    def _learn_shot_noise(self, stats: np.ndarray) -> None:
+        """``kappa = sum (r^2 - var_bg) signal / sum signal^2`` over the converged fits of recent frames."""
+        converged = stats[:, 5] > 0
+        self._shot_sums = self.SHOT_NOISE_MEMORY * self._shot_sums + np.array(
+            [stats[converged, 6].sum(), stats[converged, 7].sum()])
+        if self._shot_sums[1] > 0:
+            self.kappa = max(float(self._shot_sums[0] / self._shot_sums[1]), 0.0)
 
 
 def detect(image: np.ndarray, config: DetectorConfig | None = None) -> Blobs:
     """Find retroreflector images in one frame (grey or BGR)."""
     return BlobDetector(config).detect(image)
-
-
-def _detect_centroid(grey: np.ndarray, config: DetectorConfig, binary: np.ndarray) -> Blobs:
-    level, background, noise = threshold_level(grey, config)
-    cv2.threshold(grey, min(level, 254.0), 255, cv2.THRESH_BINARY, dst=binary)
-    contours, _ = cv2.findContours(binary, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-    if not contours:
-        return Blobs.empty(background, noise)
-    height, width = grey.shape
-    rects = [cv2.boundingRect(c) for c in contours]
-    rows = []
-    for index, (x, y, w, h) in enumerate(rects):
-        if w * h < config.min_area or w * h > 4 * config.max_area:
-            continue
-        x0, y0 = max(x - 2, 0), max(y - 2, 0)
-        x1, y1 = min(x + w + 2, width), min(y + h + 2, height)
-        blob = binary[y0:y1, x0:x1]
-        if any(_overlaps(rects[j], (x0, y0, x1 - x0, y1 - y0)) for j in range(len(rects)) if j != index):
-            # another blob reaches into this window: keep only this contour's own pixels
-            blob = np.zeros_like(blob)
-            cv2.drawContours(blob, contours, index, 255, thickness=cv2.FILLED, offset=(-x0, -y0))
-        area = cv2.countNonZero(blob)
-        if area < config.min_area or area > config.max_area:
-            continue
-        window = cv2.dilate(blob, _RING, iterations=2)
-        patch = grey[y0:y1, x0:x1]
-        # Moments of (I - b) over the window, from the raw moments of the masked image and of the
-        # mask itself (the mask's are needed for the noise sum anyway): no float image is made.
-        mi = cv2.moments(cv2.bitwise_and(patch, window))
-        mw = cv2.moments(window, binaryImage=True)
-        m00 = mi["m00"] - background * mw["m00"]
-        if m00 <= 0:
-            continue
-        m10, m01 = mi["m10"] - background * mw["m10"], mi["m01"] - background * mw["m01"]
-        cu, cv = m10 / m00, m01 / m00
-        mu20 = (mi["m20"] - background * mw["m20"]) / m00 - cu * cu
-        mu02 = (mi["m02"] - background * mw["m02"]) / m00 - cv * cv
-        mu11 = (mi["m11"] - background * mw["m11"]) / m00 - cu * cv
-        spread = np.sqrt(((mu20 - mu02) / 2) ** 2 + mu11**2)
-        major, minor = (mu20 + mu02) / 2 + spread, (mu20 + mu02) / 2 - spread
-        if minor <= 0 or np.sqrt(major / minor) > config.max_elongation:
-            continue
-        patch_max = int(patch.max())
-        peak = float(patch_max - background)
-        if peak < config.min_peak:
-            continue
-        # sum over the window of (x - u)^2, per axis, from the window's own moments; saturated
-        # pixels are left out: clipped at full scale, they carry no read noise
-        saturated = patch_max >= 255
-        if saturated:
-            mw = cv2.moments(cv2.bitwise_and(window, (patch < 255).view(np.uint8) * 255), binaryImage=True)
-        n = mw["m00"]
-        spread_sum = 0.5 * (mw["m20"] - 2 * cu * mw["m10"] + cu * cu * n + mw["m02"] - 2 * cv * mw["m01"] + cv * cv * n)
-        floor = config.saturated_floor_px if saturated else config.sigma_floor_px
-        sigma = np.sqrt(noise**2 * spread_sum / m00**2 + floor**2)
-        rows.append((x0 + cu, y0 + cv, 2.0 * np.sqrt((mu20 + mu02) / 2), area, peak, m00, sigma))
-    return _to_blobs(rows, config, background, noise)
-
-
-def _overlaps(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
-    return a[0] < b[0] + b[2] and b[0] < a[0] + a[2] and a[1] < b[1] + b[3] and b[1] < a[1] + a[3]
 
 
 def _to_blobs(rows: list, config: DetectorConfig, background: float, noise: float) -> Blobs:

@@ -22,9 +22,8 @@ one such user:
   (sums of sinusoids in position and rotation, exposure up to 4 ms: blur).
 
 :class:`GeneratedScene` offers what :func:`mmtrack.sim.record.render_frames`
-needs, with the rig it was drawn with. :func:`pose_cramer_rao` is the
-Cramér–Rao bound of a body's pose given the frame's images themselves (the
-Fisher information of every pixel, from the renderer's own noise-free signal).
+needs, with the rig it was drawn with; :mod:`mmtrack.sim.cramer_rao` gives the
+bound on each body's pose from the frames themselves.
 """
 
 from __future__ import annotations
@@ -35,12 +34,11 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.stats import norm
 
 from mmtrack.bodies import BodyModel, check_distinguishable
 from mmtrack.errors import InputFileError
 from mmtrack.rig import Camera, StereoRig
-from mmtrack.sim.render import NirRenderer, NirSettings, Scene, SceneBody, SimMarker
+from mmtrack.sim.render import NirSettings, Scene, SceneBody, SimMarker
 
 IMAGE_SIZES = ((640, 480), (752, 480), (800, 600), (1024, 768), (1280, 720), (1280, 800))
 MAX_FIELD_OF_VIEW = np.deg2rad(120.0)
@@ -479,71 +477,3 @@ def generate_scene(seed: int, frames: int = 30, kind: str | None = None, bodies:
 def generate_scenes(count: int, frames: int = 30, first_seed: int = 0) -> Iterator[GeneratedScene]:
     for seed in range(first_seed, first_seed + count):
         yield generate_scene(seed, frames)
-
-
-# --------------------------------------------------------------------------
-# the Cramér–Rao bound of a pose, from the images
-# --------------------------------------------------------------------------
-def pixel_information_weight(mean: np.ndarray, settings: NirSettings) -> np.ndarray:
-    """Per pixel ``1 / variance`` of the grey level, times the share of information saturation leaves.
-
-    Variance: read noise, shot noise and quantisation (1/12). A pixel clipped
-    at full scale is a censored observation: its Fisher information about the
-    mean is ``(1/s^2) [Phi(z) - z phi(z) + phi(z)^2 / (1 - Phi(z))]`` with
-    ``z = (full scale - mean) / s`` (the Tobit model), which falls to zero once
-    the pixel is always saturated.
-    """
-    variance = settings.noise_sigma**2 + settings.shot_noise * np.maximum(mean, 0.0) + 1.0 / 12.0
-    sigma = np.sqrt(variance)
-    z = (settings.saturation - 0.5 - mean) / sigma
-    tail = norm.sf(z)
-    share = norm.cdf(z) - z * norm.pdf(z) + np.where(tail > 1e-300, norm.pdf(z) ** 2 / np.maximum(tail, 1e-300), 0.0)
-    return np.clip(share, 0.0, 1.0) / variance
-
-
-def pose_cramer_rao(scene: GeneratedScene, name: str, t: float, step: float = 2e-5) -> np.ndarray:
-    """(6, 6) Cramér–Rao bound of one body's pose at time t, order (x, y, z, rot_x, rot_y, rot_z), left frame.
-
-    ``F = sum_pixels (d mu / d xi)(d mu / d xi)^T w`` over both images, with
-    ``mu`` the renderer's noise-free expected grey level (the same optics,
-    motion blur and radiometry as the frames), ``xi`` a left perturbation of
-    ``T_left_body`` and ``w`` :func:`pixel_information_weight`. Derivatives are
-    central differences of the rendered signal. The bound assumes the image
-    model known (markers' size and brightness); those are nearly orthogonal to
-    the pose for symmetric blobs, so estimating them costs little.
-    """
-    renderer = NirRenderer(scene.rig, scene.settings)
-    background = renderer._background()
-    base_pose = scene.poses[name]
-    only = [b for b in scene.scene_bodies() if b.name == name]
-
-    def signal(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        rotate = _rotation(delta[3:])
-
-        def moved(tk: float) -> np.ndarray:
-            # the contract's perturbation: t + dt, exp(dtheta) R (the same over the exposure)
-            T = base_pose(tk).copy()
-            T[:3, :3] = rotate @ T[:3, :3]
-            T[:3, 3] += delta[:3]
-            return T
-
-        return renderer.render_signal(Scene([SceneBody(b.name, b.markers, moved) for b in only]), t)
-
-    mean_left, mean_right = signal(np.zeros(6))
-    weights = [pixel_information_weight(mean + background, scene.settings) for mean in (mean_left, mean_right)]
-    body = next(b for b in scene.bodies if b.name == name)
-    # a rotation about the body's origin moves its markers by dtheta times their distance from it
-    lever = max(float(np.linalg.norm(body.markers, axis=1).max()), 0.02)
-    derivatives: list[list[np.ndarray]] = [[], []]
-    for axis in range(6):
-        delta = np.zeros(6)
-        delta[axis] = step if axis < 3 else step / lever
-        plus, minus = signal(delta), signal(-delta)
-        for side in range(2):
-            derivatives[side].append((plus[side].astype(np.float64) - minus[side]) / (2 * delta[axis]))
-    information = np.zeros((6, 6))
-    for side in range(2):
-        stacked = np.stack([d.ravel() for d in derivatives[side]])
-        weighted = stacked * weights[side].ravel()
-        information += weighted @ stacked.T
-    return np.linalg.inv(information)

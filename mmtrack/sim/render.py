@@ -15,8 +15,10 @@ LEDs beside each lens, on a dark background.
 * **Radiometry.** A retroreflector returns the LED light to the lens: irradiance
   falls as 1/Z^2 and the sheeting's return falls with the entrance angle as
   cos(theta)^p. The sensor integrates over the exposure, the optics blur
-  (Gaussian PSF), the sensor adds Gaussian read noise, saturates at 255 and
-  quantises.
+  (Gaussian PSF, on the sub-sample grid: before the pixels integrate), the
+  sensor adds read noise (and shot noise, if set), saturates at 255 and
+  quantises. Sub-samples cover the marker's edge by their distance to it (a box
+  filter of the edge), so a noise-free centroid is the disc's to ~1e-3 px.
 * **Motion blur.** Coverage is averaged over poses sampled uniformly across the
   exposure; the truth is the pose at mid-exposure.
 * **Distractors** the paper names: bright small glints (screw heads; modelled as
@@ -173,24 +175,43 @@ class RayTable:
         return fine[s : s + height * s, s : s + width * s]
 
 
+def _soft_coverage(distance: np.ndarray) -> np.ndarray:
+    """Coverage of each sub-sample from a signed distance to the marker's edge (negative inside).
+
+    The distance is turned into sub-sample units by its own gradient across the
+    sub-sample grid, and the coverage ramps linearly over one sub-sample: a box
+    filter of the edge, which is exact for a straight edge. With a hard inside/out
+    test a disc's image centroid carries the sub-sample grid's rounding, ~0.01 px
+    at 6x6 rays a pixel, as large as the noise-limited precision of a dim blob.
+    """
+    grad_v, grad_u = np.gradient(distance)
+    step = np.sqrt(grad_u * grad_u + grad_v * grad_v)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scaled = np.where(step > 0, distance / step, np.where(distance < 0, -1.0, 1.0))
+    return np.clip(0.5 - scaled, 0.0, 1.0)
+
+
 def _coverage_disc(rays: np.ndarray, centre: np.ndarray, normal: np.ndarray, radius: float) -> np.ndarray:
     x, y = rays[..., 0], rays[..., 1]
     n_dot_d = normal[0] * x + normal[1] * y + normal[2]
     with np.errstate(divide="ignore", invalid="ignore"):
         s = float(normal @ centre) / n_dot_d
-    # |s d - c|^2 <= r^2 with d = (x, y, 1)
+    # where the ray meets the disc's plane, s d with d = (x, y, 1): its distance from the centre, minus r
     dx = s * x - centre[0]
     dy = s * y - centre[1]
     dz = s - centre[2]
-    return (dx * dx + dy * dy + dz * dz <= radius * radius) & (s > 0)
+    distance = np.sqrt(dx * dx + dy * dy + dz * dz) - radius
+    distance = np.where((s > 0) & np.isfinite(distance), distance, 10.0 * radius)
+    return _soft_coverage(distance)
 
 
 def _coverage_sphere(rays: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
     x, y = rays[..., 0], rays[..., 1]
     d_dot_c = x * centre[0] + y * centre[1] + centre[2]
     d_dot_d = x * x + y * y + 1.0
-    # squared distance of the centre from the ray: |c|^2 - (d.c)^2 / |d|^2
-    return (float(centre @ centre) - d_dot_c * d_dot_c / d_dot_d <= radius * radius) & (d_dot_c > 0)
+    # distance of the centre from the ray, minus r: |c|^2 - (d.c)^2 / |d|^2 is its square
+    distance = np.sqrt(np.maximum(float(centre @ centre) - d_dot_c * d_dot_c / d_dot_d, 0.0)) - radius
+    return _soft_coverage(np.where(d_dot_c > 0, distance, 10.0 * radius))
 
 
 def exposure_times(t_mid: float, exposure: float, samples: int) -> np.ndarray:
@@ -289,10 +310,11 @@ class NirRenderer:
                 else:
                     inside = _coverage_sphere(ray_patch, centres[k], marker.radius)
                 signal += np.float32(brightness[k] / len(centres)) * inside
-            pixels = signal.reshape(v1 - v0, s, u1 - u0, s).mean(axis=(1, 3))
             if st.optical_blur_px > 0:
-                pixels = cv2.GaussianBlur(pixels, (0, 0), st.optical_blur_px, borderType=cv2.BORDER_CONSTANT)
-            image[v0:v1, u0:u1] += pixels
+                # the optics blur the light before the pixels integrate it: blurring pixel values instead
+                # would keep the pixel grid's sampling error in every centroid ("pixel locking", 0.01 px)
+                signal = cv2.GaussianBlur(signal, (0, 0), st.optical_blur_px * s, borderType=cv2.BORDER_CONSTANT)
+            image[v0:v1, u0:u1] += signal.reshape(v1 - v0, s, u1 - u0, s).mean(axis=(1, 3))
         return image
 
     def _blob_layers(self, scene: Scene, side: str) -> tuple[np.ndarray, np.ndarray] | None:
@@ -321,7 +343,7 @@ class NirRenderer:
         rng = np.random.default_rng(rng_seed)
         channels = 3 if st.colour else 1
         out = []
-        background = self._background()
+        background = self.background_level()
         for channel in range(channels):
             plane = signal + background
             if layers is not None:
@@ -339,7 +361,7 @@ class NirRenderer:
             out.append(plane.astype(np.uint8))
         return out[0] if channels == 1 else np.dstack(out)
 
-    def _background(self) -> np.ndarray | np.float32:
+    def background_level(self) -> np.ndarray | np.float32:
         """The background level: a constant, or a plane through it at the image centre."""
         st = self.settings
         if st.background_slope == (0.0, 0.0):

@@ -1,0 +1,369 @@
+"""The per-pixel work of blob detection, compiled with numba.
+
+Two kernels, both over the few hundred pixels a frame of retroreflectors has
+above its threshold (never over the whole frame):
+
+``label_foreground``
+    Connected components (8-connected) of the foreground pixels that
+    ``cv2.findNonZero`` lists in raster order: union-find, each pixel joined to
+    its left neighbour and its three neighbours in the row above. O(n) in the
+    foreground pixels, so a frame full of dots costs what its dots cost.
+
+``fit_blobs``
+    Per blob, the weighted least-squares fit of the image model around it::
+
+        m(x) = b0 + bx (x - xc) + by (y - yc) + A T(rho; R, s)
+        T(rho) = [erf((R - rho) / (sqrt2 s)) + erf((R + rho) / (sqrt2 s))] / 2
+        rho^2 = (1 + e1) dx^2 + 2 e2 dx dy + (1 - e1) dy^2,   (dx, dy) = x - (u, v)
+
+    ``T`` is a disc of radius R blurred by a Gaussian of sigma s (exact along
+    any diameter, close in 2-D), on an elliptical metric so that a disc seen
+    obliquely or smeared by motion is fitted too; the plane is the local
+    background, level and gradient. Each pixel is weighted by the inverse of
+    its noise variance ``var_bg + kappa (m - b)`` (read noise and the
+    background's shot noise measured from the image, plus the shot noise of the
+    signal), saturated pixels carry no weight, and pixels of another blob or
+    next to one are left out. Levenberg–Marquardt from the blob's moments, with
+    weak priors on s (the optics) and on the elongation, which small blobs do
+    not determine. The inverse of the final information matrix is the centre's
+    covariance: for a symmetric blob the fit is unbiased whatever the template's
+    mismatch, and with the right weights this is its variance — at the
+    Cramér–Rao bound when the template fits (``mmtrack bench --detection``).
+
+Written by hand because no library fits thousands of tiny models a second: at
+numpy's per-call cost the same fit takes ~1 ms per image, here ~20 us.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+SQRT2 = math.sqrt(2.0)
+SQRT2PI = math.sqrt(2.0 * math.pi)
+N_PARAMS = 10  # u, v, A, b0, bx, by, R, s, e1, e2
+#: prior widths (one sigma) on the blur and the elongation, and their bounds
+S_PRIOR_SIGMA = 0.35
+E_PRIOR_SIGMA = 0.5
+S_BOUNDS = (0.25, 4.0)
+E_BOUND = 0.95
+MAX_ITERATIONS = 12
+#: a step moving the centre less than this ends the fit: far below any blob's precision
+CONVERGED_PX = 2e-3
+
+
+@numba.njit(cache=True)
+def _find(parent: np.ndarray, i: int) -> int:
+    root = i
+    while parent[root] != root:
+        root = parent[root]
+    while parent[i] != root:  # path compression
+        nxt = parent[i]
+        parent[i] = root
+        i = nxt
+    return root
+
+
+@numba.njit(cache=True)
+def label_foreground(points: np.ndarray) -> tuple[np.ndarray, int]:
+    """Component label (0..n_components-1) of each of (n, 2) int (x, y) foreground pixels in raster order."""
+    n = points.shape[0]
+    parent = np.arange(n)
+    above = 0  # first candidate index in the previous row
+    row_start = 0
+    for i in range(n):
+        x, y = points[i, 0], points[i, 1]
+        if i > 0 and points[i - 1, 1] != y:
+            row_start = i
+        if i > row_start and points[i - 1, 0] == x - 1:
+            a, b = _find(parent, i), _find(parent, i - 1)
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+        # the row above: pixels with y - 1 and x - 1 <= x' <= x + 1
+        while above < row_start and (points[above, 1] < y - 1 or (points[above, 1] == y - 1
+                                                                    and points[above, 0] < x - 1)):
+            above += 1
+        j = above
+        while j < row_start and points[j, 1] == y - 1 and points[j, 0] <= x + 1:
+            a, b = _find(parent, i), _find(parent, j)
+            if a != b:
+                parent[max(a, b)] = min(a, b)
+            j += 1
+    labels = np.empty(n, np.int64)
+    count = 0
+    remap = np.full(n, -1, np.int64)
+    for i in range(n):
+        root = _find(parent, i)
+        if remap[root] < 0:
+            remap[root] = count
+            count += 1
+        labels[i] = remap[root]
+    return labels, count
+
+
+@numba.njit(cache=True)
+def component_moments(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, count: int,
+                      background: float) -> np.ndarray:
+    """Per component: area, flux, peak, mean x, mean y, mu20, mu02, mu11, x0, y0, x1, y1, first pixel, spread.
+
+    Moments of (I - background) over the component's own pixels; the box is
+    inclusive; spread is the unweighted ``sum ((x - u)^2 + (y - v)^2) / 2`` about
+    the weighted centre (what a centroid's read-noise variance needs).
+    """
+    out = np.zeros((count, 14))
+    plain = np.zeros((count, 4))
+    for k in range(count):
+        out[k, 8] = 1e9
+        out[k, 9] = 1e9
+        out[k, 10] = -1.0
+        out[k, 11] = -1.0
+        out[k, 12] = -1.0
+    for i in range(points.shape[0]):
+        k = labels[i]
+        x, y = points[i, 0], points[i, 1]
+        value = grey[y, x] - background
+        w = max(value, 0.0)
+        out[k, 0] += 1.0
+        out[k, 1] += w
+        out[k, 2] = max(out[k, 2], value)
+        out[k, 3] += w * x
+        out[k, 4] += w * y
+        out[k, 5] += w * x * x
+        out[k, 6] += w * y * y
+        out[k, 7] += w * x * y
+        out[k, 8] = min(out[k, 8], x)
+        out[k, 9] = min(out[k, 9], y)
+        out[k, 10] = max(out[k, 10], x)
+        out[k, 11] = max(out[k, 11], y)
+        if out[k, 12] < 0:
+            out[k, 12] = i
+        plain[k, 0] += x
+        plain[k, 1] += y
+        plain[k, 2] += x * x
+        plain[k, 3] += y * y
+    for k in range(count):
+        flux = max(out[k, 1], 1e-9)
+        mx, my = out[k, 3] / flux, out[k, 4] / flux
+        out[k, 3], out[k, 4] = mx, my
+        out[k, 5] = out[k, 5] / flux - mx * mx
+        out[k, 6] = out[k, 6] / flux - my * my
+        out[k, 7] = out[k, 7] / flux - mx * my
+        n = out[k, 0]
+        out[k, 13] = 0.5 * (plain[k, 2] - 2 * mx * plain[k, 0] + n * mx * mx
+                            + plain[k, 3] - 2 * my * plain[k, 1] + n * my * my)
+    return out
+
+
+@numba.njit(cache=True, fastmath=True)
+def _erf(x: float, exp_minus_x2: float) -> float:
+    """erf from the exp(-x^2) the template computes anyway (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7)."""
+    t = 1.0 / (1.0 + 0.3275911 * abs(x))
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    value = 1.0 - poly * exp_minus_x2
+    return value if x >= 0 else -value
+
+
+@numba.njit(cache=True, fastmath=True)
+def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
+              var_bg: float, kappa: float, J: np.ndarray, r: np.ndarray, w: np.ndarray,
+              signal: np.ndarray) -> None:
+    """Residuals, weights, template signal and d(model)/d(params) at the window's pixels."""
+    u, v, A, b0, bx, by, R, s, e1, e2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9]
+    inv = 1.0 / (SQRT2 * s)
+    norm = 1.0 / (SQRT2PI * s)
+    for n in range(xs.shape[0]):
+        x, y = xs[n], ys[n]
+        dx, dy = x - u, y - v
+        rho2 = (1.0 + e1) * dx * dx + 2.0 * e2 * dx * dy + (1.0 - e1) * dy * dy
+        rho = math.sqrt(max(rho2, 1e-18))
+        a = (R - rho) * inv
+        b = (R + rho) * inv
+        ea, eb = math.exp(-a * a), math.exp(-b * b)
+        T = 0.5 * (_erf(a, ea) + _erf(b, eb))
+        k = A * (eb - ea) * norm / rho
+        J[n, 0] = -k * ((1.0 + e1) * dx + e2 * dy)
+        J[n, 1] = -k * (e2 * dx + (1.0 - e1) * dy)
+        J[n, 2] = T
+        J[n, 3] = 1.0
+        J[n, 4] = x - xc
+        J[n, 5] = y - yc
+        J[n, 6] = A * (ea + eb) * norm
+        J[n, 7] = -A * ((R - rho) * ea + (R + rho) * eb) * norm / s
+        J[n, 8] = 0.5 * k * (dx * dx - dy * dy)
+        J[n, 9] = k * dx * dy
+        light = A * T
+        signal[n] = light
+        r[n] = values[n] - (b0 + bx * (x - xc) + by * (y - yc) + light)
+        w[n] = 1.0 / (var_bg + kappa * max(light, 0.0))
+
+
+@numba.njit(cache=True)
+def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
+                 var_bg: float, kappa: float, s0: float, H: np.ndarray, g: np.ndarray, J: np.ndarray,
+                 r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> float:
+    """The Gauss–Newton information H = J^T W J (+ priors) and gradient g = J^T W r; returns the cost."""
+    _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, J, r, w, signal)
+    weighted = J * w[:, None]
+    H[:, :] = weighted.T @ J
+    g[:] = weighted.T @ r
+    ds = (p[7] - s0) / S_PRIOR_SIGMA
+    H[7, 7] += 1.0 / (S_PRIOR_SIGMA * S_PRIOR_SIGMA)
+    g[7] -= ds / S_PRIOR_SIGMA
+    for a in (8, 9):
+        H[a, a] += 1.0 / (E_PRIOR_SIGMA * E_PRIOR_SIGMA)
+        g[a] -= p[a] / (E_PRIOR_SIGMA * E_PRIOR_SIGMA)
+    return np.sum(w * r * r) + ds * ds + (p[8] * p[8] + p[9] * p[9]) / (E_PRIOR_SIGMA * E_PRIOR_SIGMA)
+
+
+@numba.njit(cache=True)
+def _clamp(p: np.ndarray) -> None:
+    p[6] = max(p[6], 0.05)
+    p[7] = min(max(p[7], S_BOUNDS[0]), S_BOUNDS[1])
+    norm = math.sqrt(p[8] * p[8] + p[9] * p[9])
+    if norm > E_BOUND:
+        p[8] *= E_BOUND / norm
+        p[9] *= E_BOUND / norm
+
+
+@numba.njit(cache=True)
+def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int, x1: int, y1: int,
+                   saturation: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Coordinates and grey levels of a window's usable pixels: not saturated, not of or next to another blob."""
+    h, w = y1 - y0 + 1, x1 - x0 + 1
+    use = np.ones((h, w), np.bool_)
+    # the window's corners are background far from a round blob: keep the inscribed ellipse (plus a pixel)
+    cy, cx = 0.5 * (h - 1), 0.5 * (w - 1)
+    ry, rx = 0.5 * h + 0.5, 0.5 * w + 0.5
+    for j in range(h):
+        for i in range(w):
+            if ((j - cy) / ry) ** 2 + ((i - cx) / rx) ** 2 > 1.0:
+                use[j, i] = False
+                continue
+            o = owner[y0 + j, x0 + i]
+            if o >= 0 and o != k:
+                for jj in range(max(j - 2, 0), min(j + 3, h)):
+                    for ii in range(max(i - 2, 0), min(i + 3, w)):
+                        use[jj, ii] = False
+            elif grey[y0 + j, x0 + i] >= saturation:
+                use[j, i] = False
+    count = 0
+    for j in range(h):
+        for i in range(w):
+            if use[j, i]:
+                count += 1
+    xs, ys, values = np.empty(count), np.empty(count), np.empty(count)
+    n = 0
+    for j in range(h):
+        for i in range(w):
+            if use[j, i]:
+                xs[n], ys[n], values[n] = x0 + i, y0 + j, grey[y0 + j, x0 + i]
+                n += 1
+    return xs, ys, values
+
+
+@numba.njit(cache=True)
+def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments: np.ndarray,
+              chosen: np.ndarray, background: float, var_bg: float, kappa: float, s0: float,
+              margin: int, saturation: float, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fit the image model around each chosen component.
+
+    ``owner`` is an image-sized int64 buffer holding -1 everywhere; it is used
+    to tell each window's pixels of other blobs and is left as it was found.
+
+    Returns ``(params, stats)``: params (K, 10) as in the module docstring;
+    stats (K, 8): var_u, var_v, cov_uv (the centre's covariance, px^2), chi2,
+    pixels used, converged (1/0), and the shot-noise sums
+    ``sum (r^2 - var_bg) signal`` and ``sum signal^2`` for the caller's estimate of kappa.
+    """
+    height, width = grey.shape
+    count = chosen.shape[0]
+    params = np.zeros((count, N_PARAMS))
+    stats = np.zeros((count, 8))
+    H = np.zeros((N_PARAMS, N_PARAMS))
+    g = np.zeros(N_PARAMS)
+    H_trial = np.zeros((N_PARAMS, N_PARAMS))
+    g_trial = np.zeros(N_PARAMS)
+    trial = np.zeros(N_PARAMS)
+    for i in range(points.shape[0]):
+        owner[points[i, 1], points[i, 0]] = labels[i]
+    for n in range(count):
+        k = chosen[n]
+        x0 = int(max(moments[k, 8] - margin, 0))
+        y0 = int(max(moments[k, 9] - margin, 0))
+        x1 = int(min(moments[k, 10] + margin, width - 1))
+        y1 = int(min(moments[k, 11] + margin, height - 1))
+        xs, ys, values = _window_pixels(grey, owner, k, x0, y0, x1, y1, saturation)
+        pixels = xs.shape[0]
+        J = np.empty((pixels, N_PARAMS))
+        r, w, signal = np.empty(pixels), np.empty(pixels), np.empty(pixels)
+        xc, yc = moments[k, 3], moments[k, 4]
+        mu20, mu02, mu11 = moments[k, 5], moments[k, 6], moments[k, 7]
+        second = max(0.5 * (mu20 + mu02), 0.05)
+        s = min(s0, 0.9 * math.sqrt(second))
+        R = 2.0 * math.sqrt(max(second - s * s, 0.01))
+        trace = max(mu20 + mu02, 1e-6)
+        p = params[n]
+        p[0], p[1] = xc, yc
+        p[6], p[7] = R, s
+        # the elongation of the moments, halved: a mostly round blob's moments are noisy
+        p[8] = 0.5 * (mu02 - mu20) / trace
+        p[9] = -mu11 / trace
+        _clamp(p)
+        p[2] = max(moments[k, 2], 1.0) / max(math.erf(R / (SQRT2 * s)), 1e-3)
+        p[3] = background
+        if pixels <= N_PARAMS:
+            continue  # nothing to fit: the moments stand, unconverged
+        lam = 1e-3
+        cost = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, H, g, J, r, w, signal)
+        converged = 0.0
+        current = True  # r, w, signal were evaluated at p
+        for _ in range(MAX_ITERATIONS):
+            damped = H.copy()
+            for a in range(N_PARAMS):
+                damped[a, a] += lam * max(H[a, a], 1e-12) + 1e-12
+            step = np.linalg.solve(damped, g)
+            for a in range(N_PARAMS):
+                trial[a] = p[a] + step[a]
+            _clamp(trial)
+            # one pass gives the trial's cost and, if it is taken, the next step's information
+            trial_cost = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, H_trial, g_trial, J, r, w,
+                                      signal)
+            if trial_cost <= cost:
+                p[:] = trial
+                H[:, :] = H_trial
+                g[:] = g_trial
+                cost = trial_cost
+                current = True
+                lam = max(lam * 0.2, 1e-7)
+                if abs(step[0]) < CONVERGED_PX and abs(step[1]) < CONVERGED_PX:
+                    converged = 1.0
+                    break
+            else:
+                current = False
+                lam *= 10.0
+        if not current:  # the last pass was a rejected trial's
+            _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, H, g, J, r, w, signal)
+        # a small ridge: a window with too few usable pixels (saturated, crowded) leaves parameters undetermined
+        ridge = 1e-9 * max(H[0, 0], H[1, 1], 1e-12)
+        for a in range(N_PARAMS):
+            H[a, a] += ridge
+        covariance = np.linalg.inv(H)
+        stats[n, 0] = covariance[0, 0]
+        stats[n, 1] = covariance[1, 1]
+        stats[n, 2] = covariance[0, 1]
+        shot_num = 0.0
+        shot_den = 0.0
+        for m in range(pixels):
+            light = max(signal[m], 0.0)
+            shot_num += (r[m] * r[m] - var_bg) * light
+            shot_den += light * light
+        stats[n, 3] = cost
+        stats[n, 4] = pixels
+        stats[n, 5] = converged
+        stats[n, 6] = shot_num * pixels / max(pixels - N_PARAMS, 1.0)
+        stats[n, 7] = shot_den
+    for i in range(points.shape[0]):
+        owner[points[i, 1], points[i, 0]] = -1
+    return params, stats
