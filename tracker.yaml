@@ -30,7 +30,7 @@ matching:                       # blobs L, R -> stereo pairs (mmtrack/match.py)
   learn_rectification: true     # learn that residual from accepted pairs (a + b u + c v + e disparity)
   learning_window: 3000
   min_depth: 0.1                # metres: the working range, as disparity bounds
-  max_depth: 8.0
+  max_depth: 30.0
   radius_weight: 0.2            # cost per pixel of radius difference between the two views
   max_geometry_error_px: 40.0   # Algorithm 1 only
   tie_tolerance_px: 1.0e-06     # Algorithm 1 only: equal errors are "ambiguous correspondence"
@@ -38,11 +38,16 @@ matching:                       # blobs L, R -> stereo pairs (mmtrack/match.py)
 triangulation:                  # pairs -> 3-D points (mmtrack/triangulate.py)
   max_reprojection_px: 2.0      # RMS over both views; a pair beyond it is an outlier
 
-identification:                 # points -> bodies (mmtrack/bodies.py)
+identification:                 # points and detections -> bodies (mmtrack/identify.py)
+  method: hypotheses            # hypotheses: every assignment the distances allow, tested on the images
+                                # distances: the most consistent distance assignment only, as the paper
   distance_tolerance: 0.006     # metres on each pairwise marker distance...
   distance_sigmas: 4.0          # ...or this many sigmas of it, if larger (far markers triangulate worse)
   min_markers: 3
-  mono_gate_px: 3.0             # a model marker this close to a blob only one camera saw is used monocularly
+  max_hypotheses: 32            # assignments tested per body and frame, the most complete first
+  test_probability: 0.999999    # chi-square test of a hypothesis's per-frame fit
+  ambiguity_chi2: 10.0          # the best must beat every conflicting hypothesis by this much, else "ambiguous"
+  marker_gate_probability: 0.9999   # association gate of a marker with a detection (identification and tracking)
 
 pose:                           # per-frame pose (mmtrack/pose.py)
   refine: true                  # Gauss-Newton on the stereo reprojection error after Kabsch; false: Arun's pose only
@@ -59,11 +64,11 @@ smoother: # the GTSAM sliding-window graph (mmtrack/smoother.py); write `smoothe
   angular_acceleration_noise: 0.5   # rad/s^2/sqrt(Hz)
   landmark_sigma: 2.0e-05       # metres: how well bodies.yaml knows its markers (0.0005 for hand-measured ones)
 
-tracking:                       # track management
+tracking:                       # track management (mmtrack/tracking.py)
   coast_time: 0.5               # seconds an unseen body is predicted (valid = 0) before it is dropped
-  gate_probability: 0.999999    # chi-square gate of a frame against the prediction (jumps, outlier sets)
-  reset_after_rejections: 3     # consecutive rejected frames that restart a track
+  gate_probability: 0.999999    # chi-square gate of a frame against the prediction (a correct frame fails 1e-6)
   max_frame_gap: 0.25           # seconds; a longer gap between frames restarts the track
+  check_every: 30               # frames between identifications of a followed body (0: never)
 
 markers:                        # `mmtrack markers`
   persistent_ids: false         # Kalman-filtered marker identities across frames instead of per-frame indices

@@ -240,6 +240,61 @@ def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarra
     return markers, points, rms
 
 
+def candidate_assignments(model: np.ndarray, observed: np.ndarray, allowed: np.ndarray, tolerance: np.ndarray,
+                          min_markers: int, limit: int, max_visits: int = 20000) -> list[tuple[list[int], list[int],
+                                                                                            float]]:
+    """Every maximal injective map of model markers to points that the distance tolerances allow.
+
+    The same depth-first search as :func:`_best_assignment`, without its early
+    exit: each leaf with at least ``min_markers`` markers is kept, then the
+    assignments contained in another (the same markers seen with fewer points)
+    are dropped. Bounded: at most ``max_visits`` search nodes, and the ``limit``
+    assignments with the most markers, then the smallest distance RMS, are
+    returned as ``(markers, points, distance_rms)``.
+    """
+    m = len(model)
+    distances, tolerances, expected = observed.tolist(), tolerance.tolist(), model.tolist()
+    free = [int(i) for i in np.flatnonzero(allowed)]
+    leaves: list[tuple[list[int], list[int], float]] = []
+    visits = [0]
+
+    def search(k: int, markers: list[int], points: list[int], squared: float) -> None:
+        visits[0] += 1
+        if visits[0] > max_visits:
+            return
+        if k == m:
+            if len(markers) >= min_markers:
+                pairs = len(markers) * (len(markers) - 1) / 2
+                leaves.append((list(markers), list(points), float(np.sqrt(squared / pairs))))
+            return
+        row_expected = expected[k]
+        for p in free:
+            if p in points:
+                continue
+            row, limit_row = distances[p], tolerances[p]
+            total = squared
+            for marker, point in zip(markers, points, strict=True):
+                error = row[point] - row_expected[marker]
+                if abs(error) > limit_row[point]:
+                    break
+                total += error * error
+            else:
+                markers.append(k)
+                points.append(p)
+                search(k + 1, markers, points, total)
+                markers.pop()
+                points.pop()
+        if len(markers) + (m - k - 1) >= min_markers:
+            search(k + 1, markers, points, squared)
+
+    search(0, [], [], 0.0)
+    pairs_of = [set(zip(markers, points, strict=True)) for markers, points, _ in leaves]
+    maximal = [leaf for leaf, pairs in zip(leaves, pairs_of, strict=True)
+               if not any(pairs < other for other in pairs_of)]
+    maximal.sort(key=lambda leaf: (-len(leaf[0]), leaf[2]))
+    return maximal[:limit]
+
+
 def distance_tolerance(points: np.ndarray, tolerance: float, covariance: np.ndarray | None = None,
                        sigmas: float = 4.0) -> np.ndarray:
     """(N, N) tolerance on each observed pairwise distance: ``max(tolerance, sigmas * sigma_d)``.

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from mmtrack.detect import DetectorConfig
 from mmtrack.errors import ConfigError
 from mmtrack.io.files import read_yaml
@@ -26,10 +28,14 @@ class TriangulationConfig:
 
 @dataclass(frozen=True)
 class IdentificationConfig:
+    method: str = "hypotheses"  # "hypotheses": test every assignment on the images; "distances": the paper's way
     distance_tolerance: float = 0.006  # metres, on each pairwise marker distance...
     distance_sigmas: float = 4.0  # ...or this many sigmas of it, from the points' covariances, if larger
     min_markers: int = 3
-    mono_gate_px: float = 3.0  # a model marker's projection this close to an unmatched blob is a one-camera sighting
+    max_hypotheses: int = 32  # assignments tested per body and frame, the most complete first
+    test_probability: float = 0.999999  # chi-square test of a hypothesis's fit
+    ambiguity_chi2: float = 10.0  # the best must beat every conflicting hypothesis by this much
+    marker_gate_probability: float = 0.9999  # a detection this likely to be the marker may be associated with it
 
 
 @dataclass(frozen=True)
@@ -52,13 +58,17 @@ class SmootherConfig:
     angular_acceleration_noise: float = 0.5  # rad/s^2/sqrt(Hz), rotation
     landmark_sigma: float = 0.00002  # m: how well bodies.yaml knows the markers (raise for hand-measured ones)
 
+    def pixel_sigma(self, sigma: np.ndarray) -> np.ndarray:
+        """A detection's measurement sigma from the blob's own: scaled, then the floor added in quadrature."""
+        return np.hypot(np.asarray(sigma, dtype=np.float64) * self.pixel_sigma_scale, self.pixel_sigma_floor)
+
 
 @dataclass(frozen=True)
 class TrackingConfig:
     coast_time: float = 0.5  # s a body unseen is predicted (valid = 0) before it is dropped
     gate_probability: float = 0.999999  # chi-square gate of a frame against the prediction: jumps and outlier sets only
-    reset_after_rejections: int = 3  # consecutive rejected frames that restart the track
     max_frame_gap: float = 0.25  # s: a longer gap restarts the track (the body may have moved anywhere)
+    check_every: int = 30  # frames between identifications of a body that association keeps tracking; 0: never
 
 
 @dataclass(frozen=True)
@@ -86,14 +96,17 @@ _CHOICES = {
     "matching.method": ("epipolar", "paper"),
     "smoother.estimate": ("filtered", "smoothed"),
     "smoother.robust_kernel": ("cauchy", "huber", "geman_mcclure", "none"),
+    "identification.method": ("hypotheses", "distances"),
 }
+_PROBABILITIES = {"tracking.gate_probability", "identification.test_probability",
+                  "identification.marker_gate_probability"}
 _NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "detection.saturated_floor_px",
                  "matching.radius_weight",
                  "matching.tie_tolerance_px",
                  "smoother.pixel_sigma_floor", "tracking.coast_time", "detection.min_contrast",
-                 "smoother.landmark_sigma"}
+                 "smoother.landmark_sigma", "tracking.check_every", "identification.ambiguity_chi2"}
 _AT_LEAST_ONE = {"detection.max_blobs", "detection.min_area", "detection.fit_margin_px",
-                 "tracking.reset_after_rejections"}
+                 "identification.max_hypotheses"}
 
 
 def _check_range(key: str, value: Any) -> None:
@@ -107,7 +120,7 @@ def _check_range(key: str, value: Any) -> None:
         return
     if key == "identification.min_markers" and value < 3:
         raise ValueError(f"must be at least 3 (a pose needs three markers), got {value}")
-    if key == "tracking.gate_probability" and not 0 < value < 1:
+    if key in _PROBABILITIES and not 0 < value < 1:
         raise ValueError(f"must be between 0 and 1, got {value}")
     if isinstance(value, bool) or isinstance(value, str):
         return

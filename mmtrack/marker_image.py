@@ -89,3 +89,18 @@ def marker_image_centres(rig: StereoRig, markers: np.ndarray, normal: np.ndarray
     left = project_image_centroids(rig.left, centres, normals, radius, kind)
     right = project_image_centroids(rig.right, rig.to_right_frame(centres), normals @ rig.R.T, radius, kind)
     return left, right
+
+
+def image_centroid_shift(rig: StereoRig, markers: np.ndarray, normal: np.ndarray, radius: float, kind: str,
+                         R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(M, 2) left and right pixel shifts from each marker's projected centre to its image centroid.
+
+    Subtracted from a detection, it gives the measurement of the projected
+    centre that projection models predict. It varies slowly with the pose, so
+    evaluating it at a prediction or a first fit is accurate to second order.
+    """
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    centroid_left, centroid_right = marker_image_centres(rig, markers, normal, radius, kind, T)
+    projected_left, projected_right = rig.project(np.asarray(markers, dtype=np.float64) @ R.T + t)
+    return centroid_left - projected_left, centroid_right - projected_right

@@ -106,31 +106,45 @@ class PoseFit:
 _EYE3 = np.eye(3)
 
 
+def project_body(rig: StereoRig, model: np.ndarray, R: np.ndarray, t: np.ndarray,
+                 sides: tuple[str, ...] = ("left", "right")) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Pixels of body-frame points at (R, t) in each camera and their Jacobians (N, 2, 6).
+
+    The Jacobian is with respect to the contract's perturbation ``(dt, dtheta)``:
+    ``d p / d(dt) = I`` and ``d p / d(dtheta) = -[R m]x`` for ``p = R m + t``.
+    """
+    rotated = model @ R.T
+    points_left = rotated + t
+    d_point = np.empty((len(rotated), 3, 6))
+    d_point[:, :, :3] = _EYE3
+    d_point[:, :, 3:] = -_skew(rotated)
+    out = {}
+    for side in sides:
+        if side == "left":
+            projected, d_uv = _project_with_jacobian(rig.left.K, rig.left.D, points_left)
+            d_camera = d_point
+        else:
+            projected, d_uv = _project_with_jacobian(rig.right.K, rig.right.D, points_left @ rig.R.T + rig.T)
+            d_camera = np.einsum("ij,njk->nik", rig.R, d_point)
+        out[side] = (projected, np.einsum("nij,njk->nik", d_uv, d_camera))
+    return out
+
+
 def residuals_and_jacobian(rig: StereoRig, obs: StereoObservations, R: np.ndarray,
                            t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Sigma-whitened reprojection residuals (measured - predicted) and their Jacobian (N, 6).
 
     The Jacobian is with respect to the left perturbation ``(dt, dtheta)``.
     """
-    rotated = obs.model @ R.T
-    points_left = rotated + t
-    d_point = np.empty((len(rotated), 3, 6))
-    d_point[:, :, :3] = _EYE3
-    d_point[:, :, 3:] = -_skew(rotated)
     residuals, jacobians = [], []
-    for camera, uv, sigma, to_camera in (
-        (rig.left, obs.uv_left, obs.sigma_left, None),
-        (rig.right, obs.uv_right, obs.sigma_right, rig.R),
-    ):
+    for side, uv, sigma in (("left", obs.uv_left, obs.sigma_left), ("right", obs.uv_right, obs.sigma_right)):
         seen = np.isfinite(uv[:, 0])
         if not seen.any():
             continue
-        points = points_left[seen] if to_camera is None else points_left[seen] @ rig.R.T + rig.T
-        d_camera = d_point[seen] if to_camera is None else np.einsum("ij,njk->nik", rig.R, d_point[seen])
-        projected, d_uv = _project_with_jacobian(camera.K, camera.D, points)
+        projected, J = project_body(rig, obs.model[seen], R, t, (side,))[side]
         weight = 1.0 / sigma[seen]
         residuals.append(((uv[seen] - projected) * weight[:, None]).ravel())
-        jacobians.append((np.einsum("nij,njk->nik", d_uv, d_camera) * weight[:, None, None]).reshape(-1, 6))
+        jacobians.append((J * weight[:, None, None]).reshape(-1, 6))
     return np.concatenate(residuals), np.concatenate(jacobians)
 
 

@@ -1,9 +1,10 @@
 """The streaming tracker: stereo frames in, body poses with covariances out.
 
-``Tracker`` is the one place that knows every stage. Per frame it runs the
-front end (:class:`~mmtrack.pipeline.FramePipeline`) and, unless the
-configuration says ``smoother: none``, feeds the marker measurements to the
-sliding-window factor graph (:mod:`mmtrack.smoother`)::
+``Tracker`` is the one place that knows every stage. With ``smoother: none``
+it runs the whole front end on each frame (:class:`~mmtrack.pipeline.FramePipeline`:
+detection to identification) and reports each body's per-frame pose; otherwise
+the tracking policy (:mod:`mmtrack.tracking`) follows each body by prediction
+and feeds its sliding-window factor graph (:mod:`mmtrack.smoother`)::
 
     tracker = Tracker.from_files(rig="rig.yaml", bodies="bodies.yaml", config="tracker.yaml")
     for e in tracker.process(left_image, right_image, t):
@@ -32,13 +33,12 @@ class Tracker:
         self.rig = rig
         self.bodies = list(bodies)
         self.config = config or TrackerConfig()
-        # with the smoother the graph does the fitting; per-frame poses are only fitted when it needs them
-        self.pipeline = FramePipeline(rig, self.bodies, self.config, fit_poses=not self.config.smoother.enabled)
-        self.smoother = None
+        self.pipeline = FramePipeline(rig, self.bodies, self.config)
+        self.tracks = None
         if self.config.smoother.enabled:
-            from mmtrack.smoother import BodySmoothers
+            from mmtrack.tracking import TrackManager
 
-            self.smoother = BodySmoothers(rig, self.bodies, self.config)
+            self.tracks = TrackManager(rig, self.bodies, self.config, self.pipeline)
         self.last_measurement: FrameMeasurement | None = None
         #: lag-delayed smoothed estimates that became final during the last call
         self.smoothed: list[PoseEstimate] = []
@@ -56,18 +56,18 @@ class Tracker:
         (coasting ones with ``valid = False``). The lag-delayed smoothed
         estimates that became final are in :attr:`smoothed`.
         """
-        measurement = self.pipeline.process(left_image, right_image, t)
-        self.last_measurement = measurement
-        if self.smoother is None:
+        if self.tracks is None:
+            measurement = self.pipeline.process(left_image, right_image, t)
+            self.last_measurement = measurement
             self.smoothed = []
             return [estimate_from_pose(o.body.name, t, o.fit.R, o.fit.t, o.fit.covariance, True, o.marker_index,
-                                       "frame") for o in measurement.bodies]
-        filtered, self.smoothed = self.smoother.update(measurement)
+                                       "frame") for o in measurement.bodies if o.fit is not None]
+        filtered, self.smoothed, self.last_measurement = self.tracks.update(left_image, right_image, t)
         return filtered
 
     def finish(self) -> list[PoseEstimate]:
         """At the end of a stream: the smoothed estimates still inside the lag window."""
-        return self.smoother.finish() if self.smoother is not None else []
+        return self.tracks.finish() if self.tracks is not None else []
 
     def track(self, frames: Iterable[StereoFrame],
               estimate: str | None = None) -> Iterator[tuple[int, list[PoseEstimate]]]:
@@ -82,9 +82,9 @@ class Tracker:
         for frame in frames:
             index = frame.index
             filtered = self.process(frame.left, frame.right, frame.t)
-            if estimate == "smoothed" and self.smoother is not None:
+            if estimate == "smoothed" and self.tracks is not None:
                 yield index, self.smoothed
             else:
                 yield index, filtered
-        if estimate == "smoothed" and self.smoother is not None:
+        if estimate == "smoothed" and self.tracks is not None:
             yield index, self.finish()

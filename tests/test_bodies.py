@@ -11,6 +11,7 @@ from mmtrack.errors import InputFileError
 from mmtrack.pipeline import FramePipeline
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.testbed import PLATE_MARKERS, get_scenario, paper_rig
+from tests.helpers import true_image_centres
 
 RIG = paper_rig()
 SQUARE = np.array([[0, 0, 0], [0.1, 0, 0], [0.1, 0.1, 0], [0, 0.1, 0]], float)
@@ -75,9 +76,12 @@ def test_two_bodies_identified_and_never_swapped() -> None:
         for observation in measurement.bodies:
             truth = frame.truth[observation.body.name]
             # a swap puts markers of one body (or the wrong marker of the right body) where they are not
-            model = observation.body.markers[observation.marker_index[: observation.stereo_count]]
-            expected = model @ truth[:3, :3].T + truth[:3, 3]
-            assert np.linalg.norm(observation.points - expected, axis=1).max() < 0.02
+            left, right = true_image_centres(RIG, observation.body, truth)
+            markers = observation.marker_index
+            seen = observation.seen_left
+            assert np.abs(observation.observations.uv_left[seen] - left[markers[seen]]).max() < 0.5
+            seen = observation.seen_right
+            assert np.abs(observation.observations.uv_right[seen] - right[markers[seen]]).max() < 0.5
             assert np.linalg.norm(observation.fit.t - truth[:3, 3]) < 0.01
             found[observation.body.name] += 1
     assert min(found.values()) >= 0.99 * len(frames)

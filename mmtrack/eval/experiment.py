@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmtrack.config import PoseConfig, SmootherConfig, TrackerConfig, load_config
+from mmtrack.config import IdentificationConfig, PoseConfig, SmootherConfig, TrackerConfig, load_config
 from mmtrack.detect import DetectorConfig
 from mmtrack.estimate import quaternion_xyzw
 from mmtrack.eval.apriltag import AprilTagBaseline
@@ -117,9 +117,11 @@ class Condition:
 
 
 def paper_pipeline_config() -> TrackerConfig:
-    """The paper's method: ellipse-fit detection, Algorithm 1, iterative LS, Arun's pose; per frame."""
+    """The paper's method: ellipse-fit detection, Algorithm 1, iterative LS, identification by distances, Arun's
+    pose; per frame."""
     return TrackerConfig(detection=DetectorConfig(method="paper", threshold="auto"),
-                         matching=MatcherConfig(method="paper"), pose=PoseConfig(refine=False),
+                         matching=MatcherConfig(method="paper"),
+                         identification=IdentificationConfig(method="distances"), pose=PoseConfig(refine=False),
                          smoother=SmootherConfig(enabled=False))
 
 

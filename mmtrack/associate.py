@@ -1,0 +1,149 @@
+"""A body at a known pose (with its uncertainty) → which detections are its markers.
+
+Tracking by prediction: while a body is tracked, its predicted pose says where
+each marker's image must be, and how sure that is. Each marker m is projected
+into each camera (as the detector would see it: image centroid, the right
+camera's learned row offset), and a detection j is a candidate for it when the
+Mahalanobis distance of their difference ``e`` is inside a chi-square gate::
+
+    d^2 = e^T (J_m C J_m^T + sigma_j^2 I)^-1 e <= gate,
+
+with ``C`` the pose covariance (the contract's 6x6) and ``J_m`` the Jacobian of
+the marker's pixels with respect to it. Markers and detections are then paired
+one to one, per camera, by global assignment on ``d^2``
+(``scipy.optimize.linear_sum_assignment``). No triangulation is needed: a
+marker one camera sees is as useful as a stereo pair, and three markers in
+total are enough to keep a track.
+
+The same association serves identification, at each hypothesis's fitted pose.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from mmtrack.bodies import BodyModel
+from mmtrack.detect import Blobs
+from mmtrack.marker_image import image_centroid_shift
+from mmtrack.observation import BodyObservation, RowOffsetModel, observe, predicted_row_offset
+from mmtrack.pose import project_body
+from mmtrack.rig import StereoRig
+
+#: cost given to a marker-detection pair outside the gate
+_OUTSIDE = 1e9
+
+
+@dataclass(frozen=True)
+class Association:
+    """Which detection each of a body's markers is, per camera.
+
+    Attributes:
+        blob_left, blob_right: (M,) detection index per marker, -1 where none is in its gate.
+        distance_left, distance_right: (M,) Mahalanobis d^2 of each pairing (inf where none).
+        in_view_left, in_view_right: (M,) whether the marker's image is predicted inside that image
+            and, for a disc, facing that camera.
+    """
+
+    blob_left: np.ndarray
+    blob_right: np.ndarray
+    distance_left: np.ndarray
+    distance_right: np.ndarray
+    in_view_left: np.ndarray
+    in_view_right: np.ndarray
+
+    @property
+    def count(self) -> int:
+        """Detections claimed, both cameras."""
+        return int(np.sum(self.blob_left >= 0) + np.sum(self.blob_right >= 0))
+
+    def truncated_chi2(self, gate: float) -> float:
+        """Sum over every marker in view of ``min(d^2, gate)``, ``gate`` for a missed one.
+
+        Comparable between hypotheses of one body whatever each claims: all are
+        scored on the same markers.
+        """
+        total = 0.0
+        for distance, in_view in ((self.distance_left, self.in_view_left), (self.distance_right, self.in_view_right)):
+            total += float(np.sum(np.minimum(distance[in_view], gate)))
+        return total
+
+
+def predicted_pixels(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray,
+                     row_offset: RowOffsetModel | None) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Per camera: where the detector should see each marker (M, 2), the Jacobian (M, 2, 6), and in-view (M,)."""
+    projected = project_body(rig, body.markers, R, t)
+    shift_left, shift_right = image_centroid_shift(rig, body.markers, np.asarray(body.normal),
+                                                   body.marker_diameter / 2, body.marker_type, R, t)
+    points_left = body.markers @ R.T + t
+    normal_left = R @ np.asarray(body.normal)
+    width, height = rig.image_size
+    out = {}
+    for side, shift, points, normal in (("left", shift_left, points_left, normal_left),
+                                        ("right", shift_right, rig.to_right_frame(points_left), rig.R @ normal_left)):
+        uv, J = projected[side]
+        uv = uv + shift
+        if side == "right":
+            offsets = predicted_row_offset(rig, row_offset, points_left)
+            if np.abs(offsets).max(initial=0.0) > 1e-6:
+                rectified = rig.rectify_points(uv, "right")
+                rectified[:, 1] -= offsets
+                uv = rig.unrectify_points(rectified, "right")
+        in_view = (points[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= width - 0.5) & (uv[:, 1] >= -0.5) & (
+            uv[:, 1] <= height - 0.5)
+        if body.marker_type == "disc":
+            in_view &= points @ normal < 0  # the disc faces this camera
+        out[side] = (uv, J, in_view)
+    return out
+
+
+def _assign(predicted: np.ndarray, J: np.ndarray, in_view: np.ndarray, covariance: np.ndarray, blobs: Blobs,
+            free: np.ndarray, sigmas: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
+    """Global one-to-one assignment of markers to free detections of one camera inside the gate."""
+    markers = len(predicted)
+    blob = np.full(markers, -1)
+    distance = np.full(markers, np.inf)
+    candidates = np.flatnonzero(free)
+    if len(candidates) == 0 or not in_view.any():
+        return blob, distance
+    pose_part = J @ covariance @ np.transpose(J, (0, 2, 1))  # (M, 2, 2)
+    e = blobs.uv[candidates][None, :, :] - predicted[:, None, :]  # (M, N, 2)
+    variance = sigmas[candidates] ** 2
+    a = pose_part[:, None, 0, 0] + variance[None]
+    b = pose_part[:, None, 0, 1]
+    d = pose_part[:, None, 1, 1] + variance[None]
+    det = a * d - b * b
+    d2 = (d * e[..., 0] ** 2 - 2 * b * e[..., 0] * e[..., 1] + a * e[..., 1] ** 2) / det
+    cost = np.where((d2 <= gate) & in_view[:, None], d2, _OUTSIDE)
+    rows, cols = linear_sum_assignment(cost)
+    keep = cost[rows, cols] < _OUTSIDE
+    blob[rows[keep]] = candidates[cols[keep]]
+    distance[rows[keep]] = d2[rows[keep], cols[keep]]
+    return blob, distance
+
+
+def associate(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
+              blobs_left: Blobs, blobs_right: Blobs, free_left: np.ndarray, free_right: np.ndarray,
+              pixel_sigma: Callable[[np.ndarray], np.ndarray], gate: float,
+              row_offset: RowOffsetModel | None = None) -> Association:
+    """Pair the body's markers with the free detections of each camera (see the module docstring)."""
+    predicted = predicted_pixels(rig, body, R, t, row_offset)
+    blob_left, distance_left = _assign(*predicted["left"], covariance, blobs_left, free_left,
+                                       pixel_sigma(blobs_left.sigma), gate)
+    blob_right, distance_right = _assign(*predicted["right"], covariance, blobs_right, free_right,
+                                         pixel_sigma(blobs_right.sigma), gate)
+    return Association(blob_left, blob_right, distance_left, distance_right, predicted["left"][2],
+                       predicted["right"][2])
+
+
+def associated_observation(rig: StereoRig, body: BodyModel, association: Association, blobs_left: Blobs,
+                           blobs_right: Blobs, R: np.ndarray, t: np.ndarray, row_offset: RowOffsetModel | None,
+                           pixel_sigma: Callable[[np.ndarray], np.ndarray], source: str) -> BodyObservation:
+    """The observation of every marker the association found in at least one camera."""
+    seen = (association.blob_left >= 0) | (association.blob_right >= 0)
+    markers = np.flatnonzero(seen)
+    return observe(rig, body, markers, blobs_left, blobs_right, association.blob_left[markers],
+                   association.blob_right[markers], R, t, row_offset, pixel_sigma, source)

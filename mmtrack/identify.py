@@ -1,0 +1,235 @@
+"""Triangulated points and detections → bodies, by testing every hypothesis the distances allow.
+
+Distances between markers do not depend on the pose, so they propose which
+points may be which markers (:func:`mmtrack.bodies.candidate_assignments`). At
+long range their tolerance is centimetres wide and several assignments pass;
+the images decide between them. Each hypothesis is tested:
+
+1. its pose from its points (Kabsch), then every marker of the body associated
+   with the detections near where that pose puts it (stereo or one camera);
+2. the per-frame pose fitted to all of them (stereo reprojection, each detection
+   weighted by its sigma), and the association redone at that pose with the
+   fit's covariance (:mod:`mmtrack.associate`);
+3. its **score**: the truncated chi-square over *every* marker of the body in
+   view, ``min(d^2, gate)`` per marker and camera and ``gate`` for one missed,
+   so that hypotheses claiming different detections are compared on the same
+   markers; and a chi-square test of its own residuals.
+
+A body is accepted with its best-scoring hypothesis only when that passes the
+test and beats every conflicting hypothesis (one that makes some detection a
+different marker) by ``ambiguity_chi2``; otherwise it is reported ambiguous for
+that frame rather than guessed. All bodies share one search: the hypothesis of
+the best fit per detection is accepted first, and no detection serves two bodies.
+A body seen with only three of its markers is found as one seen with all.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy.stats import chi2
+
+from mmtrack.associate import Association, associate, associated_observation
+from mmtrack.bodies import BodyModel, candidate_assignments, distance_tolerance, identify_bodies
+from mmtrack.config import TrackerConfig
+from mmtrack.detect import Blobs
+from mmtrack.observation import BodyObservation, RowOffsetModel, fit_observation, observe
+from mmtrack.pose import PoseFit, kabsch
+from mmtrack.rig import StereoRig
+from mmtrack.triangulate import MarkerPoints
+
+
+@dataclass(frozen=True)
+class Hypothesis:
+    """One tested assignment of points to a body's markers.
+
+    Attributes:
+        body: the body.
+        marker_index, point_index: the assignment the distances proposed.
+        observation: every detection the fitted pose claims (stereo and one-camera), with the fit.
+        association: the claims per marker and camera, and their Mahalanobis distances.
+        chi2, dof: the fit's residuals.
+        score: truncated chi-square over every marker of the body in view (lower is better).
+        passed: whether the fit passes the chi-square test.
+    """
+
+    body: BodyModel
+    marker_index: np.ndarray
+    point_index: np.ndarray
+    observation: BodyObservation
+    association: Association
+    chi2: float
+    dof: int
+    score: float
+    passed: bool
+
+    @property
+    def fit(self) -> PoseFit:
+        assert self.observation.fit is not None
+        return self.observation.fit
+
+    def claims(self) -> set[tuple[str, int, int]]:
+        """(camera, marker, detection) of every claim."""
+        out = set()
+        for side, blobs in (("left", self.association.blob_left), ("right", self.association.blob_right)):
+            out |= {(side, int(m), int(j)) for m, j in enumerate(blobs) if j >= 0}
+        return out
+
+    def conflicts(self, other: Hypothesis) -> bool:
+        """Whether the two make some detection a different marker, or some marker a different detection."""
+        if other.body is not self.body:
+            return bool(self.detections() & other.detections())
+        mine, theirs = self.claims(), other.claims()
+        by_marker = {(side, m): j for side, m, j in mine}
+        by_detection = {(side, j): m for side, m, j in mine}
+        for side, m, j in theirs:
+            if by_marker.get((side, m), j) != j or by_detection.get((side, j), m) != m:
+                return True
+        return False
+
+    def detections(self) -> set[tuple[str, int]]:
+        return {(side, j) for side, _, j in self.claims()}
+
+
+@dataclass(frozen=True)
+class Identification:
+    """What identification found in one frame.
+
+    Attributes:
+        accepted: the observation of each body found, with its per-frame pose.
+        hypotheses: every hypothesis tested, for inspection.
+        ambiguous: names of bodies with passing hypotheses that could not be told apart.
+    """
+
+    accepted: list[BodyObservation]
+    hypotheses: list[Hypothesis]
+    ambiguous: list[str]
+
+    def body(self, name: str) -> BodyObservation | None:
+        return next((o for o in self.accepted if o.body.name == name), None)
+
+
+class Identifier:
+    """Configured once with the rig, the bodies and the settings; ``identify`` takes one frame's measurements."""
+
+    def __init__(self, rig: StereoRig, bodies: Sequence[BodyModel], config: TrackerConfig) -> None:
+        self.rig = rig
+        self.bodies = list(bodies)
+        self.config = config
+        ident = config.identification
+        self.marker_gate = float(chi2.ppf(ident.marker_gate_probability, 2))
+        self.pixel_sigma: Callable[[np.ndarray], np.ndarray] = config.smoother.pixel_sigma
+        self._test_levels: dict[int, float] = {}
+
+    def _test_level(self, dof: int) -> float:
+        if dof not in self._test_levels:
+            self._test_levels[dof] = float(chi2.ppf(self.config.identification.test_probability, max(dof, 1)))
+        return self._test_levels[dof]
+
+    def identify(self, blobs_left: Blobs, blobs_right: Blobs, points: MarkerPoints,
+                 row_offset: RowOffsetModel | None = None, bodies: Sequence[BodyModel] | None = None,
+                 free_left: np.ndarray | None = None, free_right: np.ndarray | None = None) -> Identification:
+        """Find ``bodies`` (default: all) among the detections not claimed already (``free_*`` masks)."""
+        bodies = self.bodies if bodies is None else list(bodies)
+        free_left = np.ones(len(blobs_left), bool) if free_left is None else free_left.copy()
+        free_right = np.ones(len(blobs_right), bool) if free_right is None else free_right.copy()
+        if self.config.identification.method == "distances":
+            return self._by_distances(bodies, blobs_left, blobs_right, points, row_offset, free_left, free_right)
+        ident = self.config.identification
+        usable = free_left[points.left_index] & free_right[points.right_index] if len(points) else np.zeros(0, bool)
+        observed = np.linalg.norm(points.points[:, None] - points.points[None], axis=2)
+        tolerances = distance_tolerance(points.points, ident.distance_tolerance, points.covariance,
+                                        ident.distance_sigmas)
+        hypotheses: list[Hypothesis] = []
+        for body in bodies:
+            for markers, chosen, _ in candidate_assignments(body.distances, observed, usable, tolerances,
+                                                            ident.min_markers, ident.max_hypotheses):
+                hypothesis = self._test(body, np.array(markers), np.array(chosen), blobs_left, blobs_right, points,
+                                        row_offset, free_left, free_right)
+                if hypothesis is not None:
+                    hypotheses.append(hypothesis)
+        return self._decide(bodies, hypotheses, free_left, free_right)
+
+    # -- one hypothesis ---------------------------------------------------------
+    def _test(self, body: BodyModel, markers: np.ndarray, chosen: np.ndarray, blobs_left: Blobs, blobs_right: Blobs,
+              points: MarkerPoints, row_offset: RowOffsetModel | None, free_left: np.ndarray,
+              free_right: np.ndarray) -> Hypothesis | None:
+        rig, refine = self.rig, self.config.pose.refine
+        R, t = kabsch(body.markers[markers], points.points[chosen])
+        # the assignment's own stereo pairs first; the pose they give then finds the rest
+        observation = observe(rig, body, markers, blobs_left, blobs_right, points.left_index[chosen],
+                              points.right_index[chosen], R, t, row_offset, self.pixel_sigma, "identified")
+        fit = fit_observation(rig, observation, R, t, refine)
+        association = None
+        for _ in range(2):  # associate at the fit, refit with what that finds, once more if it changed
+            found = associate(rig, body, fit.R, fit.t, fit.covariance, blobs_left, blobs_right, free_left,
+                              free_right, self.pixel_sigma, self.marker_gate, row_offset)
+            if association is not None and np.array_equal(found.blob_left, association.blob_left) and np.array_equal(
+                    found.blob_right, association.blob_right):
+                break
+            association = found
+            markers = np.sum((association.blob_left >= 0) | (association.blob_right >= 0))
+            if markers < self.config.identification.min_markers or association.count < markers + 1:
+                return None  # too little left to test a pose with
+            observation = associated_observation(rig, body, association, blobs_left, blobs_right, fit.R, fit.t,
+                                                 row_offset, self.pixel_sigma, "identified")
+            fit = fit_observation(rig, observation, fit.R, fit.t, refine)
+        assert association is not None
+        observation = replace(observation, fit=fit)
+        passed = fit.chi2 <= self._test_level(fit.dof)
+        score = association.truncated_chi2(self.marker_gate)
+        return Hypothesis(body, markers, chosen, observation, association, fit.chi2, fit.dof, score, passed)
+
+    # -- the decision -----------------------------------------------------------
+    def _decide(self, bodies: Sequence[BodyModel], hypotheses: list[Hypothesis], free_left: np.ndarray,
+                free_right: np.ndarray) -> Identification:
+        margin = self.config.identification.ambiguity_chi2
+        accepted: list[BodyObservation] = []
+        ambiguous: list[str] = []
+        used: set[tuple[str, int]] = set()
+        remaining = {b.name for b in bodies}
+        while remaining:
+            best_per_body: dict[str, tuple[Hypothesis, Hypothesis | None]] = {}
+            for name in remaining:
+                options = sorted((h for h in hypotheses if h.body.name == name and h.passed
+                                  and not (h.detections() & used)), key=lambda h: h.score)
+                if not options:
+                    continue
+                best = options[0]
+                rival = next((h for h in options[1:] if best.conflicts(h)), None)
+                best_per_body[name] = (best, rival)
+            if not best_per_body:
+                break
+            # the best fit per claimed detection goes first: a body that explains its detections well
+            name, (best, rival) = min(best_per_body.items(), key=lambda item: item[1][0].score / max(
+                2 * len(item[1][0].body), 1))
+            remaining.discard(name)
+            if rival is not None and rival.score - best.score < margin:
+                ambiguous.append(name)
+                continue
+            accepted.append(best.observation)
+            used |= best.detections()
+        return Identification(accepted, hypotheses, ambiguous)
+
+    # -- the paper's way: distances only ------------------------------------------
+    def _by_distances(self, bodies: Sequence[BodyModel], blobs_left: Blobs, blobs_right: Blobs, points: MarkerPoints,
+                      row_offset: RowOffsetModel | None, free_left: np.ndarray,
+                      free_right: np.ndarray) -> Identification:
+        """Each body's most consistent distance assignment, as the paper's longest-edge search generalises."""
+        ident = self.config.identification
+        usable = free_left[points.left_index] & free_right[points.right_index] if len(points) else np.zeros(0, bool)
+        keep = np.flatnonzero(usable)
+        covariance = points.covariance[keep] if points.covariance is not None else None
+        accepted = []
+        for match in identify_bodies(bodies, points.points[keep], ident.distance_tolerance, ident.min_markers,
+                                     covariance, ident.distance_sigmas):
+            chosen = keep[match.point_index]
+            R, t = kabsch(match.body.markers[match.marker_index], points.points[chosen])
+            observation = observe(self.rig, match.body, match.marker_index, blobs_left, blobs_right,
+                                  points.left_index[chosen], points.right_index[chosen], R, t, row_offset,
+                                  self.pixel_sigma, "identified")
+            fit = fit_observation(self.rig, observation, R, t, self.config.pose.refine)
+            accepted.append(replace(observation, fit=fit))
+        return Identification(accepted, [], [])

@@ -1,0 +1,132 @@
+"""One body's markers as seen in one frame: what identification and association hand the pose solvers.
+
+A detection measures where a marker's *image* lies, which differs from where
+the rig model projects the marker's *centre* in two ways the solvers must not
+see: the centroid of an oblique disc (or an off-axis sphere) is not its
+projected centre (``mmtrack/marker_image.py``), and a real calibration leaves
+the right camera's rows off by a residual the matcher learns. A
+:class:`BodyObservation` keeps the raw detections with both corrections, and
+:meth:`BodyObservation.centres` gives the measurements of projected centres
+that the per-frame pose and the factor graph fit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from mmtrack.bodies import BodyModel
+from mmtrack.marker_image import image_centroid_shift
+from mmtrack.pose import PoseFit, StereoObservations, fit_pose
+from mmtrack.rig import StereoRig
+
+#: the matcher's learned residual rectified-row offset: (rectified left pixels (N, 2), disparity (N,)) -> (N,)
+RowOffsetModel = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class BodyObservation:
+    """The detections of one body's markers in one frame.
+
+    Attributes:
+        body: the body model.
+        marker_index: (K,) which markers were seen.
+        observations: their raw detections (NaN in a camera that missed one) and sigmas.
+        blob_left, blob_right: (K,) indices of the detections in the frame's blobs, -1 where missed.
+        shift_left, shift_right: (K, 2) image-centroid minus projected-centre, pixels, at the pose
+            they were evaluated at.
+        row_offset: (K,) the right camera's learned rectified-row offset at each marker, pixels.
+        fit: the per-frame pose fitted to these detections, when one was.
+        source: ``"identified"`` (found by identification) or ``"predicted"`` (associated to a track).
+    """
+
+    body: BodyModel
+    marker_index: np.ndarray
+    observations: StereoObservations
+    blob_left: np.ndarray
+    blob_right: np.ndarray
+    shift_left: np.ndarray
+    shift_right: np.ndarray
+    row_offset: np.ndarray
+    fit: PoseFit | None = None
+    source: str = "identified"
+
+    def __len__(self) -> int:
+        return len(self.marker_index)
+
+    @property
+    def seen_left(self) -> np.ndarray:
+        return self.blob_left >= 0
+
+    @property
+    def seen_right(self) -> np.ndarray:
+        return self.blob_right >= 0
+
+    @property
+    def stereo_count(self) -> int:
+        return int(np.sum(self.seen_left & self.seen_right))
+
+    def centres(self, rig: StereoRig) -> StereoObservations:
+        """Measurements of the markers' projected centres: shifts removed, right rows corrected."""
+        obs = self.observations
+        uv_left = obs.uv_left - self.shift_left
+        uv_right = obs.uv_right - self.shift_right
+        seen = self.seen_right
+        if seen.any() and np.abs(self.row_offset[seen]).max() > 1e-6:
+            rectified = rig.rectify_points(uv_right[seen], "right")
+            rectified[:, 1] += self.row_offset[seen]
+            uv_right = uv_right.copy()
+            uv_right[seen] = rig.unrectify_points(rectified, "right")
+        return replace(obs, uv_left=uv_left, uv_right=uv_right)
+
+
+def predicted_row_offset(rig: StereoRig, row_offset: RowOffsetModel | None, points_left: np.ndarray) -> np.ndarray:
+    """The learned right-row offset at left-frame points (zero without a model)."""
+    if row_offset is None or len(points_left) == 0:
+        return np.zeros(len(points_left))
+    left, right = rig.project(points_left)
+    rect_left = rig.rectify_points(left, "left")
+    disparity = rect_left[:, 0] - rig.rectify_points(right, "right")[:, 0]
+    return np.asarray(row_offset(rect_left, disparity), dtype=np.float64)
+
+
+def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_left, blobs_right,
+            blob_left: np.ndarray, blob_right: np.ndarray, R: np.ndarray, t: np.ndarray,
+            row_offset: RowOffsetModel | None, pixel_sigma: Callable[[np.ndarray], np.ndarray], source: str,
+            fit: PoseFit | None = None) -> BodyObservation:
+    """Assemble the observation of markers ``marker_index`` detected as blobs ``blob_left/right`` (-1: missed).
+
+    The centroid shifts and row offsets are evaluated at the pose (R, t);
+    ``pixel_sigma`` maps each blob's own sigma to the measurement's (a floor for
+    what the calibration leaves, say).
+    """
+    marker_index = np.asarray(marker_index, dtype=int)
+    nan2 = np.full((len(marker_index), 2), np.nan)
+    uv_left, uv_right = nan2.copy(), nan2.copy()
+    sigma_left, sigma_right = np.full(len(marker_index), np.nan), np.full(len(marker_index), np.nan)
+    seen_left, seen_right = blob_left >= 0, blob_right >= 0
+    uv_left[seen_left], sigma_left[seen_left] = blobs_left.uv[blob_left[seen_left]], blobs_left.sigma[
+        blob_left[seen_left]]
+    uv_right[seen_right], sigma_right[seen_right] = blobs_right.uv[blob_right[seen_right]], blobs_right.sigma[
+        blob_right[seen_right]]
+    sigma_left, sigma_right = pixel_sigma(sigma_left), pixel_sigma(sigma_right)
+    model = body.markers[marker_index]
+    shift_left, shift_right = image_centroid_shift(rig, model, np.asarray(body.normal), body.marker_diameter / 2,
+                                                   body.marker_type, R, t)
+    offsets = predicted_row_offset(rig, row_offset, model @ R.T + t)
+    return BodyObservation(body, marker_index, StereoObservations(model, uv_left, uv_right, sigma_left, sigma_right),
+                           np.asarray(blob_left, dtype=int), np.asarray(blob_right, dtype=int), shift_left,
+                           shift_right, offsets, fit, source)
+
+
+def fit_observation(rig: StereoRig, observation: BodyObservation, R0: np.ndarray, t0: np.ndarray,
+                    refine: bool = True) -> PoseFit:
+    """The per-frame pose of an observation's centres, from (R0, t0); Arun's pose only without ``refine``."""
+    from mmtrack.pose import gauss_newton
+
+    centres = observation.centres(rig)
+    if not refine:
+        return gauss_newton(rig, centres, R0, t0, iterations=0)
+    return fit_pose(rig, centres, R0, t0)
