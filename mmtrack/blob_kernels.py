@@ -195,8 +195,9 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
         J[n, 9] = k * dx * dy
         light = A * T
         signal[n] = light
-        r[n] = values[n] - (b0 + bx * (x - xc) + by * (y - yc) + light)
+        model = b0 + bx * (x - xc) + by * (y - yc) + light
         w[n] = 1.0 / (var_bg + kappa * max(light, 0.0))
+        r[n] = values[n] - model
 
 
 @numba.njit(cache=True)
@@ -261,6 +262,15 @@ def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int
                 xs[n], ys[n], values[n] = x0 + i, y0 + j, grey[y0 + j, x0 + i]
                 n += 1
     return xs, ys, values
+
+
+@numba.njit(cache=True)
+def _has_saturated(grey: np.ndarray, x0: int, y0: int, x1: int, y1: int, saturation: float) -> bool:
+    for j in range(y0, y1 + 1):
+        for i in range(x0, x1 + 1):
+            if grey[j, i] >= saturation:
+                return True
+    return False
 
 
 @numba.njit(cache=True)
@@ -350,15 +360,25 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         for a in range(N_PARAMS):
             H[a, a] += ridge
         covariance = np.linalg.inv(H)
+        # The same covariance from the residuals themselves (the sandwich H^-1 J^T W diag(r^2) W J H^-1):
+        # where the noise model falls short (shot noise not yet learned, a saturated edge) it is the larger,
+        # and then it is the one reported; where the model holds the two agree, up to the sandwich's own noise.
+        scaled = J * (w * r)[:, None]
+        sandwich = covariance @ (scaled.T @ scaled) @ covariance
+        if sandwich[0, 0] + sandwich[1, 1] > covariance[0, 0] + covariance[1, 1]:
+            covariance = sandwich
         stats[n, 0] = covariance[0, 0]
         stats[n, 1] = covariance[1, 1]
         stats[n, 2] = covariance[0, 1]
         shot_num = 0.0
         shot_den = 0.0
+        saturated = (x1 - x0 + 1) * (y1 - y0 + 1) > 0 and _has_saturated(grey, x0, y0, x1, y1, saturation)
         for m in range(pixels):
             light = max(signal[m], 0.0)
             shot_num += (r[m] * r[m] - var_bg) * light
             shot_den += light * light
+        if saturated:  # a saturated blob's edge residuals are mostly the model's, not the sensor's
+            shot_num = shot_den = 0.0
         stats[n, 3] = cost
         stats[n, 4] = pixels
         stats[n, 5] = converged

@@ -71,6 +71,7 @@ class DetectorConfig:
     canny_high: float = 150.0
     psf_sigma_px: float = 0.7  # fit: the optics' blur (Gaussian sigma, pixels) the model expects, loosely
     fit_margin_px: int = 3  # fit: background pixels around each blob's box
+    max_fit_chi2: float = 200.0  # fit: residual chi2 per pixel above which a blob is no marker at all
     sigma_floor_px: float = 0.002  # added in quadrature to each blob's sigma (the model is not the sampled disc)...
     saturated_floor_px: float = 0.003  # ...or this, for a blob with saturated pixels
 
@@ -240,10 +241,19 @@ class BlobDetector:
             params, stats = blob_kernels.fit_blobs(
                 grey, points, labels, moments, chosen, float(background), float(noise**2), float(self.kappa),
                 float(config.psf_sigma_px), int(config.fit_margin_px), 255.0, self._owner)
-            uv = params[:, :2]
-            sigma = np.sqrt(0.5 * (stats[:, 0] + stats[:, 1]) + floor**2)
-            radius = 2.0 * np.sqrt(params[:, 6] ** 2 / 4 + params[:, 7] ** 2)
-            self._learn_shot_noise(stats)
+            # A blob the model cannot fit at all is no marker. One it fits poorly — two markers merged, a saturated
+            # edge the model's profile misses — keeps its place with its uncertainty widened below: a bright
+            # single blob can fit as badly (chi2 per pixel 30) as two merged dim ones (60), and it is the
+            # gates downstream that tell a merged blob from its markers' predictions (the kernel reports the
+            # larger of the model's and the residuals' covariance).
+            fit_chi2 = stats[:, 3] / np.maximum(stats[:, 4] - blob_kernels.N_PARAMS, 1.0)
+            single = fit_chi2 <= config.max_fit_chi2
+            self._learn_shot_noise(stats[single])
+            keep = np.flatnonzero(single)
+            chosen, floor = chosen[keep], floor[keep]
+            uv = params[keep, :2]
+            sigma = np.sqrt(0.5 * (stats[keep, 0] + stats[keep, 1]) + floor**2)
+            radius = 2.0 * np.sqrt(params[keep, 6] ** 2 / 4 + params[keep, 7] ** 2)
         return Blobs(uv, radius, area[chosen], peak[chosen], flux[chosen], sigma, background, noise)
 
     def _learn_shot_noise(self, stats: np.ndarray) -> None:

@@ -170,8 +170,8 @@ class Identifier:
                     found.blob_right, association.blob_right):
                 break
             association = found
-            markers = np.sum((association.blob_left >= 0) | (association.blob_right >= 0))
-            if markers < self.config.identification.min_markers or association.count < markers + 1:
+            seen = int(np.sum((association.blob_left >= 0) | (association.blob_right >= 0)))
+            if seen < self.config.identification.min_markers or association.count < seen + 1:
                 return None  # too little left to test a pose with
             observation = associated_observation(rig, body, association, blobs_left, blobs_right, fit.R, fit.t,
                                                  row_offset, self.pixel_sigma, "identified")

@@ -15,10 +15,11 @@ Both images are conics on the normalised image plane ``x = (X/Z, Y/Z, 1)``:
 * a sphere's image is the cone tangent to it, ``(x.c)^2 >= |x|^2 (|c|^2 - r^2)``:
   ``C = c c^T - (|c|^2 - r^2) I``.
 
-An ellipse ``C = [[A, b], [b^T, c]]`` has its area centroid at ``-A^-1 b``;
-pixels are an affine map of normalised coordinates, which keeps centroids, and
-the lens distortion is applied to that point (the distorted image's own
-centroid differs by a second-order term, ~1e-3 px for these markers).
+An ellipse ``C = [[A, b], [b^T, c]]`` has its area centroid at ``-A^-1 b``,
+and pixels are an affine map of normalised coordinates, which keeps centroids.
+Through a lens, :func:`project_image_centroids` takes the centroid of the
+distorted outline instead: the distorted conic centre is off by a term that
+grows with the blob and the lens's curvature.
 """
 
 from __future__ import annotations
@@ -73,11 +74,63 @@ def image_centroid_offset(centres: np.ndarray, normals: np.ndarray, radius: floa
     return marker_image_rays(centres, normals, radius, kind) - centres[:, :2] / centres[:, 2:3]
 
 
+#: points on a marker's outline; the polygon's centroid is the outline's to ~1e-5 px
+OUTLINE_POINTS = 32
+
+
+def outline_points(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str,
+                   count: int = OUTLINE_POINTS) -> np.ndarray:
+    """(N, count, 3) camera-frame points whose images outline each marker's image.
+
+    A disc's rim ``c + r (cos p e1 + sin p e2)``; a sphere's limb, the circle of
+    tangency seen from the camera: centre ``c (1 - r^2/|c|^2)``, radius
+    ``r sqrt(1 - r^2/|c|^2)``, perpendicular to the line of sight.
+    """
+    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    phase = 2 * np.pi * np.arange(count) / count
+    if kind == "sphere":
+        distance2 = np.einsum("ni,ni->n", centres, centres)
+        axis = centres / np.sqrt(distance2)[:, None]
+        middle = centres * (1 - radius**2 / distance2)[:, None]
+        ring = radius * np.sqrt(np.maximum(1 - radius**2 / distance2, 0.0))
+    else:
+        axis = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+        axis = axis / np.linalg.norm(axis, axis=1, keepdims=True)
+        middle = centres
+        ring = np.full(len(centres), float(radius))
+    helper = np.where(np.abs(axis[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
+    e1 = np.cross(axis, helper)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    e2 = np.cross(axis, e1)
+    return middle[:, None, :] + ring[:, None, None] * (np.cos(phase)[None, :, None] * e1[:, None, :]
+                                                        + np.sin(phase)[None, :, None] * e2[:, None, :])
+
+
 def project_image_centroids(camera: Camera, centres: np.ndarray, normals: np.ndarray, radius: float,
                             kind: str) -> np.ndarray:
-    """(N, 2) distorted pixels where an ideal detector puts each marker (camera-frame centres and normals)."""
-    rays = marker_image_rays(centres, normals, radius, kind)
-    return camera.project(np.hstack([rays, np.ones((len(rays), 1))]))
+    """(N, 2) distorted pixels where an ideal detector puts each marker (camera-frame centres and normals).
+
+    The centroid of the marker's image *in the distorted image*: its outline
+    projected through the lens (:func:`outline_points`), then the area centroid
+    of that polygon (the shoelace formula). A retroreflector's image is uniformly
+    bright, so this is its intensity centroid too. Mapping the undistorted conic
+    centre through the distortion instead misses a second-order term that grows
+    with the blob's size and the lens's curvature: 0.05-0.1 px for a 20 px blob
+    near the edge of a k1 = -0.3 lens.
+    """
+    outline = outline_points(centres, normals, radius, kind)
+    count, samples = outline.shape[:2]
+    uv = camera.project(outline.reshape(-1, 3)).reshape(count, samples, 2)
+    x, y = uv[..., 0], uv[..., 1]
+    x_next, y_next = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
+    cross = x * y_next - x_next * y
+    area = 0.5 * cross.sum(axis=1)
+    centroid = np.stack([((x + x_next) * cross).sum(axis=1), ((y + y_next) * cross).sum(axis=1)], axis=1)
+    flat = np.abs(area) < 1e-9  # a disc seen edge-on: its image is a segment, centred where its outline is
+    with np.errstate(divide="ignore", invalid="ignore"):
+        centroid = centroid / (6 * area[:, None])
+    centroid[flat] = uv[flat].mean(axis=1)
+    return centroid
 
 
 def marker_image_centres(rig: StereoRig, markers: np.ndarray, normal: np.ndarray, radius: float, kind: str,

@@ -67,16 +67,18 @@ class TrackManager:
         self.last_frame_t: float | None = None
         self.marker_gate = float(chi2.ppf(config.identification.marker_gate_probability, 2))
         self._gate_levels: dict[int, float] = {}
-        #: counts of the decisions taken, by kind (for benchmarks and tests)
+        #: counts of the decisions taken, by kind, and each body's decision on the last frame (benchmarks, tests)
         self.decisions: dict[str, int] = {}
+        self.last_decisions: dict[str, str] = {}
 
     def _gate_level(self, dof: int) -> float:
         if dof not in self._gate_levels:
             self._gate_levels[dof] = float(chi2.ppf(self.config.tracking.gate_probability, dof))
         return self._gate_levels[dof]
 
-    def _count(self, decision: str) -> None:
+    def _count(self, decision: str, name: str) -> None:
         self.decisions[decision] = self.decisions.get(decision, 0) + 1
+        self.last_decisions[name] = decision
 
     # -- one frame ----------------------------------------------------------------
     def update(self, left: np.ndarray, right: np.ndarray, t: float) -> tuple[list[PoseEstimate],
@@ -115,6 +117,7 @@ class TrackManager:
             identification = self.pipeline.identifier.identify(blobs_left, blobs_right, points,
                                                                self.pipeline.row_offset, wanted, free_left, free_right)
         filtered, used = [], []
+        self.last_decisions = {}
         for body in self.bodies:
             estimate, observation, lost = self._decide(body, followed.get(body.name), identification, t)
             smoothed += lost
@@ -134,31 +137,31 @@ class TrackManager:
         if window is None:
             if found is None:
                 return None, None, []
-            self._count("acquire")
+            self._count("acquire", name)
             return self._start(body, found, t), found, []
         assert followed is not None
         if followed.passed and followed.observation is not None:
             # identification of a followed body is its periodic check
             if found is not None and _disagree(found, followed.observation):
-                self._count("restart after check")
+                self._count("restart after check", name)
                 lost = self._drop(name)
                 return self._start(body, found, t), found, lost
             if found is not None:
                 self.since_check[name] = 0
-            self._count("follow")
+            self._count("follow", name)
             return self._extend(window, followed, t)
         if found is not None:
             R, position, covariance = window.predict(t)
             if self._agrees(found, R, position, covariance):
                 # association let an outlier through (or missed markers); identification's own association
                 # of the same body, at its fitted pose, keeps the track going
-                self._count("follow identified")
+                self._count("follow identified", name)
                 chi2_value, residual = self._innovation(found, R, position, covariance)
                 return self._extend(window, Followed(found, True, chi2_value, residual), t)
-            self._count("restart")
+            self._count("restart", name)
             lost = self._drop(name)
             return self._start(body, found, t), found, lost
-        self._count("coast")
+        self._count("coast", name)
         return window.estimate(t, False, np.zeros(0, int)), None, []
 
     # -- the actions --------------------------------------------------------------

@@ -19,7 +19,8 @@ one such user:
   levels); read noise 1-4, shot noise in half the scenes, background 0-30 with
   a gradient, optical blur 0.4-1.0 px, static glints in some scenes;
 * **motion**: ``hold`` (three held poses, jumps between them) or ``smooth``
-  (sums of sinusoids in position and rotation, exposure up to 4 ms: blur).
+  (a robot's: up to 1 m/s and 1 rad/s with gentle accelerations; exposures
+  up to 4 ms, so the markers blur).
 
 :class:`GeneratedScene` offers what :func:`mmtrack.sim.record.render_frames`
 needs, with the rig it was drawn with; :mod:`mmtrack.sim.cramer_rao` gives the
@@ -237,25 +238,44 @@ class Visibility:
         return int(np.sum(self.left & self.right))
 
 
+#: two markers' images closer than their radii plus this merge into one blob
+MERGE_GAP_PX = 3.0
+
+
 def marker_visibility(rig: StereoRig, body: BodyModel, T: np.ndarray, margin_px: float = IMAGE_MARGIN_PX,
-                      min_facing: float = 0.15) -> Visibility:
-    """Markers inside each image (with their radius and a margin) and facing it (discs)."""
+                      min_facing: float = 0.15,
+                      others: list[tuple[np.ndarray, float]] | None = None) -> Visibility:
+    """Markers inside each image (with their radius and a margin), facing it (discs) and not merged with another.
+
+    ``others``: left-frame centres and radii of the scene's other markers, which
+    a marker's image may merge with too.
+    """
     R, t = T[:3, :3], T[:3, 3]
     centres = body.markers @ R.T + t
     normal = R @ np.asarray(body.normal)
+    all_centres = np.vstack([centres] + [c for c, _ in others or []])
+    all_radii = np.concatenate([np.full(len(centres), body.marker_diameter / 2)]
+                               + [np.full(len(c), r) for c, r in others or []])
     out = []
-    for camera, points, n in ((rig.left, centres, normal), (rig.right, rig.to_right_frame(centres), rig.R @ normal)):
-        ahead = points[:, 2] > 0.05
+    for camera, to_camera in ((rig.left, lambda p: p), (rig.right, rig.to_right_frame)):
+        points = to_camera(all_centres)
+        n = normal if camera is rig.left else rig.R @ normal
         uv = camera.project(points)
-        radius_px = camera.focal * body.marker_diameter / 2 / np.maximum(points[:, 2], 1e-6)
+        radius_px = camera.focal * all_radii / np.maximum(points[:, 2], 1e-6)
+        own = slice(0, len(centres))
+        ahead = points[own, 2] > 0.05
         width, height = rig.image_size
-        inside = ((uv[:, 0] >= radius_px + margin_px) & (uv[:, 0] <= width - 1 - radius_px - margin_px)
-                  & (uv[:, 1] >= radius_px + margin_px) & (uv[:, 1] <= height - 1 - radius_px - margin_px))
+        r_own, uv_own = radius_px[own], uv[own]
+        inside = ((uv_own[:, 0] >= r_own + margin_px) & (uv_own[:, 0] <= width - 1 - r_own - margin_px)
+                  & (uv_own[:, 1] >= r_own + margin_px) & (uv_own[:, 1] <= height - 1 - r_own - margin_px))
         if body.marker_type == "disc":
-            facing = -(points @ n) / np.linalg.norm(points, axis=1) >= min_facing
+            facing = -(points[own] @ n) / np.linalg.norm(points[own], axis=1) >= min_facing
         else:
-            facing = np.ones(len(points), dtype=bool)
-        out.append(ahead & inside & facing)
+            facing = np.ones(len(centres), dtype=bool)
+        gaps = np.linalg.norm(uv_own[:, None] - uv[None], axis=2) - r_own[:, None] - radius_px[None]
+        gaps[np.arange(len(centres)), np.arange(len(centres))] = np.inf
+        apart = gaps.min(axis=1) > MERGE_GAP_PX
+        out.append(ahead & inside & facing & apart)
     return Visibility(*out)
 
 
@@ -337,8 +357,16 @@ class GeneratedScene:
         return Scene(bodies)
 
     def visibility(self, name: str, t: float) -> Visibility:
+        """Which of a body's markers are seen (in view, facing, not merged with any other marker or glint)."""
         body = next(b for b in self.bodies if b.name == name)
-        return marker_visibility(self.rig, body, self.poses[name](t))
+        others = []
+        for other in self.bodies:
+            if other.name != name:
+                T = self.poses[other.name](t)
+                others.append((other.markers @ T[:3, :3].T + T[:3, 3], other.marker_diameter / 2))
+        for glint in self.glints:
+            others.append((np.array([glint.centre]), glint.radius))
+        return marker_visibility(self.rig, body, self.poses[name](t), others=others)
 
 
 def _hold_motion(rng: np.random.Generator, rig: StereoRig, bodies: list[BodyModel], ranges: list[tuple[float, float]],
@@ -378,7 +406,12 @@ def _regions(count: int) -> list[tuple[float, float, float, float]]:
 
 def _smooth_motion(rng: np.random.Generator, rig: StereoRig, bodies: list[BodyModel],
                    ranges: list[tuple[float, float]], frames: int, fps: float) -> dict[str, Callable]:
-    """Sums of two sinusoids per axis about a random nominal pose, kept in view over the whole sequence."""
+    """A robot's smooth motion: constant linear and angular velocity, plus gentle sinusoids, kept in view.
+
+    Speeds up to 1 m/s and 1 rad/s (what blurs a long exposure), accelerations
+    of the sinusoids up to 0.5 m/s^2 and 1 rad/s^2, centred on a random nominal
+    pose at mid-sequence.
+    """
     duration = frames / fps
     poses = {}
     regions = _regions(len(bodies))
@@ -389,20 +422,24 @@ def _smooth_motion(rng: np.random.Generator, rig: StereoRig, bodies: list[BodyMo
             while base is None:
                 base = _place(rng, rig, body, distance, 0.6 * _max_tilt(body), region)
             field_m = distance * min(rig.image_size) / (2 * rig.left.focal)  # half the view's width at the body
-            amplitude = rng.uniform(0.05, 0.25) * field_m * rng.uniform(0.3, 1.0, (2, 3))
-            amplitude[:, 2] *= distance / max(field_m, 1e-9) * 0.3
-            frequency = rng.uniform(0.2, 0.8, (2, 3))
-            phase = rng.uniform(0, 2 * np.pi, (2, 3))
-            spin = rng.uniform(0.05, 0.3) * rng.uniform(0.3, 1.0, (2, 3))
-            spin_frequency = rng.uniform(0.2, 0.8, (2, 3))
-            spin_phase = rng.uniform(0, 2 * np.pi, (2, 3))
+            direction = rng.normal(size=3) * np.array([1.0, 1.0, 0.4])
+            velocity = direction / np.linalg.norm(direction) * min(rng.uniform(0.1, 1.0), 0.5 * field_m / duration)
+            axis = rng.normal(size=3)
+            spin = axis / np.linalg.norm(axis) * min(rng.uniform(0.1, 1.0), 0.3 / duration)
+            frequency = rng.uniform(0.3, 1.5, 3)
+            amplitude = rng.uniform(0.05, 0.5, 3) / (2 * np.pi * frequency) ** 2
+            phase = rng.uniform(0, 2 * np.pi, 3)
+            spin_frequency = rng.uniform(0.3, 1.5, 3)
+            spin_amplitude = np.minimum(rng.uniform(0.1, 1.0, 3) / (2 * np.pi * spin_frequency) ** 2, 0.2)
+            spin_phase = rng.uniform(0, 2 * np.pi, 3)
             R0, t0 = base[:3, :3], base[:3, 3]
             centroid = R0 @ body.markers.mean(axis=0) + t0
 
-            def pose_at(t: float, R0=R0, centroid=centroid, a=amplitude, f=frequency, p=phase, s=spin,
-                        g=spin_frequency, q=spin_phase, body=body) -> np.ndarray:
-                offset = np.sum(a * (np.sin(2 * np.pi * f * t + p) - np.sin(p)), axis=0)
-                rotvec = np.sum(s * (np.sin(2 * np.pi * g * t + q) - np.sin(q)), axis=0)
+            def pose_at(t: float, R0=R0, centroid=centroid, v=velocity, w=spin, a=amplitude, f=frequency, p=phase,
+                        b=spin_amplitude, g=spin_frequency, q=spin_phase, body=body) -> np.ndarray:
+                s = t - duration / 2
+                offset = v * s + a * (np.sin(2 * np.pi * f * t + p) - np.sin(p))
+                rotvec = w * s + b * (np.sin(2 * np.pi * g * t + q) - np.sin(q))
                 R = _rotation(rotvec) @ R0
                 return _pose(R, centroid + offset - R @ body.markers.mean(axis=0))
 
@@ -450,7 +487,7 @@ def generate_scene(seed: int, frames: int = 30, kind: str | None = None, bodies:
         background=float(rng.uniform(0.0, 30.0)),
         noise_sigma=float(rng.uniform(1.0, 4.0)),
         shot_noise=float(rng.uniform(0.1, 0.5)) if rng.random() < 0.5 else 0.0,
-        background_slope=(float(rng.normal(0, 0.01)), float(rng.normal(0, 0.01))),
+        background_slope=(float(rng.normal(0, 0.003)), float(rng.normal(0, 0.003))),
         optical_blur_px=float(rng.uniform(0.4, 1.0)),
         supersample=4,
     )
