@@ -74,8 +74,8 @@ def image_centroid_offset(centres: np.ndarray, normals: np.ndarray, radius: floa
     return marker_image_rays(centres, normals, radius, kind) - centres[:, :2] / centres[:, 2:3]
 
 
-#: points on a marker's outline; the polygon's centroid is the outline's to ~1e-5 px
-OUTLINE_POINTS = 32
+#: points on a marker's outline: the inscribed polygon's centroid is the outline's to ~3e-4 px
+OUTLINE_POINTS = 64
 
 
 def outline_points(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str,

@@ -87,3 +87,92 @@ def test_background_and_noise_estimates() -> None:
 
 def test_empty_frame_gives_no_blobs() -> None:
     assert len(detect(np.zeros((480, 640), np.uint8))) == 0
+
+
+# --- detection at the noise limit ----------------------------------------------
+from mmtrack.bench import BlobCell, measure_cell  # noqa: E402
+
+
+@pytest.mark.parametrize("cell", [
+    BlobCell(2.7, 40.0, 2.5, 12.0, (0.0, 0.0), (0.0, 0.0), 0.0, 0.6),  # small and dim: 16 sigmas of contrast
+    BlobCell(4.0, 120.0, 3.0, 40.0, (0.02, -0.01), (0.0, 0.0), 0.3, 0.8),  # shot noise, a background gradient
+    BlobCell(9.0, 60.0, 4.0, 5.0, (0.0, 0.0), (3.0, 1.0), 0.0, 0.5),  # larger, blurred by motion
+    BlobCell(16.0, 200.0, 1.5, 40.0, (0.0, 0.0), (0.0, 0.0), 0.0, 0.7),  # large and bright
+])
+def test_blob_centre_reaches_the_cramer_rao_bound(cell: BlobCell) -> None:
+    """Scatter within 1.3x the bound and the reported sigma within 0.8-1.25x the scatter.
+
+    120 frames give the scatter to ~5 % (its relative standard error is 1/sqrt(2n) per axis),
+    well inside both bands. The plain floor-subtracted centroid is never better.
+    """
+    result = measure_cell(cell, np.random.default_rng(1))
+    efficiency = result.scatter["fit"] / result.crb
+    print(f"{cell.label()}: CRB {result.crb:.4f} px, fit {efficiency:.2f}x, plain centroid "
+          f"{result.scatter['plain'] / result.crb:.2f}x, sigma/scatter {result.sigma_ratio['fit']:.2f}")
+    assert result.found["fit"] == 1.0
+    assert efficiency <= 1.3
+    assert 0.8 <= result.sigma_ratio["fit"] <= 1.25
+    assert result.scatter["fit"] <= result.scatter["plain"]
+    assert result.bias["fit"] <= 0.5 * result.crb  # unbiased within the noise of 4 x 30 frames
+
+
+def test_shot_noise_is_learned_from_the_fits() -> None:
+    from mmtrack.sim.cramer_rao import blob_cramer_rao, expose
+
+    rng = np.random.default_rng(2)
+    detector = BlobDetector()
+    yy, xx = np.mgrid[0:240, 0:320]
+    for _ in range(30):
+        mean = np.full((240, 320), 10.0)
+        for cx, cy in ((80.3, 60.7), (200.1, 150.4), (260.8, 70.2)):
+            _, blob = blob_cramer_rao((240, 320), (cx, cy), 6.0, 0.7, 150.0, 0.0, 2.0)
+            mean += blob
+        detector.detect(expose(mean, 2.0, 0.4, rng))
+    assert detector.kappa == pytest.approx(0.4, rel=0.25)
+
+
+@pytest.mark.parametrize("background, slope, clipped", [(20.0, 0.0, False), (30.0, 0.04, False), (0.5, 0.0, True)])
+def test_noise_estimate_survives_gradients_and_clipping(background: float, slope: float, clipped: bool) -> None:
+    rng = np.random.default_rng(3)
+    xx = np.arange(640)[None, :]
+    for sigma in (1.0, 2.5, 4.0):
+        image = np.clip(np.floor(rng.normal(background + slope * (xx - 320), sigma, (480, 640)) + 0.5), 0, 255)
+        level, noise = background_and_noise(image.astype(np.uint8))
+        # the frame's noise includes its quantisation (1/12 of a grey level squared); ~5000 samples give +-5 %,
+        # the upper quantiles a clipped frame falls back on about twice that
+        expected = np.hypot(sigma, np.sqrt(1 / 12))
+        assert noise == pytest.approx(expected, rel=0.2 if clipped else 0.1), (sigma, noise)
+        if not clipped:
+            assert level == pytest.approx(background, abs=0.25 * sigma + abs(slope) * 160)
+
+
+def test_connected_components_match_opencv() -> None:
+    import cv2
+
+    from mmtrack import blob_kernels
+
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        binary = ((rng.random((60, 80)) < 0.3) * 255).astype(np.uint8)
+        points = cv2.findNonZero(binary).reshape(-1, 2).astype(np.int64)
+        labels, count = blob_kernels.label_foreground(points)
+        reference_count, reference = cv2.connectedComponents(binary, connectivity=8)
+        assert count == reference_count - 1
+        ours = {}
+        for (x, y), label in zip(points, labels, strict=True):
+            ours.setdefault(label, set()).add(int(reference[y, x]))
+        assert all(len(v) == 1 for v in ours.values())  # each of our components is one of OpenCV's
+
+
+def test_merged_blob_reports_a_wide_uncertainty() -> None:
+    """Two overlapping discs fitted as one: the fit cannot explain them, and says so in its sigma."""
+    from mmtrack.sim.cramer_rao import blob_cramer_rao, expose
+
+    _, first = blob_cramer_rao((120, 160), (78.0, 60.0), 8.0, 0.6, 150.0, 10.0, 2.0)
+    _, second = blob_cramer_rao((120, 160), (85.0, 62.0), 8.0, 0.6, 150.0, 0.0, 2.0)
+    single, _ = blob_cramer_rao((120, 160), (40.0, 60.0), 8.0, 0.6, 150.0, 0.0, 2.0)[1], None
+    image = expose(first + second + single - 0.0, 2.0, 0.0, np.random.default_rng(5))
+    blobs = detect(image)
+    merged = int(np.argmin(np.linalg.norm(blobs.uv - [81.5, 61.0], axis=1)))
+    alone = int(np.argmin(np.linalg.norm(blobs.uv - [40.0, 60.0], axis=1)))
+    assert blobs.sigma[merged] > 10 * blobs.sigma[alone]

@@ -1,0 +1,63 @@
+"""Association of detections with a predicted body."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import chi2
+
+from mmtrack.associate import associate
+from mmtrack.bodies import BodyModel
+from mmtrack.detect import Blobs
+from tests.conftest import make_rig
+from tests.helpers import true_image_centres
+
+RIG = make_rig()
+BODY = BodyModel("w", 1, np.array([[0, 0, 0], [0.11, 0, 0], [0.03, 0.09, 0], [0.15, 0.06, 0]], float), 0.02)
+GATE = float(chi2.ppf(0.9999, 2))
+SIGMA = 0.03
+
+
+def blobs(uv: np.ndarray) -> Blobs:
+    n = len(uv)
+    return Blobs(np.asarray(uv, float), np.full(n, 2.0), np.full(n, 10.0), np.full(n, 80.0), np.full(n, 400.0),
+                 np.full(n, SIGMA))
+
+
+def truth() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, 3] = [0.05, -0.03, 1.4]
+    return T
+
+
+def run(detections_left, detections_right, covariance, shift=(0.0, 0.0, 0.0)):
+    T = truth()
+    bl, br = blobs(detections_left), blobs(detections_right)
+    return associate(RIG, BODY, T[:3, :3], T[:3, 3] + np.asarray(shift), covariance, bl, br, np.ones(len(bl), bool),
+                     np.ones(len(br), bool), lambda s: np.asarray(s), GATE)
+
+
+def test_every_marker_finds_its_detection_among_glints_and_in_any_order() -> None:
+    left, right = true_image_centres(RIG, BODY, truth())
+    glint = left[0] + [6.0, -4.0]
+    order = [2, 0, 3, 1]
+    association = run(np.vstack([left[order], [glint]]), right[::-1], np.eye(6) * 1e-8)
+    assert association.blob_left.tolist() == [1, 3, 0, 2]
+    assert association.blob_right.tolist() == [3, 2, 1, 0]
+    assert association.truncated_chi2(GATE) < 4 * 2 * 2 * 3  # eight near-exact pairings
+
+
+def test_a_marker_one_camera_misses_is_still_claimed_in_the_other() -> None:
+    left, right = true_image_centres(RIG, BODY, truth())
+    association = run(left, right[1:], np.eye(6) * 1e-8)
+    assert association.blob_left.tolist() == [0, 1, 2, 3]
+    assert association.blob_right.tolist() == [-1, 0, 1, 2]
+
+
+def test_the_gate_widens_with_the_prediction_uncertainty() -> None:
+    """The prediction 3 mm off: outside a certain prediction's gate, inside an uncertain one's."""
+    left, right = true_image_centres(RIG, BODY, truth())
+    shift = (0.003, 0.0, 0.0)  # ~0.6 px at 1.4 m: 20 detection sigmas
+    certain = run(left, right, np.eye(6) * 1e-10, shift)
+    uncertain = run(left, right, np.diag([0.003**2] * 3 + [1e-6] * 3), shift)
+    assert (certain.blob_left < 0).all()
+    assert (uncertain.blob_left >= 0).all()

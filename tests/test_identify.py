@@ -1,0 +1,105 @@
+"""Identification as hypothesis testing, on ideal detections of known poses."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mmtrack.bodies import BodyModel
+from mmtrack.config import TrackerConfig
+from mmtrack.detect import Blobs
+from mmtrack.identify import Identifier
+from mmtrack.match import match_epipolar
+from mmtrack.triangulate import triangulate_matches
+from tests.conftest import make_rig
+from tests.helpers import true_image_centres
+
+RIG = make_rig()
+SIGMA = 0.02  # px: a dim far blob's
+
+
+def blobs_of(uv: np.ndarray, rng: np.random.Generator) -> Blobs:
+    n = len(uv)
+    noisy = uv + rng.normal(0.0, SIGMA, uv.shape)
+    return Blobs(noisy, np.full(n, 2.0), np.full(n, 12.0), np.full(n, 80.0), np.full(n, 500.0), np.full(n, SIGMA))
+
+
+def pose(angle: float, position) -> np.ndarray:
+    T = np.eye(4)
+    c, s = np.cos(angle), np.sin(angle)
+    T[:3, :3] = [[c, 0, s], [0, 1, 0], [-s, 0, c]]
+    T[:3, 3] = position
+    return T
+
+
+def frame(bodies, poses, rng, extra_left=(), extra_right=()):
+    """Ideal detections of every body at its pose (plus extra blobs), matched and triangulated."""
+    left, right = [], []
+    for body, T in zip(bodies, poses, strict=True):
+        l, r = true_image_centres(RIG, body, T)
+        left.append(l)
+        right.append(r)
+    left = np.vstack(left + [np.array(extra_left).reshape(-1, 2)])
+    right = np.vstack(right + [np.array(extra_right).reshape(-1, 2)])
+    blobs_left, blobs_right = blobs_of(left, rng), blobs_of(right, rng)
+    matches = match_epipolar(RIG, blobs_left, blobs_right)
+    points = triangulate_matches(RIG, matches, 2.0, blobs_left.sigma[matches.left_index],
+                                 blobs_right.sigma[matches.right_index])
+    return blobs_left, blobs_right, points
+
+
+def test_distances_alone_cannot_tell_but_the_images_can() -> None:
+    """A nearly isosceles triangle at 2.5 m: its two orderings are 8 mm apart in distances, inside the tolerance."""
+    body = BodyModel("tri", 1, np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.0], [0.064, 0.10, 0.0]]), 0.02)
+    identifier = Identifier(RIG, [body], TrackerConfig())
+    rng = np.random.default_rng(0)
+    T = pose(0.3, [0.05, -0.02, 2.5])
+    blobs_left, blobs_right, points = frame([body], [T], rng)
+    result = identifier.identify(blobs_left, blobs_right, points)
+    hypotheses = [h for h in result.hypotheses if h.body is body]
+    assert len(hypotheses) >= 2  # the distances let a wrong ordering through...
+    found = result.body("tri")
+    assert found is not None  # ...the reprojection does not
+    assert np.linalg.norm(found.fit.t - T[:3, 3]) < 0.01
+    assert np.linalg.norm(found.fit.R @ T[:3, :3].T - np.eye(3)) < 0.02
+    best = min(hypotheses, key=lambda h: h.score)
+    assert all(h.score - best.score >= 10 for h in hypotheses if h is not best and best.conflicts(h))
+
+
+def test_a_symmetric_body_is_reported_ambiguous_not_guessed() -> None:
+    """Spheres on an isosceles triangle: swapping the base markers fits as well, turned over."""
+    markers = np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.0], [0.06, 0.10, 0.0]])
+    body = BodyModel("iso", 1, markers, 0.02, marker_type="sphere")
+    identifier = Identifier(RIG, [body], TrackerConfig())
+    blobs_left, blobs_right, points = frame([body], [pose(0.0, [0.0, 0.0, 1.2])], np.random.default_rng(1))
+    result = identifier.identify(blobs_left, blobs_right, points)
+    assert result.accepted == [] and result.ambiguous == ["iso"]
+    # discs only reflect towards the side they face: turned over, the same triangle would be unseen
+    discs = BodyModel("iso", 1, markers, 0.02)
+    assert Identifier(RIG, [discs], TrackerConfig()).identify(blobs_left, blobs_right, points).body("iso")
+
+
+def test_a_body_seen_with_three_of_its_six_markers_is_found() -> None:
+    markers = np.array([[0, 0, 0], [0.15, 0, 0], [0.03, 0.11, 0], [0.17, 0.08, 0.02], [0.08, -0.05, 0.03],
+                        [-0.04, 0.06, 0.01]], float)
+    body = BodyModel("six", 1, markers, 0.02)
+    shown = BodyModel("six", 1, markers[[0, 3, 4]], 0.02)  # what the cameras see: three of them
+    T = pose(-0.2, [0.1, 0.05, 1.5])
+    blobs_left, blobs_right, points = frame([shown], [T], np.random.default_rng(2))
+    found = Identifier(RIG, [body], TrackerConfig()).identify(blobs_left, blobs_right, points).body("six")
+    assert found is not None and sorted(found.marker_index.tolist()) == [0, 3, 4]
+    assert np.linalg.norm(found.fit.t - T[:3, 3]) < 0.005
+
+
+def test_two_bodies_share_one_search_and_no_detection() -> None:
+    a = BodyModel("a", 1, np.array([[0, 0, 0], [0.11, 0, 0], [0.03, 0.09, 0], [0.15, 0.06, 0]], float), 0.02)
+    b = BodyModel("b", 2, np.array([[0, 0, 0], [0.09, 0.02, 0], [-0.02, 0.12, 0], [0.07, 0.13, 0.03]], float), 0.02)
+    poses = [pose(0.1, [-0.25, 0.0, 1.6]), pose(-0.3, [0.25, 0.05, 1.8])]
+    glints_left = [[300.0, 200.0], [360.0, 260.0]]
+    glints_right = [[270.0, 201.0], [330.0, 259.0]]
+    blobs_left, blobs_right, points = frame([a, b], poses, np.random.default_rng(3), glints_left, glints_right)
+    result = Identifier(RIG, [a, b], TrackerConfig()).identify(blobs_left, blobs_right, points)
+    assert {o.body.name for o in result.accepted} == {"a", "b"}
+    used = [j for o in result.accepted for j in o.blob_left[o.seen_left]]
+    assert len(used) == len(set(used))
+    for o, T in zip(sorted(result.accepted, key=lambda o: o.body.name), poses, strict=True):
+        assert np.linalg.norm(o.fit.t - T[:3, 3]) < 0.005

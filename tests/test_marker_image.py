@@ -1,0 +1,67 @@
+"""Where the detector should see a marker: checked against the renderer's own noise-free images."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mmtrack.marker_image import disc_image_rays, image_centroid_shift, project_image_centroids
+from mmtrack.rig import Camera, StereoRig
+from mmtrack.sim.render import NirRenderer, NirSettings, Scene, SceneBody, SimMarker
+
+K = np.array([[430.0, 0.0, 640.0], [0.0, 430.0, 400.0], [0.0, 0.0, 1.0]])
+STRONG = np.array([-0.29, 0.06, 0.0, 0.0, 0.0])
+
+
+def rendered_centroid(camera: Camera, marker: SimMarker, pose: np.ndarray) -> np.ndarray:
+    rig = StereoRig((1280, 800), camera, camera, np.eye(3), np.array([-0.1, 0.0, 0.0]))
+    settings = NirSettings(noise_sigma=0.0, background=0.0, gain=100.0, optical_blur_px=0.5)
+    image, _ = NirRenderer(rig, settings).render_signal(Scene([SceneBody("m", [marker], lambda t: pose)]), 0.0)
+    v, u = np.nonzero(image > 1e-5)
+    w = image[v, u].astype(np.float64)
+    return np.array([(u * w).sum() / w.sum(), (v * w).sum() / w.sum()])
+
+
+@pytest.mark.parametrize("kind", ["disc", "sphere"])
+def test_outline_centroid_is_the_image_centroid_through_a_strong_lens(kind: str) -> None:
+    """A 40 mm marker 0.5 m away near the corner of a k1 = -0.29 lens: a 35 px blob."""
+    camera = Camera(K, STRONG)
+    pose = np.eye(4)
+    pose[:3, :3] = np.array([[0.9, 0.0, 0.436], [0.0, 1.0, 0.0], [-0.436, 0.0, 0.9]])
+    pose[:3, 3] = [-0.45, 0.28, 0.5]
+    marker = SimMarker((0.0, 0.0, 0.0), 0.02, kind=kind)
+    normal = pose[:3, :3] @ np.array([0.0, 0.0, -1.0])
+    predicted = project_image_centroids(camera, pose[:3, 3][None], normal[None], 0.02, kind)[0]
+    rendered = rendered_centroid(camera, marker, pose)
+    # the distorted conic centre, the simpler model, misses a second-order term here
+    ray = disc_image_rays(pose[:3, 3], normal, 0.02)[0] if kind == "disc" else None
+    if ray is not None:
+        naive = camera.project(np.array([[ray[0], ray[1], 1.0]]))[0]
+        print(f"outline centroid off by {np.linalg.norm(predicted - rendered):.4f} px, "
+              f"distorted conic centre by {np.linalg.norm(naive - rendered):.4f} px")
+        assert np.linalg.norm(naive - rendered) > 0.05
+    assert np.linalg.norm(predicted - rendered) < 0.01
+
+
+def test_without_distortion_the_outline_centroid_is_the_conic_centre() -> None:
+    camera = Camera(K, np.zeros(5))
+    centre, normal = np.array([0.1, -0.05, 0.45]), np.array([0.5, 0.1, -0.86])
+    ray = disc_image_rays(centre, normal, 0.015)[0]
+    conic = K[:2, :2] @ ray + K[:2, 2]
+    # the inscribed polygon's centroid converges as 1/points^2: 3e-4 px with 64 points
+    np.testing.assert_allclose(project_image_centroids(camera, centre[None], normal[None], 0.015, "disc")[0], conic,
+                               atol=5e-4)
+
+
+def test_shift_vanishes_head_on_and_grows_with_obliquity() -> None:
+    from tests.conftest import make_rig
+
+    rig = make_rig()
+    markers = np.array([[0.0, 0.0, 0.0]])
+    head_on = image_centroid_shift(rig, markers, np.array([0.0, 0.0, -1.0]), 0.015, "disc", np.eye(3),
+                                   np.array([0.0, 0.0, 0.5]))[0]
+    turned = np.array([[0.8, 0.0, 0.6], [0.0, 1.0, 0.0], [-0.6, 0.0, 0.8]])
+    oblique = image_centroid_shift(rig, markers, np.array([0.0, 0.0, -1.0]), 0.015, "disc", turned,
+                                   np.array([0.1, 0.0, 0.4]))[0]
+    assert np.linalg.norm(head_on) < 0.01
+    assert np.linalg.norm(oblique) > 0.05  # a 30 mm disc at 0.4 m, 37 degrees: the paper's lens shows 0.18 px

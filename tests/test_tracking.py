@@ -1,0 +1,43 @@
+"""The tracking policy: follow by prediction, identify only when needed, never gate a correct frame out."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from mmtrack.config import SmootherConfig, TrackerConfig, TrackingConfig
+from mmtrack.sim.record import render_frames
+from mmtrack.sim.testbed import paper_rig, wander_scenario
+from mmtrack.tracker import Tracker
+
+RIG = paper_rig()
+
+
+def test_a_moving_body_is_followed_without_identification_and_checked_periodically() -> None:
+    """180 frames of a body moving as white noise on acceleration (the motion model's own kind), always in view."""
+    scenario = wander_scenario(3, duration=6.0, acceleration_noise=0.05, angular_acceleration_noise=0.1)
+    config = TrackerConfig(smoother=SmootherConfig(acceleration_noise=0.05, angular_acceleration_noise=0.1),
+                           tracking=TrackingConfig(check_every=25))
+    tracker = Tracker(RIG, scenario.bodies, config)
+    identified = 0
+    for frame in render_frames(scenario, RIG, seed=3):
+        estimates = tracker.process(frame.left, frame.right, frame.t)
+        assert [e.valid for e in estimates] == [True]
+        identified += tracker.last_measurement.identification is not None
+    decisions = tracker.tracks.decisions
+    print(decisions, f"identification ran on {identified} of {scenario.frames} frames")
+    assert decisions.get("acquire") == 1
+    # a correct frame fails the gate with probability 1e-6: none of 180 should
+    assert decisions.get("follow") == scenario.frames - 1
+    # identification: the acquisition (frame 0), then a check once 25 frames have been followed since the last
+    assert identified == 1 + len(range(26, scenario.frames, 25))
+
+
+def test_no_checks_when_switched_off() -> None:
+    scenario = wander_scenario(5, duration=2.0)
+    config = dataclasses.replace(TrackerConfig(), tracking=TrackingConfig(check_every=0))
+    tracker = Tracker(RIG, scenario.bodies, config)
+    identified = 0
+    for frame in render_frames(scenario, RIG, seed=5):
+        tracker.process(frame.left, frame.right, frame.t)
+        identified += tracker.last_measurement.identification is not None
+    assert identified == 1
