@@ -28,8 +28,7 @@ from scipy.optimize import linear_sum_assignment
 
 from mmtrack.bodies import BodyModel
 from mmtrack.detect import Blobs
-from mmtrack.marker_image import image_centroid_shift
-from mmtrack.observation import BodyObservation, RowOffsetModel, observe, predicted_row_offset
+from mmtrack.observation import BodyObservation, MarkerCorrections, RowOffsetModel, marker_corrections, observe
 from mmtrack.pose import project_body
 from mmtrack.rig import StereoRig
 
@@ -46,6 +45,7 @@ class Association:
         distance_left, distance_right: (M,) Mahalanobis d^2 of each pairing (inf where none).
         in_view_left, in_view_right: (M,) whether the marker's image is predicted inside that image
             and, for a disc, facing that camera.
+        corrections: every marker's centroid shifts and row offset at the pose associated at.
     """
 
     blob_left: np.ndarray
@@ -54,6 +54,7 @@ class Association:
     distance_right: np.ndarray
     in_view_left: np.ndarray
     in_view_right: np.ndarray
+    corrections: MarkerCorrections
 
     @property
     def count(self) -> int:
@@ -73,25 +74,22 @@ class Association:
 
 
 def predicted_pixels(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray,
-                     row_offset: RowOffsetModel | None) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+                     corrections: MarkerCorrections) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     """Per camera: where the detector should see each marker (M, 2), the Jacobian (M, 2, 6), and in-view (M,)."""
     projected = project_body(rig, body.markers, R, t)
-    shift_left, shift_right = image_centroid_shift(rig, body.markers, np.asarray(body.normal),
-                                                   body.marker_diameter / 2, body.marker_type, R, t)
     points_left = body.markers @ R.T + t
     normal_left = R @ np.asarray(body.normal)
     width, height = rig.image_size
     out = {}
-    for side, shift, points, normal in (("left", shift_left, points_left, normal_left),
-                                        ("right", shift_right, rig.to_right_frame(points_left), rig.R @ normal_left)):
+    for side, shift, points, normal in (("left", corrections.shift_left, points_left, normal_left),
+                                        ("right", corrections.shift_right, rig.to_right_frame(points_left),
+                                         rig.R @ normal_left)):
         uv, J = projected[side]
         uv = uv + shift
-        if side == "right":
-            offsets = predicted_row_offset(rig, row_offset, points_left)
-            if np.abs(offsets).max(initial=0.0) > 1e-6:
-                rectified = rig.rectify_points(uv, "right")
-                rectified[:, 1] -= offsets
-                uv = rig.unrectify_points(rectified, "right")
+        if side == "right" and np.abs(corrections.row_offset).max(initial=0.0) > 1e-6:
+            rectified = rig.rectify_points(uv, "right")
+            rectified[:, 1] -= corrections.row_offset
+            uv = rig.unrectify_points(rectified, "right")
         in_view = (points[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= width - 0.5) & (uv[:, 1] >= -0.5) & (
             uv[:, 1] <= height - 0.5)
         if body.marker_type == "disc":
@@ -130,20 +128,21 @@ def associate(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, cov
               pixel_sigma: Callable[[np.ndarray], np.ndarray], gate: float,
               row_offset: RowOffsetModel | None = None) -> Association:
     """Pair the body's markers with the free detections of each camera (see the module docstring)."""
-    predicted = predicted_pixels(rig, body, R, t, row_offset)
+    corrections = marker_corrections(rig, body, R, t, row_offset)
+    predicted = predicted_pixels(rig, body, R, t, corrections)
     blob_left, distance_left = _assign(*predicted["left"], covariance, blobs_left, free_left,
                                        pixel_sigma(blobs_left.sigma), gate)
     blob_right, distance_right = _assign(*predicted["right"], covariance, blobs_right, free_right,
                                          pixel_sigma(blobs_right.sigma), gate)
     return Association(blob_left, blob_right, distance_left, distance_right, predicted["left"][2],
-                       predicted["right"][2])
+                       predicted["right"][2], corrections)
 
 
 def associated_observation(rig: StereoRig, body: BodyModel, association: Association, blobs_left: Blobs,
-                           blobs_right: Blobs, R: np.ndarray, t: np.ndarray, row_offset: RowOffsetModel | None,
-                           pixel_sigma: Callable[[np.ndarray], np.ndarray], source: str) -> BodyObservation:
+                           blobs_right: Blobs, pixel_sigma: Callable[[np.ndarray], np.ndarray],
+                           source: str) -> BodyObservation:
     """The observation of every marker the association found in at least one camera."""
     seen = (association.blob_left >= 0) | (association.blob_right >= 0)
     markers = np.flatnonzero(seen)
     return observe(rig, body, markers, blobs_left, blobs_right, association.blob_left[markers],
-                   association.blob_right[markers], R, t, row_offset, pixel_sigma, source)
+                   association.blob_right[markers], association.corrections, pixel_sigma, source)

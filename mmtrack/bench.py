@@ -15,9 +15,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from mmtrack.bodies import identify_bodies
 from mmtrack.config import TrackerConfig
-from mmtrack.pose import StereoObservations, fit_pose, kabsch, residuals_and_jacobian
+from mmtrack.pose import StereoObservations, residuals_and_jacobian
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.render import NirRenderer
 from mmtrack.sim.testbed import get_scenario, paper_rig
@@ -66,56 +65,33 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
                           for k, t in enumerate(times)])
     sim_frames = list(render_frames(scenario, rig, seed=seed, frames=frames))
     config = TrackerConfig()
-    tracker = Tracker(rig, scenario.bodies, config)
-    pipeline = tracker.pipeline
-    stage: dict[str, list[float]] = {k: [] for k in ("detect (one image)", "match", "triangulate", "identify",
-                                                     "Kabsch", "per-frame Gauss-Newton pose")}
+    pipeline = Tracker(rig, scenario.bodies, config).pipeline
+    pipeline.detect(sim_frames[0].left, sim_frames[0].right)  # loads the compiled kernels
+    stage: dict[str, list[float]] = {k: [] for k in ("detect (one image)", "match + triangulate",
+                                                     "identify (every hypothesis, per-frame poses)")}
     for frame in sim_frames:
         start = time.perf_counter()
         blobs_left = pipeline.detector_left.detect(frame.left)
         stage["detect (one image)"].append(time.perf_counter() - start)
         blobs_right = pipeline.detector_right.detect(frame.right)
         start = time.perf_counter()
-        matches = pipeline.matcher.match(blobs_left, blobs_right)
-        stage["match"].append(time.perf_counter() - start)
-        from mmtrack.triangulate import triangulate_matches
-
+        _, points = pipeline.stereo(blobs_left, blobs_right)
+        stage["match + triangulate"].append(time.perf_counter() - start)
         start = time.perf_counter()
-        points = triangulate_matches(rig, matches, config.triangulation.max_reprojection_px,
-                                     blobs_left.sigma[matches.left_index], blobs_right.sigma[matches.right_index])
-        stage["triangulate"].append(time.perf_counter() - start)
-        start = time.perf_counter()
-        found = identify_bodies(scenario.bodies, points.points, config.identification.distance_tolerance,
-                                config.identification.min_markers, points.covariance,
-                                config.identification.distance_sigmas)
-        stage["identify"].append(time.perf_counter() - start)
-        for match in found:
-            li, ri = points.left_index[match.point_index], points.right_index[match.point_index]
-            obs = StereoObservations(match.body.markers[match.marker_index], blobs_left.uv[li], blobs_right.uv[ri],
-                                     blobs_left.sigma[li], blobs_right.sigma[ri])
-            start = time.perf_counter()
-            R0, t0 = kabsch(obs.model, points.points[match.point_index])
-            stage["Kabsch"].append(time.perf_counter() - start)
-            start = time.perf_counter()
-            fit_pose(rig, obs, R0, t0)
-            stage["per-frame Gauss-Newton pose"].append(time.perf_counter() - start)
-    end_to_end = []
-    smoother_ms = []
-    for frame in sim_frames:
-        start = time.perf_counter()
-        measurement = tracker.pipeline.process(frame.left, frame.right, frame.t)
-        middle = time.perf_counter()
-        tracker.smoother.update(measurement)
-        end = time.perf_counter()
-        end_to_end.append(end - start)
-        smoother_ms.append(end - middle)
+        pipeline.identifier.identify(blobs_left, blobs_right, points, pipeline.row_offset)
+        stage["identify (every hypothesis, per-frame poses)"].append(time.perf_counter() - start)
     lines.append(StageTiming("render one stereo frame (simulator)", render_ms).line())
     for name, values in stage.items():
         lines.append(StageTiming(name, 1e3 * np.array(values)).line())
-    lines.append(StageTiming("smoother update + marginals", 1e3 * np.array(smoother_ms)).line())
-    total = 1e3 * np.array(end_to_end[10:])  # after the first frames have warmed the caches
-    lines.append(StageTiming("end to end (stereo pair -> smoothed pose)", total).line())
-    lines.append(f"  throughput {1e3 / np.mean(total):.0f} stereo frames/s (target >= 300, goal 500)")
+    from mmtrack.config import SmootherConfig
+
+    for label, settings in (("per frame (smoother: none)", TrackerConfig(smoother=SmootherConfig(enabled=False))),
+                            ("followed by prediction + smoother", config)):
+        tracker = Tracker(rig, scenario.bodies, settings)
+        ms = 1e3 * np.array([_times(lambda f=f, tr=tracker: tr.process(f.left, f.right, f.t), 1)[0]
+                             for f in sim_frames])[10:]  # after the first frames have warmed the caches
+        lines.append(StageTiming(f"end to end, {label}", ms).line())
+    lines.append(f"  throughput {1e3 / np.mean(ms):.0f} stereo frames/s with the smoother")
     return lines
 
 

@@ -272,6 +272,16 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.crb:
         for line in bench.run_cramer_rao():
             print(line, flush=True)
+    if args.detection:
+        for line in bench.run_detection(cells=args.cells):
+            print(line, flush=True)
+    if args.generalization:
+        from mmtrack.eval.suite import run_suite
+
+        if args.scenes < 1:
+            raise MmtrackError(f"--scenes must be at least 1, got {args.scenes}")
+        for line in run_suite(args.scenes, frames=args.scene_frames, first_seed=args.first_seed):
+            print(line, flush=True)
     return 0
 
 
@@ -352,6 +362,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=int, default=150, help="frames to time (default 150)")
     p.add_argument("--accuracy", action="store_true", help="also RMSE and NEES on dynamic trials")
     p.add_argument("--crb", action="store_true", help="also per-frame error / Cramer-Rao bound on every static trial")
+    p.add_argument("--detection", action="store_true",
+                   help="also the detection grid: scatter / Cramer-Rao bound, bias and reported sigma per blob")
+    p.add_argument("--cells", type=int, default=150, help="cells of the detection grid (default 150)")
+    p.add_argument("--generalization", action="store_true",
+                   help="also the generalization suite: generated rigs, bodies, ranges and motion, scored")
+    p.add_argument("--scenes", type=int, default=200, help="scenes of the generalization suite (default 200)")
+    p.add_argument("--scene-frames", type=int, default=30, help="frames per generated scene (default 30)")
+    p.add_argument("--first-seed", type=int, default=0, help="seed of the first generated scene (default 0)")
     p.set_defaults(run=cmd_bench)
     return parser
 

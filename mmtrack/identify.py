@@ -35,7 +35,7 @@ from mmtrack.associate import Association, associate, associated_observation
 from mmtrack.bodies import BodyModel, candidate_assignments, distance_tolerance, identify_bodies
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
-from mmtrack.observation import BodyObservation, RowOffsetModel, fit_observation, observe
+from mmtrack.observation import BodyObservation, RowOffsetModel, fit_observation, marker_corrections, observe
 from mmtrack.pose import PoseFit, kabsch
 from mmtrack.rig import StereoRig
 from mmtrack.triangulate import MarkerPoints
@@ -160,7 +160,8 @@ class Identifier:
         R, t = kabsch(body.markers[markers], points.points[chosen])
         # the assignment's own stereo pairs first; the pose they give then finds the rest
         observation = observe(rig, body, markers, blobs_left, blobs_right, points.left_index[chosen],
-                              points.right_index[chosen], R, t, row_offset, self.pixel_sigma, "identified")
+                              points.right_index[chosen], marker_corrections(rig, body, R, t, row_offset),
+                              self.pixel_sigma, "identified")
         fit = fit_observation(rig, observation, R, t, refine)
         association = None
         for _ in range(2):  # associate at the fit, refit with what that finds, once more if it changed
@@ -173,8 +174,8 @@ class Identifier:
             seen = int(np.sum((association.blob_left >= 0) | (association.blob_right >= 0)))
             if seen < self.config.identification.min_markers or association.count < seen + 1:
                 return None  # too little left to test a pose with
-            observation = associated_observation(rig, body, association, blobs_left, blobs_right, fit.R, fit.t,
-                                                 row_offset, self.pixel_sigma, "identified")
+            observation = associated_observation(rig, body, association, blobs_left, blobs_right, self.pixel_sigma,
+                                                 "identified")
             fit = fit_observation(rig, observation, fit.R, fit.t, refine)
         assert association is not None
         observation = replace(observation, fit=fit)
@@ -228,8 +229,9 @@ class Identifier:
             chosen = keep[match.point_index]
             R, t = kabsch(match.body.markers[match.marker_index], points.points[chosen])
             observation = observe(self.rig, match.body, match.marker_index, blobs_left, blobs_right,
-                                  points.left_index[chosen], points.right_index[chosen], R, t, row_offset,
-                                  self.pixel_sigma, "identified")
+                                  points.left_index[chosen], points.right_index[chosen],
+                                  marker_corrections(self.rig, match.body, R, t, row_offset), self.pixel_sigma,
+                                  "identified")
             fit = fit_observation(self.rig, observation, R, t, self.config.pose.refine)
             accepted.append(replace(observation, fit=fit))
         return Identification(accepted, [], [])

@@ -92,15 +92,32 @@ def predicted_row_offset(rig: StereoRig, row_offset: RowOffsetModel | None, poin
     return np.asarray(row_offset(rect_left, disparity), dtype=np.float64)
 
 
+@dataclass(frozen=True)
+class MarkerCorrections:
+    """Each of a body's markers at one pose: image-centroid shifts (M, 2) per camera, right-row offsets (M,)."""
+
+    shift_left: np.ndarray
+    shift_right: np.ndarray
+    row_offset: np.ndarray
+
+
+def marker_corrections(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray,
+                       row_offset: RowOffsetModel | None) -> MarkerCorrections:
+    """The corrections of every marker of ``body`` at the pose (R, t)."""
+    shift_left, shift_right = image_centroid_shift(rig, body.markers, np.asarray(body.normal),
+                                                   body.marker_diameter / 2, body.marker_type, R, t)
+    return MarkerCorrections(shift_left, shift_right, predicted_row_offset(rig, row_offset, body.markers @ R.T + t))
+
+
 def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_left, blobs_right,
-            blob_left: np.ndarray, blob_right: np.ndarray, R: np.ndarray, t: np.ndarray,
-            row_offset: RowOffsetModel | None, pixel_sigma: Callable[[np.ndarray], np.ndarray], source: str,
+            blob_left: np.ndarray, blob_right: np.ndarray, corrections: MarkerCorrections,
+            pixel_sigma: Callable[[np.ndarray], np.ndarray], source: str,
             fit: PoseFit | None = None) -> BodyObservation:
     """Assemble the observation of markers ``marker_index`` detected as blobs ``blob_left/right`` (-1: missed).
 
-    The centroid shifts and row offsets are evaluated at the pose (R, t);
-    ``pixel_sigma`` maps each blob's own sigma to the measurement's (a floor for
-    what the calibration leaves, say).
+    ``corrections`` are every marker's at the pose the detections were found
+    at; ``pixel_sigma`` maps each blob's own sigma to the measurement's (a floor
+    for what the calibration leaves, say).
     """
     marker_index = np.asarray(marker_index, dtype=int)
     nan2 = np.full((len(marker_index), 2), np.nan)
@@ -113,12 +130,10 @@ def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_lef
         blob_right[seen_right]]
     sigma_left, sigma_right = pixel_sigma(sigma_left), pixel_sigma(sigma_right)
     model = body.markers[marker_index]
-    shift_left, shift_right = image_centroid_shift(rig, model, np.asarray(body.normal), body.marker_diameter / 2,
-                                                   body.marker_type, R, t)
-    offsets = predicted_row_offset(rig, row_offset, model @ R.T + t)
     return BodyObservation(body, marker_index, StereoObservations(model, uv_left, uv_right, sigma_left, sigma_right),
-                           np.asarray(blob_left, dtype=int), np.asarray(blob_right, dtype=int), shift_left,
-                           shift_right, offsets, fit, source)
+                           np.asarray(blob_left, dtype=int), np.asarray(blob_right, dtype=int),
+                           corrections.shift_left[marker_index], corrections.shift_right[marker_index],
+                           corrections.row_offset[marker_index], fit, source)
 
 
 def fit_observation(rig: StereoRig, observation: BodyObservation, R0: np.ndarray, t0: np.ndarray,

@@ -176,8 +176,8 @@ class TrackManager:
         markers = int(np.sum((association.blob_left >= 0) | (association.blob_right >= 0)))
         if markers < self.config.identification.min_markers or association.count < 4:
             return Followed(None, False, np.inf, np.inf)
-        observation = associated_observation(self.rig, window.body, association, blobs_left, blobs_right, R, position,
-                                             row_offset, pixel_sigma, "predicted")
+        observation = associated_observation(self.rig, window.body, association, blobs_left, blobs_right, pixel_sigma,
+                                             "predicted")
         innovation, residual = self._innovation(observation, R, position, covariance)
         dof = 2 * (int(observation.seen_left.sum()) + int(observation.seen_right.sum()))
         return Followed(observation, innovation <= self._gate_level(dof), innovation, residual)
