@@ -89,7 +89,8 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
                             ("followed by prediction + smoother", config)):
         tracker = Tracker(rig, scenario.bodies, settings)
         ms = 1e3 * np.array([_times(lambda f=f, tr=tracker: tr.process(f.left, f.right, f.t), 1)[0]
-                             for f in sim_frames])[10:]  # after the first frames have warmed the caches
+                             for f in sim_frames])
+        ms = ms[min(10, len(ms) // 5):]  # after the first frames have warmed the caches
         lines.append(StageTiming(f"end to end, {label}", ms).line())
     lines.append(f"  throughput {1e3 / np.mean(ms):.0f} stereo frames/s with the smoother")
     return lines

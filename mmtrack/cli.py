@@ -264,6 +264,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from mmtrack import bench
 
+    if args.frames < 1:
+        raise MmtrackError(f"--frames must be at least 1, got {args.frames}")
     for line in bench.run_speed(args.scenario, frames=args.frames):
         print(line, flush=True)
     if args.accuracy:
