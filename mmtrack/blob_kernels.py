@@ -265,6 +265,25 @@ def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int
 
 
 @numba.njit(cache=True)
+def _inverse(H: np.ndarray) -> np.ndarray:
+    """H^-1; a window with too few usable pixels (saturated, crowded, no light) leaves parameters undetermined,
+    which a ridge of 1e-9 of the largest information then pins to their priors."""
+    ridged = H.copy()
+    ridge = 1e-9 * max(np.max(np.diag(H)), 1e-12)
+    for a in range(N_PARAMS):
+        ridged[a, a] += ridge
+    try:
+        return np.linalg.inv(ridged)
+    except Exception:  # noqa: BLE001 - numba raises a plain LinAlgError here
+        return np.linalg.pinv(ridged)
+
+
+@numba.njit(cache=True)
+def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return _inverse(A) @ b
+
+
+@numba.njit(cache=True)
 def _has_saturated(grey: np.ndarray, x0: int, y0: int, x1: int, y1: int, saturation: float) -> bool:
     for j in range(y0, y1 + 1):
         for i in range(x0, x1 + 1):
@@ -333,7 +352,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
             damped = H.copy()
             for a in range(N_PARAMS):
                 damped[a, a] += lam * max(H[a, a], 1e-12) + 1e-12
-            step = np.linalg.solve(damped, g)
+            step = _solve(damped, g)
             for a in range(N_PARAMS):
                 trial[a] = p[a] + step[a]
             _clamp(trial)
@@ -355,11 +374,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
                 lam *= 10.0
         if not current:  # the last pass was a rejected trial's
             _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, H, g, J, r, w, signal)
-        # a small ridge: a window with too few usable pixels (saturated, crowded) leaves parameters undetermined
-        ridge = 1e-9 * max(H[0, 0], H[1, 1], 1e-12)
-        for a in range(N_PARAMS):
-            H[a, a] += ridge
-        covariance = np.linalg.inv(H)
+        covariance = _inverse(H)
         # The same covariance from the residuals themselves (the sandwich H^-1 J^T W diag(r^2) W J H^-1):
         # where the noise model falls short (shot noise not yet learned, a saturated edge) it is the larger,
         # and then it is the one reported; where the model holds the two agree, up to the sandwich's own noise.
