@@ -183,72 +183,18 @@ class BodyMatch:
     distance_rms: float
 
 
-def _best_assignment(model: np.ndarray, observed: np.ndarray, allowed: np.ndarray, tolerance: np.ndarray,
-                     min_markers: int) -> tuple[list[int], list[int], float] | None:
-    """Largest, then most consistent, injective map of model markers to points.
-
-    Depth-first over the model's markers: each is either given an unused
-    point whose distances to every point chosen so far agree with the model
-    within ``tolerance``, or skipped while enough markers remain to reach
-    ``min_markers``. Exhaustive, which the handful of markers a body has allows.
-    ``tolerance`` is (N, N), per pair of observed points.
-    """
-    m = len(model)
-    best: list = [None]
-    # Plain Python lists: the search visits a few dozen nodes of a handful of points each, where
-    # per-call numpy overhead would cost more than the arithmetic.
-    distances, tolerances, expected = observed.tolist(), tolerance.tolist(), model.tolist()
-    free = [int(i) for i in np.flatnonzero(allowed)]
-
-    def search(k: int, markers: list[int], points: list[int], squared: float) -> None:
-        if best[0] is not None and best[0][0][0] == m:
-            return  # every marker found: distinguishable bodies admit one such assignment
-        if k == m:
-            if len(markers) >= min_markers:
-                pairs = len(markers) * (len(markers) - 1) / 2
-                key = (len(markers), -squared / pairs)
-                if best[0] is None or key > best[0][0]:
-                    best[0] = (key, list(markers), list(points), float(np.sqrt(squared / pairs)))
-            return
-        # bound: even assigning every remaining marker cannot beat the best count
-        if best[0] is not None and len(markers) + (m - k) < best[0][0][0]:
-            return
-        row_expected = expected[k]
-        for p in free:
-            if p in points:
-                continue
-            row, limit = distances[p], tolerances[p]
-            total = squared
-            for marker, point in zip(markers, points, strict=True):
-                error = row[point] - row_expected[marker]
-                if abs(error) > limit[point]:
-                    break
-                total += error * error
-            else:
-                markers.append(k)
-                points.append(p)
-                search(k + 1, markers, points, total)
-                markers.pop()
-                points.pop()
-        if len(markers) + (m - k - 1) >= min_markers:
-            search(k + 1, markers, points, squared)
-
-    search(0, [], [], 0.0)
-    if best[0] is None:
-        return None
-    _, markers, points, rms = best[0]
-    return markers, points, rms
-
-
 def candidate_assignments(model: np.ndarray, observed: np.ndarray, allowed: np.ndarray, tolerance: np.ndarray,
                           min_markers: int, limit: int, max_visits: int = 20000) -> list[tuple[list[int], list[int],
                                                                                             float]]:
     """Every maximal injective map of model markers to points that the distance tolerances allow.
 
-    The same depth-first search as :func:`_best_assignment`, without its early
-    exit: each leaf with at least ``min_markers`` markers is kept, then the
-    assignments contained in another (the same markers seen with fewer points)
-    are dropped. Bounded: at most ``max_visits`` search nodes, and the ``limit``
+    Depth-first over the model's markers: each is either given an unused
+    point whose distances to every point chosen so far agree with the model
+    within ``tolerance`` ((N, N), per pair of observed points), or skipped while
+    enough markers remain to reach ``min_markers``. Every leaf with at least
+    ``min_markers`` markers is kept (no early exit at the first complete one:
+    at long range several pass), then the assignments contained in another (the
+    same markers seen with fewer points) are dropped. Bounded: at most ``max_visits`` search nodes, and the ``limit``
     assignments with the most markers, then the smallest distance RMS, are
     returned as ``(markers, points, distance_rms)``.
     """
@@ -337,8 +283,9 @@ def identify_bodies(bodies: Sequence[BodyModel], points: np.ndarray, tolerance: 
     while remaining and free.sum() >= min_markers:
         candidates = []
         for body in remaining:
-            result = _best_assignment(body.distances, observed, free, tolerances, min_markers)
-            if result is not None:
+            found_for_body = candidate_assignments(body.distances, observed, free, tolerances, min_markers, limit=1)
+            if found_for_body:
+                result = found_for_body[0]
                 candidates.append(((len(result[0]), -result[2]), body, result))
         if not candidates:
             break
