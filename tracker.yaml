@@ -31,7 +31,7 @@ matching:                       # blobs L, R -> stereo pairs (mmtrack/match.py)
   learn_rectification: true     # learn that residual from accepted pairs (a + b u + c v + e disparity)
   learning_window: 3000
   min_depth: 0.1                # metres: the working range, as disparity bounds
-  max_depth: 30.0
+  max_depth: 8.0
   radius_weight: 0.2            # cost per pixel of radius difference between the two views
   max_geometry_error_px: 40.0   # Algorithm 1 only
   tie_tolerance_px: 1.0e-06     # Algorithm 1 only: equal errors are "ambiguous correspondence"

@@ -12,13 +12,14 @@ above its threshold (never over the whole frame):
 ``fit_blobs``
     Per blob, the weighted least-squares fit of the image model around it::
 
-        m(x) = b0 + bx (x - xc) + by (y - yc) + A T(rho; R, s)
+        m(x) = b0 + bx (x - xc) + by (y - yc) + A mean_f T(rho(x - f l); R, s),   f in [-1, 1]
         T(rho) = [erf((R - rho) / (sqrt2 s)) + erf((R + rho) / (sqrt2 s))] / 2
         rho^2 = (1 + e1) dx^2 + 2 e2 dx dy + (1 - e1) dy^2,   (dx, dy) = x - (u, v)
 
     ``T`` is a disc of radius R blurred by a Gaussian of sigma s (exact along
     any diameter, close in 2-D), on an elliptical metric so that a disc seen
-    obliquely or smeared by motion is fitted too; the plane is the local
+    obliquely is fitted too, and swept along ``l`` (half the motion over the
+    exposure) when the blob is elongated by motion blur; the plane is the local
     background, level and gradient. Each pixel is weighted by the inverse of
     its noise variance ``var_bg + kappa (m - b)`` (read noise and the
     background's shot noise measured from the image, plus the shot noise of the
@@ -43,10 +44,14 @@ import numpy as np
 
 SQRT2 = math.sqrt(2.0)
 SQRT2PI = math.sqrt(2.0 * math.pi)
-N_PARAMS = 10  # u, v, A, b0, bx, by, R, s, e1, e2
+N_PARAMS = 12  # u, v, A, b0, bx, by, R, s, e1, e2, l1, l2
 #: prior widths (one sigma) on the blur and the elongation, and their bounds
 S_PRIOR_SIGMA = 0.35
 E_PRIOR_SIGMA = 0.5
+SWEEP_PRIOR_PX = 10.0
+#: copies of the disc along a sweep are at most this far apart: less than the optics' blur
+SWEEP_SPACING_PX = 0.6
+MAX_SWEEPS = 25
 S_BOUNDS = (0.25, 4.0)
 E_BOUND = 0.95
 MAX_ITERATIONS = 12
@@ -167,32 +172,57 @@ def _erf(x: float, exp_minus_x2: float) -> float:
 
 @numba.njit(cache=True, fastmath=True)
 def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
-              var_bg: float, kappa: float, J: np.ndarray, r: np.ndarray, w: np.ndarray,
+              var_bg: float, kappa: float, sweeps: int, J: np.ndarray, r: np.ndarray, w: np.ndarray,
               signal: np.ndarray) -> None:
-    """Residuals, weights, template signal and d(model)/d(params) at the window's pixels."""
-    u, v, A, b0, bx, by, R, s, e1, e2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9]
+    """Residuals, weights, template signal and d(model)/d(params) at the window's pixels.
+
+    The template is the mean of ``sweeps`` copies of the elliptical disc spread
+    along the motion ``(l1, l2)`` (half the sweep): a disc moving during the
+    exposure. Its derivative with respect to the sweep is that of the centre,
+    weighted by each copy's place along it.
+    """
+    u, v, A, b0, bx, by, R, s, e1, e2, l1, l2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], \
+        p[11]
     inv = 1.0 / (SQRT2 * s)
     norm = 1.0 / (SQRT2PI * s)
+    weight = 1.0 / sweeps
     for n in range(xs.shape[0]):
         x, y = xs[n], ys[n]
-        dx, dy = x - u, y - v
-        rho2 = (1.0 + e1) * dx * dx + 2.0 * e2 * dx * dy + (1.0 - e1) * dy * dy
-        rho = math.sqrt(max(rho2, 1e-18))
-        a = (R - rho) * inv
-        b = (R + rho) * inv
-        ea, eb = math.exp(-a * a), math.exp(-b * b)
-        T = 0.5 * (_erf(a, ea) + _erf(b, eb))
-        k = A * (eb - ea) * norm / rho
-        J[n, 0] = -k * ((1.0 + e1) * dx + e2 * dy)
-        J[n, 1] = -k * (e2 * dx + (1.0 - e1) * dy)
+        T = dT_du = dT_dv = dT_dR = dT_ds = dT_de1 = dT_de2 = dT_dl1 = dT_dl2 = 0.0
+        for q in range(sweeps):
+            f = (2.0 * q + 1.0) / sweeps - 1.0 if sweeps > 1 else 0.0
+            dx, dy = x - u - f * l1, y - v - f * l2
+            rho2 = (1.0 + e1) * dx * dx + 2.0 * e2 * dx * dy + (1.0 - e1) * dy * dy
+            rho = math.sqrt(max(rho2, 1e-18))
+            a = (R - rho) * inv
+            b = (R + rho) * inv
+            ea, eb = math.exp(-a * a), math.exp(-b * b)
+            k = (eb - ea) * norm / rho
+            du = -k * ((1.0 + e1) * dx + e2 * dy)
+            dv = -k * (e2 * dx + (1.0 - e1) * dy)
+            T += 0.5 * (_erf(a, ea) + _erf(b, eb))
+            dT_du += du
+            dT_dv += dv
+            dT_dl1 += f * du
+            dT_dl2 += f * dv
+            dT_dR += (ea + eb) * norm
+            dT_ds -= ((R - rho) * ea + (R + rho) * eb) * norm / s
+            dT_de1 += 0.5 * k * (dx * dx - dy * dy)
+            dT_de2 += k * dx * dy
+        T *= weight
+        Aw = A * weight
+        J[n, 0] = Aw * dT_du
+        J[n, 1] = Aw * dT_dv
         J[n, 2] = T
         J[n, 3] = 1.0
         J[n, 4] = x - xc
         J[n, 5] = y - yc
-        J[n, 6] = A * (ea + eb) * norm
-        J[n, 7] = -A * ((R - rho) * ea + (R + rho) * eb) * norm / s
-        J[n, 8] = 0.5 * k * (dx * dx - dy * dy)
-        J[n, 9] = k * dx * dy
+        J[n, 6] = Aw * dT_dR
+        J[n, 7] = Aw * dT_ds
+        J[n, 8] = Aw * dT_de1
+        J[n, 9] = Aw * dT_de2
+        J[n, 10] = Aw * dT_dl1
+        J[n, 11] = Aw * dT_dl2
         light = A * T
         signal[n] = light
         model = b0 + bx * (x - xc) + by * (y - yc) + light
@@ -202,20 +232,22 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
 
 @numba.njit(cache=True)
 def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
-                 var_bg: float, kappa: float, s0: float, H: np.ndarray, g: np.ndarray, J: np.ndarray,
+                 var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray, J: np.ndarray,
                  r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> float:
     """The Gauss–Newton information H = J^T W J (+ priors) and gradient g = J^T W r; returns the cost."""
-    _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, J, r, w, signal)
+    _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal)
     weighted = J * w[:, None]
     H[:, :] = weighted.T @ J
     g[:] = weighted.T @ r
     ds = (p[7] - s0) / S_PRIOR_SIGMA
     H[7, 7] += 1.0 / (S_PRIOR_SIGMA * S_PRIOR_SIGMA)
     g[7] -= ds / S_PRIOR_SIGMA
-    for a in (8, 9):
-        H[a, a] += 1.0 / (E_PRIOR_SIGMA * E_PRIOR_SIGMA)
-        g[a] -= p[a] / (E_PRIOR_SIGMA * E_PRIOR_SIGMA)
-    return np.sum(w * r * r) + ds * ds + (p[8] * p[8] + p[9] * p[9]) / (E_PRIOR_SIGMA * E_PRIOR_SIGMA)
+    prior = ds * ds
+    for a, width in ((8, E_PRIOR_SIGMA), (9, E_PRIOR_SIGMA), (10, SWEEP_PRIOR_PX), (11, SWEEP_PRIOR_PX)):
+        H[a, a] += 1.0 / (width * width)
+        g[a] -= p[a] / (width * width)
+        prior += (p[a] / width) ** 2
+    return np.sum(w * r * r) + prior
 
 
 @numba.njit(cache=True)
@@ -301,7 +333,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
     ``owner`` is an image-sized int64 buffer holding -1 everywhere; it is used
     to tell each window's pixels of other blobs and is left as it was found.
 
-    Returns ``(params, stats)``: params (K, 10) as in the module docstring;
+    Returns ``(params, stats)``: params (K, 12) as in the module docstring;
     stats (K, 8): var_u, var_v, cov_uv (the centre's covariance, px^2), chi2,
     pixels used, converged (1/0), and the shot-noise sums
     ``sum (r^2 - var_bg) signal`` and ``sum signal^2`` for the caller's estimate of kappa.
@@ -330,22 +362,35 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         xc, yc = moments[k, 3], moments[k, 4]
         mu20, mu02, mu11 = moments[k, 5], moments[k, 6], moments[k, 7]
         second = max(0.5 * (mu20 + mu02), 0.05)
-        s = min(s0, 0.9 * math.sqrt(second))
-        R = 2.0 * math.sqrt(max(second - s * s, 0.01))
         trace = max(mu20 + mu02, 1e-6)
         p = params[n]
         p[0], p[1] = xc, yc
+        spread = math.sqrt(0.25 * (mu20 - mu02) ** 2 + mu11 * mu11)
+        major, minor = 0.5 * trace + spread, max(0.5 * trace - spread, 1e-6)
+        sweeps = 1
+        if major > 1.5 * minor:
+            # elongated: start as a disc swept along the major axis, which adds L^2 / 12 to its variance there
+            half = math.sqrt(3.0 * (major - minor))
+            angle = 0.5 * math.atan2(2.0 * mu11, mu20 - mu02)
+            p[10], p[11] = half * math.cos(angle), half * math.sin(angle)
+            sweeps = min(1 + 2 * int(math.ceil(half / SWEEP_SPACING_PX)), MAX_SWEEPS)
+            second = max(minor, 0.05)
+        else:
+            # the elongation of the moments, halved: a mostly round blob's moments are noisy
+            p[8] = 0.5 * (mu02 - mu20) / trace
+            p[9] = -mu11 / trace
+        s = min(s0, 0.9 * math.sqrt(second))
+        R = 2.0 * math.sqrt(max(second - s * s, 0.01))
         p[6], p[7] = R, s
-        # the elongation of the moments, halved: a mostly round blob's moments are noisy
-        p[8] = 0.5 * (mu02 - mu20) / trace
-        p[9] = -mu11 / trace
         _clamp(p)
         p[2] = max(moments[k, 2], 1.0) / max(math.erf(R / (SQRT2 * s)), 1e-3)
+        if sweeps > 1:
+            p[2] *= max(math.sqrt(p[10] * p[10] + p[11] * p[11]) / max(R, 0.5), 1.0)  # the sweep dims the peak
         p[3] = background
         if pixels <= N_PARAMS:
             continue  # nothing to fit: the moments stand, unconverged
         lam = 1e-3
-        cost = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, H, g, J, r, w, signal)
+        cost = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal)
         converged = 0.0
         current = True  # r, w, signal were evaluated at p
         for _ in range(MAX_ITERATIONS):
@@ -357,8 +402,8 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
                 trial[a] = p[a] + step[a]
             _clamp(trial)
             # one pass gives the trial's cost and, if it is taken, the next step's information
-            trial_cost = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, H_trial, g_trial, J, r, w,
-                                      signal)
+            trial_cost = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H_trial, g_trial, J,
+                                      r, w, signal)
             if trial_cost <= cost:
                 p[:] = trial
                 H[:, :] = H_trial
@@ -373,7 +418,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
                 current = False
                 lam *= 10.0
         if not current:  # the last pass was a rejected trial's
-            _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, H, g, J, r, w, signal)
+            _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal)
         covariance = _inverse(H)
         # The same covariance from the residuals themselves (the sandwich H^-1 J^T W diag(r^2) W J H^-1):
         # where the noise model falls short (shot noise not yet learned, a saturated edge) it is the larger,

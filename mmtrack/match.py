@@ -56,7 +56,7 @@ class MatcherConfig:
     learn_rectification: bool = True  # learn the residual row offset from accepted matches
     learning_window: int = 3000  # matches kept for that fit (long: it must span the image and depths)
     min_depth: float = 0.1  # m: the working range, as disparity bounds (two markers on one row can
-    max_depth: float = 30.0  # otherwise be paired crosswise, one pair far beyond any marker's reach)
+    max_depth: float = 8.0  # otherwise be paired crosswise, one pair far beyond any marker's reach)
     radius_weight: float = 0.2  # cost per pixel of radius difference (tie-breaker between candidates)
     max_geometry_error_px: float = 40.0  # Algorithm 1: the largest relative-geometry error accepted
     tie_tolerance_px: float = 1e-6  # Algorithm 1: equal errors for competing pairs are ambiguous

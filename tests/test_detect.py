@@ -164,15 +164,17 @@ def test_connected_components_match_opencv() -> None:
         assert all(len(v) == 1 for v in ours.values())  # each of our components is one of OpenCV's
 
 
-def test_merged_blob_reports_a_wide_uncertainty() -> None:
-    """Two overlapping discs fitted as one: the fit cannot explain them, and says so in its sigma."""
+def test_two_merged_markers_are_measured_between_them_far_outside_either_gate() -> None:
+    """Two overlapping discs look like one disc swept by motion, and are fitted as one: at their middle.
+
+    No single image tells the two apart; what keeps a merged blob out of a pose is that it lies
+    pixels from either marker's prediction, tens of its sigmas, far outside association's 4.3-sigma gate.
+    """
     from mmtrack.sim.cramer_rao import blob_cramer_rao, expose
 
     _, first = blob_cramer_rao((120, 160), (78.0, 60.0), 8.0, 0.6, 150.0, 10.0, 2.0)
     _, second = blob_cramer_rao((120, 160), (85.0, 62.0), 8.0, 0.6, 150.0, 0.0, 2.0)
-    single, _ = blob_cramer_rao((120, 160), (40.0, 60.0), 8.0, 0.6, 150.0, 0.0, 2.0)[1], None
-    image = expose(first + second + single - 0.0, 2.0, 0.0, np.random.default_rng(5))
-    blobs = detect(image)
-    merged = int(np.argmin(np.linalg.norm(blobs.uv - [81.5, 61.0], axis=1)))
-    alone = int(np.argmin(np.linalg.norm(blobs.uv - [40.0, 60.0], axis=1)))
-    assert blobs.sigma[merged] > 10 * blobs.sigma[alone]
+    blobs = detect(expose(first + second, 2.0, 0.0, np.random.default_rng(5)))
+    assert len(blobs) == 1
+    for marker in ([78.0, 60.0], [85.0, 62.0]):
+        assert np.linalg.norm(blobs.uv[0] - marker) > 20 * blobs.sigma[0]

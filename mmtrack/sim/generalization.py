@@ -14,7 +14,7 @@ one such user:
   orderings of its markers share their distances within 1 cm) and the bodies
   of a scene are told apart at that margin too;
 * **range**: from 0.4 m (or where the body still fits the image) out to where a
-  marker is 3 px wide (or its disparity 4 px), with brightness falling as 1/Z^2
+  marker is 3 px wide (or its disparity 4 px, or 8 m), with brightness falling as 1/Z^2
   from a camera exposed so that markers at the far end are dim (peak 18-50 grey
   levels); read noise 1-4, shot noise in half the scenes, background 0-30 with
   a gradient, optical blur 0.4-1.0 px, static glints in some scenes;
@@ -38,6 +38,7 @@ import numpy as np
 
 from mmtrack.bodies import BodyModel, check_distinguishable
 from mmtrack.errors import InputFileError
+from mmtrack.match import MatcherConfig
 from mmtrack.rig import Camera, StereoRig
 from mmtrack.sim.render import NirSettings, Scene, SceneBody, SimMarker
 
@@ -280,11 +281,16 @@ def marker_visibility(rig: StereoRig, body: BodyModel, T: np.ndarray, margin_px:
 
 
 def working_range(rig: StereoRig, body: BodyModel) -> tuple[float, float]:
-    """(near, far): where the body still fits half the image, and where a marker is 3 px wide (or d = 4 px)."""
+    """(near, far): where the body still fits half the image, and where a marker is 3 px wide.
+
+    Or where the disparity falls to 4 px, or the matcher's default working range ends (8 m: beyond it
+    two markers on one row could pair crosswise), whichever comes first.
+    """
     focal = min(rig.left.focal, rig.right.focal)
     span = 2 * np.linalg.norm(body.markers - body.markers.mean(axis=0), axis=1).max() + body.marker_diameter
     near = max(MIN_DISTANCE, focal * span / (0.5 * min(rig.image_size)))
-    far = min(focal * body.marker_diameter / MIN_MARKER_PX, focal * rig.baseline / MIN_DISPARITY_PX)
+    far = min(focal * body.marker_diameter / MIN_MARKER_PX, focal * rig.baseline / MIN_DISPARITY_PX,
+              MatcherConfig().max_depth)
     return near, far
 
 
