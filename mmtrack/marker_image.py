@@ -8,18 +8,16 @@ degrees), and a sphere off the optical axis images as an ellipse pushed
 outwards. The pose solver and the smoother predict what the detector measures,
 so they use these centroids, not plain projections.
 
-Both images are conics on the normalised image plane ``x = (X/Z, Y/Z, 1)``:
-
-* a disc ``{c + a e1 + b e2 : a^2 + b^2 <= r^2}`` maps to the plane by the
-  homography ``H = [e1 e2 c]``, so its image is ``C = H^-T diag(1, 1, -r^2) H^-1``;
-* a sphere's image is the cone tangent to it, ``(x.c)^2 >= |x|^2 (|c|^2 - r^2)``:
-  ``C = c c^T - (|c|^2 - r^2) I``.
-
-An ellipse ``C = [[A, b], [b^T, c]]`` has its area centroid at ``-A^-1 b``,
-and pixels are an affine map of normalised coordinates, which keeps centroids.
-Through a lens, :func:`project_image_centroids` takes the centroid of the
-distorted outline instead: the distorted conic centre is off by a term that
-grows with the blob and the lens's curvature.
+The image's outline is the projection of the disc's rim, or of a sphere's limb
+(the circle where the cone from the lens touches it); through the lens, the
+centroid of that distorted outline is where a detector measures the blob
+(:func:`project_image_centroids`). Without distortion the image is a conic and
+its centre has a closed form, :func:`disc_image_rays`: a disc
+``{c + a e1 + b e2 : a^2 + b^2 <= r^2}`` maps to the normalised plane by the
+homography ``H = [e1 e2 c]``, so its image is ``C = H^-T diag(1, 1, -r^2) H^-1``,
+whose area centroid is ``-A^-1 b`` for ``C = [[A, b], [b^T, c]]``. Mapping that
+centre through the distortion misses a term that grows with the blob and the
+lens's curvature (0.1 px for a 35 px blob near the edge of a k1 = -0.29 lens).
 """
 
 from __future__ import annotations
@@ -50,28 +48,6 @@ def disc_image_rays(centres: np.ndarray, normals: np.ndarray, radius: float | np
     middle[:, 2, 2] = -radius2
     conics = np.transpose(H_inv, (0, 2, 1)) @ middle @ H_inv
     return _conic_centres(conics)
-
-
-def sphere_image_rays(centres: np.ndarray, radius: float | np.ndarray) -> np.ndarray:
-    """(N, 2) normalised image coordinates of the image centroids of spheres (camera frame)."""
-    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
-    radius2 = np.broadcast_to(np.asarray(radius, dtype=np.float64) ** 2, (len(centres),))
-    conics = centres[:, :, None] * centres[:, None, :]
-    conics -= (np.einsum("ni,ni->n", centres, centres) - radius2)[:, None, None] * np.eye(3)
-    return _conic_centres(conics)
-
-
-def marker_image_rays(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str) -> np.ndarray:
-    """(N, 2) normalised image centroids of markers of one kind (``"disc"`` or ``"sphere"``)."""
-    if kind == "sphere":
-        return sphere_image_rays(centres, radius)
-    return disc_image_rays(centres, normals, radius)
-
-
-def image_centroid_offset(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str) -> np.ndarray:
-    """(N, 2) normalised-plane offset of each marker's image centroid from its projected centre."""
-    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
-    return marker_image_rays(centres, normals, radius, kind) - centres[:, :2] / centres[:, 2:3]
 
 
 #: points on a marker's outline: the inscribed polygon's centroid is the outline's to ~3e-4 px
