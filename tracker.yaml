@@ -20,7 +20,6 @@ detection:                      # frame -> blobs (mmtrack/detect.py)
   canny_high: 150.0
   psf_sigma_px: 0.7             # fit: the optics' blur the model expects (Gaussian sigma, px); a loose prior
   fit_margin_px: 3              # fit: background pixels around each blob's box
-  max_fit_chi2: 200.0           # fit: a blob whose residual chi2 per pixel exceeds this is no marker at all
   sigma_floor_px: 0.002         # added to each blob's sigma: the sampled disc is not exactly the model...
   saturated_floor_px: 0.003     # ...or this for a blob with saturated pixels
 

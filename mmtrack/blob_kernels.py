@@ -52,6 +52,8 @@ SWEEP_PRIOR_PX = 10.0
 #: copies of the disc along a sweep are at most this far apart: less than the optics' blur
 SWEEP_SPACING_PX = 0.6
 MAX_SWEEPS = 25
+#: residual chi2 per pixel above which the model's centre is not trusted and the light's centroid is
+CENTROID_CHI2 = 6.0
 S_BOUNDS = (0.25, 4.0)
 E_BOUND = 0.95
 MAX_ITERATIONS = 12
@@ -316,6 +318,113 @@ def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def _start(p: np.ndarray, moment: np.ndarray, background: float, s0: float, swept: bool) -> None:
+    """Fill p with a first guess from a component's moments: a disc on an elliptical metric, or a swept disc."""
+    mu20, mu02, mu11 = moment[5], moment[6], moment[7]
+    trace = max(mu20 + mu02, 1e-6)
+    spread = math.sqrt(0.25 * (mu20 - mu02) ** 2 + mu11 * mu11)
+    major, minor = 0.5 * trace + spread, max(0.5 * trace - spread, 1e-6)
+    p[:] = 0.0
+    p[0], p[1] = moment[3], moment[4]
+    if swept:
+        # a disc swept along the major axis: the sweep adds L^2 / 12 to the variance along it
+        half = math.sqrt(3.0 * max(major - minor, 0.0))
+        angle = 0.5 * math.atan2(2.0 * mu11, mu20 - mu02)
+        p[10], p[11] = half * math.cos(angle), half * math.sin(angle)
+        second = max(minor, 0.05)
+    else:
+        # the elongation of the moments (a round blob's are noisy: a weak prior holds them near zero)
+        p[8] = (mu02 - mu20) / trace
+        p[9] = -2.0 * mu11 / trace
+        second = max(math.sqrt(major * minor), 0.05)
+    s = min(s0, 0.9 * math.sqrt(second))
+    R = 2.0 * math.sqrt(max(second - s * s, 0.01))
+    p[6], p[7] = R, s
+    _clamp(p)
+    p[2] = max(moment[2], 1.0) / max(math.erf(R / (SQRT2 * s)), 1e-3)
+    if swept:
+        p[2] *= max(math.sqrt(p[10] * p[10] + p[11] * p[11]) / max(R, 0.5), 1.0)  # the sweep dims the peak
+    p[3] = background
+
+
+@numba.njit(cache=True)
+def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
+                         var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray,
+                         J: np.ndarray, r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> tuple[float, float]:
+    """Fit p in place; returns (cost, converged), with H, g, J, r, w, signal evaluated at the solution."""
+    trial = np.empty(N_PARAMS)
+    H_trial = np.empty((N_PARAMS, N_PARAMS))
+    g_trial = np.empty(N_PARAMS)
+    lam = 1e-3
+    cost = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal)
+    converged = 0.0
+    current = True  # r, w, signal were evaluated at p
+    for _ in range(MAX_ITERATIONS):
+        damped = H.copy()
+        for a in range(N_PARAMS):
+            damped[a, a] += lam * max(H[a, a], 1e-12) + 1e-12
+        step = _solve(damped, g)
+        for a in range(N_PARAMS):
+            trial[a] = p[a] + step[a]
+        _clamp(trial)
+        # one pass gives the trial's cost and, if it is taken, the next step's information
+        trial_cost = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H_trial, g_trial, J, r,
+                                  w, signal)
+        if trial_cost <= cost:
+            p[:] = trial
+            H[:, :] = H_trial
+            g[:] = g_trial
+            cost = trial_cost
+            current = True
+            lam = max(lam * 0.2, 1e-7)
+            if abs(step[0]) < CONVERGED_PX and abs(step[1]) < CONVERGED_PX:
+                converged = 1.0
+                break
+        else:
+            current = False
+            lam *= 10.0
+    if not current:  # the last pass was a rejected trial's
+        _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal)
+    return cost, converged
+
+
+@numba.njit(cache=True)
+def _centroid(p: np.ndarray, grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int, x1: int, y1: int,
+              xc: float, yc: float, var_bg: float, kappa: float, stats: np.ndarray) -> None:
+    """Centre of the light above the fitted background plane over the window, saturated pixels included.
+
+    Into p[0:2], and its covariance into stats[0:3]:
+    ``var(u) = sum v_i (x_i - u)^2 / (sum (I_i - b_i))^2`` with each pixel's noise variance v_i.
+    """
+    b0, bx, by = p[3], p[4], p[5]
+    total = sx = sy = 0.0
+    for y in range(y0, y1 + 1):
+        for x in range(x0, x1 + 1):
+            o = owner[y, x]
+            if o >= 0 and o != k:
+                continue
+            light = grey[y, x] - (b0 + bx * (x - xc) + by * (y - yc))
+            total += light
+            sx += light * x
+            sy += light * y
+    total = max(total, 1e-9)
+    u, v = sx / total, sy / total
+    vu = vv = cuv = 0.0
+    for y in range(y0, y1 + 1):
+        for x in range(x0, x1 + 1):
+            o = owner[y, x]
+            if o >= 0 and o != k:
+                continue
+            light = max(grey[y, x] - (b0 + bx * (x - xc) + by * (y - yc)), 0.0)
+            variance = var_bg + kappa * light
+            vu += variance * (x - u) ** 2
+            vv += variance * (y - v) ** 2
+            cuv += variance * (x - u) * (y - v)
+    p[0], p[1] = u, v
+    stats[0], stats[1], stats[2] = vu / total**2, vv / total**2, cuv / total**2
+
+
+@numba.njit(cache=True)
 def _has_saturated(grey: np.ndarray, x0: int, y0: int, x1: int, y1: int, saturation: float) -> bool:
     for j in range(y0, y1 + 1):
         for i in range(x0, x1 + 1):
@@ -335,7 +444,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
 
     Returns ``(params, stats)``: params (K, 12) as in the module docstring;
     stats (K, 8): var_u, var_v, cov_uv (the centre's covariance, px^2), chi2,
-    pixels used, converged (1/0), and the shot-noise sums
+    pixels used, converged (1, 0; 2: the centroid stands in for a model that does not fit), and the shot-noise sums
     ``sum (r^2 - var_bg) signal`` and ``sum signal^2`` for the caller's estimate of kappa.
     """
     height, width = grey.shape
@@ -344,9 +453,6 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
     stats = np.zeros((count, 8))
     H = np.zeros((N_PARAMS, N_PARAMS))
     g = np.zeros(N_PARAMS)
-    H_trial = np.zeros((N_PARAMS, N_PARAMS))
-    g_trial = np.zeros(N_PARAMS)
-    trial = np.zeros(N_PARAMS)
     for i in range(points.shape[0]):
         owner[points[i, 1], points[i, 0]] = labels[i]
     for n in range(count):
@@ -361,64 +467,47 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         r, w, signal = np.empty(pixels), np.empty(pixels), np.empty(pixels)
         xc, yc = moments[k, 3], moments[k, 4]
         mu20, mu02, mu11 = moments[k, 5], moments[k, 6], moments[k, 7]
-        second = max(0.5 * (mu20 + mu02), 0.05)
         trace = max(mu20 + mu02, 1e-6)
-        p = params[n]
-        p[0], p[1] = xc, yc
         spread = math.sqrt(0.25 * (mu20 - mu02) ** 2 + mu11 * mu11)
         major, minor = 0.5 * trace + spread, max(0.5 * trace - spread, 1e-6)
-        sweeps = 1
-        if major > 1.5 * minor:
-            # elongated: start as a disc swept along the major axis, which adds L^2 / 12 to its variance there
-            half = math.sqrt(3.0 * (major - minor))
-            angle = 0.5 * math.atan2(2.0 * mu11, mu20 - mu02)
-            p[10], p[11] = half * math.cos(angle), half * math.sin(angle)
-            sweeps = min(1 + 2 * int(math.ceil(half / SWEEP_SPACING_PX)), MAX_SWEEPS)
-            second = max(minor, 0.05)
-        else:
-            # the elongation of the moments, halved: a mostly round blob's moments are noisy
-            p[8] = 0.5 * (mu02 - mu20) / trace
-            p[9] = -mu11 / trace
-        s = min(s0, 0.9 * math.sqrt(second))
-        R = 2.0 * math.sqrt(max(second - s * s, 0.01))
-        p[6], p[7] = R, s
-        _clamp(p)
-        p[2] = max(moments[k, 2], 1.0) / max(math.erf(R / (SQRT2 * s)), 1e-3)
-        if sweeps > 1:
-            p[2] *= max(math.sqrt(p[10] * p[10] + p[11] * p[11]) / max(R, 0.5), 1.0)  # the sweep dims the peak
-        p[3] = background
+        p = params[n]
+        _start(p, moments[k], background, s0, False)
         if pixels <= N_PARAMS:
             continue  # nothing to fit: the moments stand, unconverged
-        lam = 1e-3
-        cost = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal)
-        converged = 0.0
-        current = True  # r, w, signal were evaluated at p
-        for _ in range(MAX_ITERATIONS):
-            damped = H.copy()
-            for a in range(N_PARAMS):
-                damped[a, a] += lam * max(H[a, a], 1e-12) + 1e-12
-            step = _solve(damped, g)
-            for a in range(N_PARAMS):
-                trial[a] = p[a] + step[a]
-            _clamp(trial)
-            # one pass gives the trial's cost and, if it is taken, the next step's information
-            trial_cost = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H_trial, g_trial, J,
-                                      r, w, signal)
-            if trial_cost <= cost:
-                p[:] = trial
-                H[:, :] = H_trial
-                g[:] = g_trial
-                cost = trial_cost
-                current = True
-                lam = max(lam * 0.2, 1e-7)
-                if abs(step[0]) < CONVERGED_PX and abs(step[1]) < CONVERGED_PX:
-                    converged = 1.0
-                    break
-            else:
-                current = False
-                lam *= 10.0
-        if not current:  # the last pass was a rejected trial's
-            _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal)
+        sweeps = 1
+        cost, converged = _levenberg_marquardt(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w,
+                                               signal)
+        if major > 1.5 * minor:
+            # Elongated: an oblique disc (an ellipse) or a disc swept by motion (a stadium). Their moments are
+            # alike and each start can stall in the other's shape, so both are fitted and the better kept.
+            swept = np.empty(N_PARAMS)
+            _start(swept, moments[k], background, s0, True)
+            half = math.sqrt(swept[10] ** 2 + swept[11] ** 2)
+            sweep_count = min(1 + 2 * int(math.ceil(half / SWEEP_SPACING_PX)), MAX_SWEEPS)
+            H_swept, g_swept = np.empty((N_PARAMS, N_PARAMS)), np.empty(N_PARAMS)
+            J_swept = np.empty((pixels, N_PARAMS))
+            r_swept, w_swept, signal_swept = np.empty(pixels), np.empty(pixels), np.empty(pixels)
+            swept_cost, swept_converged = _levenberg_marquardt(swept, xs, ys, values, xc, yc, var_bg, kappa, s0,
+                                                               sweep_count, H_swept, g_swept, J_swept, r_swept,
+                                                               w_swept, signal_swept)
+            if swept_cost < cost:
+                p[:] = swept
+                cost, converged, sweeps = swept_cost, swept_converged, sweep_count
+                H[:, :], J, r, w, signal = H_swept, J_swept, r_swept, w_swept, signal_swept
+        if cost / max(pixels - N_PARAMS, 1.0) > CENTROID_CHI2 and pixels > 4 * N_PARAMS:
+            # The model cannot describe this blob (a big disc bent by a strong lens near the image's edge, say):
+            # its centre of symmetry is then not where the image's light is. The centroid of the light above
+            # the fitted background is, whatever the shape, at a little more noise; it is reported instead.
+            fitted_u, fitted_v = p[0], p[1]
+            _centroid(p, grey, owner, k, x0, y0, x1, y1, xc, yc, var_bg, kappa, stats[n])
+            # the two estimates' disagreement is a bias neither variance knows of: it joins the uncertainty
+            disagreement = 0.5 * ((p[0] - fitted_u) ** 2 + (p[1] - fitted_v) ** 2)
+            stats[n, 0] += disagreement
+            stats[n, 1] += disagreement
+            stats[n, 3] = cost
+            stats[n, 4] = pixels
+            stats[n, 5] = 2.0
+            continue
         covariance = _inverse(H)
         # The same covariance from the residuals themselves (the sandwich H^-1 J^T W diag(r^2) W J H^-1):
         # where the noise model falls short (shot noise not yet learned, a saturated edge) it is the larger,

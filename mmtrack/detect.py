@@ -71,7 +71,6 @@ class DetectorConfig:
     canny_high: float = 150.0
     psf_sigma_px: float = 0.7  # fit: the optics' blur (Gaussian sigma, pixels) the model expects, loosely
     fit_margin_px: int = 3  # fit: background pixels around each blob's box
-    max_fit_chi2: float = 200.0  # fit: residual chi2 per pixel above which a blob is no marker at all
     sigma_floor_px: float = 0.002  # added in quadrature to each blob's sigma (the model is not the sampled disc)...
     saturated_floor_px: float = 0.003  # ...or this, for a blob with saturated pixels
 
@@ -241,24 +240,18 @@ class BlobDetector:
             params, stats = blob_kernels.fit_blobs(
                 grey, points, labels, moments, chosen, float(background), float(noise**2), float(self.kappa),
                 float(config.psf_sigma_px), int(config.fit_margin_px), 255.0, self._owner)
-            # A blob the model cannot fit at all is no marker. One it fits poorly — two markers merged, a saturated
-            # edge the model's profile misses — keeps its place with its uncertainty widened below: a bright
-            # single blob can fit as badly (chi2 per pixel 30) as two merged dim ones (60), and it is the
-            # gates downstream that tell a merged blob from its markers' predictions (the kernel reports the
-            # larger of the model's and the residuals' covariance).
-            fit_chi2 = stats[:, 3] / np.maximum(stats[:, 4] - blob_kernels.N_PARAMS, 1.0)
-            single = fit_chi2 <= config.max_fit_chi2
-            self._learn_shot_noise(stats[single])
-            keep = np.flatnonzero(single)
-            chosen, floor = chosen[keep], floor[keep]
-            uv = params[keep, :2]
-            sigma = np.sqrt(0.5 * (stats[keep, 0] + stats[keep, 1]) + floor**2)
-            radius = 2.0 * np.sqrt(params[keep, 6] ** 2 / 4 + params[keep, 7] ** 2)
+            # A blob the model fits poorly — two markers merged, a big disc bent by a strong lens — keeps its place:
+            # the kernel then reports the light's centroid with its disagreement from the model's centre added to
+            # the uncertainty, and it is the gates downstream that tell a merged blob from its markers' predictions.
+            self._learn_shot_noise(stats)
+            uv = params[:, :2]
+            sigma = np.sqrt(0.5 * (stats[:, 0] + stats[:, 1]) + floor**2)
+            radius = 2.0 * np.sqrt(params[:, 6] ** 2 / 4 + params[:, 7] ** 2)
         return Blobs(uv, radius, area[chosen], peak[chosen], flux[chosen], sigma, background, noise)
 
     def _learn_shot_noise(self, stats: np.ndarray) -> None:
         """``kappa = sum (r^2 - var_bg) signal / sum signal^2`` over the converged fits of recent frames."""
-        converged = stats[:, 5] > 0
+        converged = stats[:, 5] == 1  # a fit that converged (not one the centroid stood in for)
         self._shot_sums = self.SHOT_NOISE_MEMORY * self._shot_sums + np.array(
             [stats[converged, 6].sum(), stats[converged, 7].sum()])
         if self._shot_sums[1] > 0:

@@ -28,6 +28,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
+import cv2
 import numpy as np
 from scipy.stats import chi2
 
@@ -36,9 +37,12 @@ from mmtrack.bodies import BodyModel, candidate_assignments, distance_tolerance,
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
 from mmtrack.observation import BodyObservation, RowOffsetModel, fit_observation, marker_corrections, observe
-from mmtrack.pose import PoseFit, kabsch
+from mmtrack.pose import PoseFit, fit_pose_candidates, kabsch
 from mmtrack.rig import StereoRig
 from mmtrack.triangulate import MarkerPoints
+
+#: two hypotheses of one body whose rotations differ by more than this are rival poses (a flip, not noise)
+POSE_CONFLICT_RADIANS = 0.2
 
 
 @dataclass(frozen=True)
@@ -78,9 +82,12 @@ class Hypothesis:
         return out
 
     def conflicts(self, other: Hypothesis) -> bool:
-        """Whether the two make some detection a different marker, or some marker a different detection."""
+        """Whether the two make some detection a different marker, some marker a different detection,
+        or put the body in poses a flip apart (a flat body and its mirror image claim the same detections)."""
         if other.body is not self.body:
             return bool(self.detections() & other.detections())
+        if _distinct_poses(self.fit, other.fit):
+            return True
         mine, theirs = self.claims(), other.claims()
         by_marker = {(side, m): j for side, m, j in mine}
         by_detection = {(side, j): m for side, m, j in mine}
@@ -91,6 +98,27 @@ class Hypothesis:
 
     def detections(self) -> set[tuple[str, int]]:
         return {(side, j) for side, _, j in self.claims()}
+
+
+def _distinct_poses(a: PoseFit, b: PoseFit) -> bool:
+    """Whether two fits are different answers: their rotations differ by more than a flip (0.2 rad)."""
+    return float(np.linalg.norm(cv2.Rodrigues(a.R @ b.R.T)[0])) > POSE_CONFLICT_RADIANS
+
+
+def _with_nearby_minimum(best: Hypothesis, near: Hypothesis) -> BodyObservation:
+    """The best hypothesis's observation, its covariance widened by a nearby minimum of the same detections.
+
+    A flat body seen nearly head-on has its mirror minimum a few degrees away,
+    often within a few units of chi-square: one answer, poorly known in tilt.
+    The two minima are weighed as a two-component mixture (``w = exp(-dchi2/2)``
+    for the second): its covariance adds ``w / (1 + w)^2 d d^T`` to the best's,
+    d the difference of their poses.
+    """
+    fit, other = best.fit, near.fit
+    weight = float(np.exp(-0.5 * max(near.score - best.score, 0.0)))
+    d = np.concatenate([other.t - fit.t, cv2.Rodrigues(other.R @ fit.R.T)[0].ravel()])
+    covariance = fit.covariance + weight / (1 + weight) ** 2 * np.outer(d, d)
+    return replace(best.observation, fit=replace(fit, covariance=covariance))
 
 
 @dataclass(frozen=True)
@@ -146,23 +174,36 @@ class Identifier:
         for body in bodies:
             for markers, chosen, _ in candidate_assignments(body.distances, observed, usable, tolerances,
                                                             ident.min_markers, ident.max_hypotheses):
-                hypothesis = self._test(body, np.array(markers), np.array(chosen), blobs_left, blobs_right, points,
-                                        row_offset, free_left, free_right)
-                if hypothesis is not None:
-                    hypotheses.append(hypothesis)
+                hypotheses += self._test(body, np.array(markers), np.array(chosen), blobs_left, blobs_right, points,
+                                         row_offset, free_left, free_right)
         return self._decide(bodies, hypotheses, free_left, free_right)
 
     # -- one hypothesis ---------------------------------------------------------
     def _test(self, body: BodyModel, markers: np.ndarray, chosen: np.ndarray, blobs_left: Blobs, blobs_right: Blobs,
               points: MarkerPoints, row_offset: RowOffsetModel | None, free_left: np.ndarray,
-              free_right: np.ndarray) -> Hypothesis | None:
+              free_right: np.ndarray) -> list[Hypothesis]:
+        """The hypothesis of one assignment: one per minimum of its pose (a flat body's mirror is a second)."""
         rig, refine = self.rig, self.config.pose.refine
         R, t = kabsch(body.markers[markers], points.points[chosen])
         # the assignment's own stereo pairs first; the pose they give then finds the rest
         observation = observe(rig, body, markers, blobs_left, blobs_right, points.left_index[chosen],
                               points.right_index[chosen], marker_corrections(rig, body, R, t, row_offset),
                               self.pixel_sigma, "identified")
-        fit = fit_observation(rig, observation, R, t, refine)
+        starts = (fit_pose_candidates(rig, observation.centres(rig), R, t) if refine
+                  else [fit_observation(rig, observation, R, t, refine=False)])
+        out = []
+        for start in starts:
+            hypothesis = self._refine(body, markers, chosen, observation, start, blobs_left, blobs_right,
+                                      row_offset, free_left, free_right)
+            if hypothesis is not None:
+                out.append(hypothesis)
+        return out
+
+    def _refine(self, body: BodyModel, markers: np.ndarray, chosen: np.ndarray, observation: BodyObservation,
+                fit: PoseFit, blobs_left: Blobs, blobs_right: Blobs, row_offset: RowOffsetModel | None,
+                free_left: np.ndarray, free_right: np.ndarray) -> Hypothesis | None:
+        """Associate every marker at the fitted pose, refit (staying in its minimum), score."""
+        rig, refine = self.rig, self.config.pose.refine
         association = None
         for _ in range(2):  # associate at the fit, refit with what that finds, once more if it changed
             found = associate(rig, body, fit.R, fit.t, fit.covariance, blobs_left, blobs_right, free_left,
@@ -176,7 +217,7 @@ class Identifier:
                 return None  # too little left to test a pose with
             observation = associated_observation(rig, body, association, blobs_left, blobs_right, self.pixel_sigma,
                                                  "identified")
-            fit = fit_observation(rig, observation, fit.R, fit.t, refine)
+            fit = fit_observation(rig, observation, fit.R, fit.t, refine, local=True)
         assert association is not None
         observation = replace(observation, fit=fit)
         passed = fit.chi2 <= self._test_level(fit.dof)
@@ -210,7 +251,9 @@ class Identifier:
             if rival is not None and rival.score - best.score < margin:
                 ambiguous.append(name)
                 continue
-            accepted.append(best.observation)
+            near = next((h for h in hypotheses if h is not best and h.body is best.body and h.passed
+                         and h.claims() == best.claims() and h.score - best.score < margin), None)
+            accepted.append(best.observation if near is None else _with_nearby_minimum(best, near))
             used |= best.detections()
         return Identification(accepted, hypotheses, ambiguous)
 

@@ -115,7 +115,9 @@ class EpipolarMatcher:
     The matcher therefore learns it: accepted pairs' offsets are fitted by
     ``dy = a + b u + c v + e d`` (robustly, with a MAD-based scale; a constant
     while there are few samples). The gate starts at
-    ``rectification_tolerance_px`` and closes to ``max(max_epipolar_px, 5 * scale)``
+    ``rectification_tolerance_px`` and closes to ``max(max_epipolar_px, 8 * scale)``
+    (wide: unsynchronised cameras shift rows during fast motion, and the global
+    assignment below, not the gate, is what keeps wrong pairs out)
     once the model is known.
 
     Candidates within the gate are assigned one-to-one by
@@ -155,7 +157,7 @@ class EpipolarMatcher:
     def gate(self) -> float:
         if self.scale is None:
             return self.config.rectification_tolerance_px
-        return max(self.config.max_epipolar_px, 5.0 * self.scale)
+        return max(self.config.max_epipolar_px, 8.0 * self.scale)
 
     def match(self, blobs_left: Blobs, blobs_right: Blobs) -> StereoMatches:
         config = self.config

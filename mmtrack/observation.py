@@ -19,7 +19,7 @@ import numpy as np
 
 from mmtrack.bodies import BodyModel
 from mmtrack.marker_image import image_centroid_shift
-from mmtrack.pose import PoseFit, StereoObservations, fit_pose
+from mmtrack.pose import PoseFit, StereoObservations, fit_pose, gauss_newton
 from mmtrack.rig import StereoRig
 
 #: the matcher's learned residual rectified-row offset: (rectified left pixels (N, 2), disparity (N,)) -> (N,)
@@ -137,11 +137,15 @@ def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_lef
 
 
 def fit_observation(rig: StereoRig, observation: BodyObservation, R0: np.ndarray, t0: np.ndarray,
-                    refine: bool = True) -> PoseFit:
-    """The per-frame pose of an observation's centres, from (R0, t0); Arun's pose only without ``refine``."""
-    from mmtrack.pose import gauss_newton
+                    refine: bool = True, local: bool = False) -> PoseFit:
+    """The per-frame pose of an observation's centres, from (R0, t0).
 
+    Arun's pose only without ``refine``; Gauss–Newton from (R0, t0) alone with
+    ``local`` (staying in that start's minimum), else also from a flat body's mirror.
+    """
     centres = observation.centres(rig)
     if not refine:
         return gauss_newton(rig, centres, R0, t0, iterations=0)
+    if local:
+        return gauss_newton(rig, centres, R0, t0)
     return fit_pose(rig, centres, R0, t0)

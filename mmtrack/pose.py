@@ -15,7 +15,8 @@
    ``(x, y, z, rot_x, rot_y, rot_z)``.
 3. **Mirror check**: a flat target seen from afar has a second, mirrored
    minimum (its normal reflected about the line of sight). For planar bodies
-   Gauss–Newton is also started there and the better fit kept.
+   Gauss–Newton is also started there; both minima are returned to whoever
+   must decide between them (identification calls a close pair ambiguous).
 """
 
 from __future__ import annotations
@@ -203,16 +204,26 @@ def mirrored_start(model: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.
     return R_m, centre - R_m @ model.mean(axis=0)
 
 
-def fit_pose(rig: StereoRig, obs: StereoObservations, R0: np.ndarray, t0: np.ndarray) -> PoseFit:
-    """Gauss–Newton from (R0, t0) — Kabsch on the triangulated points — and from its mirror for flat bodies."""
+def fit_pose_candidates(rig: StereoRig, obs: StereoObservations, R0: np.ndarray, t0: np.ndarray) -> list[PoseFit]:
+    """Gauss–Newton from (R0, t0), and for a flat body from its mirror too: every distinct minimum, best first.
+
+    A flat target far away has two poses that fit its images nearly alike (its
+    normal reflected about the line of sight). Which one Kabsch's start falls
+    into says nothing, so both are fitted and their chi-squares compared; when
+    they are close the caller must call the frame ambiguous, not pick one.
+    """
     fit = gauss_newton(rig, obs, R0, t0)
-    if is_planar(obs.model):
-        R_m, t_m = mirrored_start(obs.model, fit.R, fit.t)
-        separation = np.linalg.norm(cv2.Rodrigues(R_m @ fit.R.T)[0])
-        rotation_sigma = np.sqrt(np.linalg.eigvalsh(fit.covariance[3:, 3:]).max())
-        if separation > 8 * rotation_sigma:
-            return fit  # the mirror minimum lies far outside the fit's uncertainty: no ambiguity
-        mirror = gauss_newton(rig, obs, R_m, t_m)
-        if mirror.chi2 < fit.chi2 - 1e-9:
-            fit = mirror
-    return fit
+    if not is_planar(obs.model):
+        return [fit]
+    R_m, t_m = mirrored_start(obs.model, fit.R, fit.t)
+    if np.linalg.norm(cv2.Rodrigues(R_m @ fit.R.T)[0]) < 1e-6:
+        return [fit]  # seen exactly head-on: the two minima coincide
+    mirror = gauss_newton(rig, obs, R_m, t_m)
+    if np.linalg.norm(cv2.Rodrigues(mirror.R @ fit.R.T)[0]) < 1e-3:
+        return [fit]  # the mirror start fell back into the same minimum
+    return sorted([fit, mirror], key=lambda f: f.chi2)
+
+
+def fit_pose(rig: StereoRig, obs: StereoObservations, R0: np.ndarray, t0: np.ndarray) -> PoseFit:
+    """The best of :func:`fit_pose_candidates`."""
+    return fit_pose_candidates(rig, obs, R0, t0)[0]

@@ -15,8 +15,8 @@ one such user:
   of a scene are told apart at that margin too;
 * **range**: from 0.4 m (or where the body still fits the image) out to where a
   marker is 3 px wide (or its disparity 4 px, or 8 m), with brightness falling as 1/Z^2
-  from a camera exposed so that markers at the far end are dim (peak 18-50 grey
-  levels); read noise 1-4, shot noise in half the scenes, background 0-30 with
+  from a camera exposed so that markers at the far end are dim (peak 10-20 read-noise
+  sigmas, at least 18 grey levels); read noise 1-4, shot noise in half the scenes, background 0-30 with
   a gradient, optical blur 0.4-1.0 px, static glints in some scenes;
 * **motion**: ``hold`` (three held poses, jumps between them) or ``smooth``
   (a robot's: up to 1 m/s and 1 rad/s with gentle accelerations; exposures
@@ -484,17 +484,23 @@ def generate_scene(seed: int, frames: int = 30, kind: str | None = None, bodies:
     else:
         poses = _smooth_motion(rng, rig, models, ranges, frames, fps)
     far = max(r[1] for r in ranges)
-    far_peak = rng.uniform(18.0, 50.0)
-    # a head-on marker's peak is about gain / Z^2 for a blob several pixels wide; a 3 px one loses ~30 % to the
-    # optics, which the dim end of the range is meant to include
+    noise_sigma = float(rng.uniform(1.0, 4.0))
+    optical_blur = float(rng.uniform(0.4, 1.0))
+    # The camera is exposed so that the dimmest marker at the far end of the range peaks 10-20 read-noise sigmas
+    # above the background (what a detector needs to find it at all, and the region of interest):
+    # a disc of radius R px through a Gaussian of sigma s peaks at 1 - exp(-R^2 / 2 s^2) of its brightness,
+    # and turned by up to 50 degrees at reflectivity 0.8 it returns ~0.5 of a head-on one's light.
+    far_peak = max(18.0, noise_sigma * rng.uniform(10.0, 20.0))
+    smallest = min(min(rig.left.focal, rig.right.focal) * b.marker_diameter / 2 / far for b in models)
+    peak_share = 1.0 - np.exp(-(smallest**2) / (2 * (optical_blur**2 + 1.0 / 12.0)))
     settings = NirSettings(
         exposure=500e-6 if kind == "hold" else float(rng.uniform(0.5e-3, 4e-3)),
-        gain=float(far_peak * far**2 / 0.7),
+        gain=float(far_peak * far**2 / (0.5 * peak_share)),
         background=float(rng.uniform(0.0, 30.0)),
-        noise_sigma=float(rng.uniform(1.0, 4.0)),
+        noise_sigma=noise_sigma,
         shot_noise=float(rng.uniform(0.1, 0.5)) if rng.random() < 0.5 else 0.0,
         background_slope=(float(rng.normal(0, 0.003)), float(rng.normal(0, 0.003))),
-        optical_blur_px=float(rng.uniform(0.4, 1.0)),
+        optical_blur_px=optical_blur,
         supersample=4,
     )
     parameters = {"far_peak": far_peak, "far": far}
