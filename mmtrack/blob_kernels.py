@@ -391,17 +391,18 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
 @numba.njit(cache=True)
 def _centroid(p: np.ndarray, grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int, x1: int, y1: int,
               xc: float, yc: float, var_bg: float, kappa: float, stats: np.ndarray) -> None:
-    """Centre of the light above the fitted background plane over the window, saturated pixels included.
+    """Centre of the light above the fitted background plane, over the blob's own (above-threshold) pixels.
 
     Into p[0:2], and its covariance into stats[0:3]:
-    ``var(u) = sum v_i (x_i - u)^2 / (sum (I_i - b_i))^2`` with each pixel's noise variance v_i.
+    ``var(u) = sum v_i (x_i - u)^2 / (sum (I_i - b_i))^2`` with each pixel's noise
+    variance v_i. Only the thresholded pixels: the window's background ring
+    would add its noise and nothing else.
     """
     b0, bx, by = p[3], p[4], p[5]
     total = sx = sy = 0.0
     for y in range(y0, y1 + 1):
         for x in range(x0, x1 + 1):
-            o = owner[y, x]
-            if o >= 0 and o != k:
+            if owner[y, x] != k:
                 continue
             light = grey[y, x] - (b0 + bx * (x - xc) + by * (y - yc))
             total += light
@@ -412,8 +413,7 @@ def _centroid(p: np.ndarray, grey: np.ndarray, owner: np.ndarray, k: int, x0: in
     vu = vv = cuv = 0.0
     for y in range(y0, y1 + 1):
         for x in range(x0, x1 + 1):
-            o = owner[y, x]
-            if o >= 0 and o != k:
+            if owner[y, x] != k:
                 continue
             light = max(grey[y, x] - (b0 + bx * (x - xc) + by * (y - yc)), 0.0)
             variance = var_bg + kappa * light
