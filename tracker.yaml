@@ -56,6 +56,7 @@ smoother: # the GTSAM sliding-window graph (mmtrack/smoother.py); write `smoothe
   enabled: true
   lag: 0.3                      # seconds in the window
   estimate: filtered            # what `mmtrack track` writes: filtered (latest) or smoothed (lag-delayed)
+  smoothed: false               # keep lag-delayed smoothed estimates too (each costs a marginal); estimate: smoothed implies it
   robust_kernel: cauchy         # cauchy, huber, geman_mcclure or none
   kernel_width: 3.0             # in sigmas: inliers keep ~90 % of their weight, a 7-sigma outlier ~15 %
   pixel_sigma_scale: 1.0        # multiplies each detection's own sigma

@@ -112,6 +112,7 @@ def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,
         for label, settings in (("per-frame", TrackerConfig(smoother=SmootherConfig(enabled=False))),
                                 ("smoother", config or TrackerConfig())):
             tracker = Tracker(rig, scenario.bodies, settings)
+            tracker.keep_smoothed()
             filtered, smoothed = {}, {}
             for frame in sim_frames:
                 for e in tracker.process(frame.left, frame.right, frame.t):

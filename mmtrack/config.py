@@ -50,6 +50,9 @@ class SmootherConfig:
     enabled: bool = True
     lag: float = 0.3  # seconds kept in the window
     estimate: str = "filtered"  # what `track` writes: "filtered" (latest) or "smoothed" (lag-delayed)
+    # also keep the lag-delayed smoothed estimates (Tracker.smoothed, finish()); each costs a marginal
+    # covariance, so they are computed only when asked for. estimate: smoothed implies it.
+    smoothed: bool = False
     robust_kernel: str = "cauchy"  # "cauchy", "huber", "geman_mcclure" or "none"
     kernel_width: float = 3.0  # in sigmas of the pixel noise
     pixel_sigma_scale: float = 1.0  # multiplies each detection's own centroid sigma
@@ -57,6 +60,10 @@ class SmootherConfig:
     acceleration_noise: float = 0.3  # m/s^2/sqrt(Hz): white-noise-on-acceleration PSD, translation
     angular_acceleration_noise: float = 0.5  # rad/s^2/sqrt(Hz), rotation
     landmark_sigma: float = 0.00002  # m: how well bodies.yaml knows the markers (raise for hand-measured ones)
+
+    @property
+    def wants_smoothed(self) -> bool:
+        return self.smoothed or self.estimate == "smoothed"
 
     def pixel_sigma(self, sigma: np.ndarray) -> np.ndarray:
         """A detection's measurement sigma from the blob's own: scaled, then the floor added in quadrature."""

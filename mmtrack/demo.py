@@ -40,6 +40,7 @@ def run_demo(scenario_name: str = "demo", seed: int = 0) -> list[str]:
                "GTSAM smoother": load_config(TESTBED_CONFIG)}
     for label, config in configs.items():
         tracker = Tracker(rig, scenario.bodies, config)
+        tracker.keep_smoothed()
         latest, smoothed, scores = [], {}, []
         start = time.perf_counter()
         for frame in frames:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mmtrack import camera_kernels
 from mmtrack.rig import Camera, StereoRig
 
 
@@ -54,16 +55,15 @@ def disc_image_rays(centres: np.ndarray, normals: np.ndarray, radius: float | np
 OUTLINE_POINTS = 64
 
 
-def outline_points(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str,
-                   count: int = OUTLINE_POINTS) -> np.ndarray:
-    """(N, count, 3) camera-frame points whose images outline each marker's image.
+def _outline_circles(centres: np.ndarray, normals: np.ndarray, radius: float,
+                     kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The circle each marker's image outlines: (middles, e1, e2, rings), camera frame.
 
     A disc's rim ``c + r (cos p e1 + sin p e2)``; a sphere's limb, the circle of
     tangency seen from the camera: centre ``c (1 - r^2/|c|^2)``, radius
     ``r sqrt(1 - r^2/|c|^2)``, perpendicular to the line of sight.
     """
     centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
-    phase = 2 * np.pi * np.arange(count) / count
     if kind == "sphere":
         distance2 = np.einsum("ni,ni->n", centres, centres)
         axis = centres / np.sqrt(distance2)[:, None]
@@ -78,6 +78,14 @@ def outline_points(centres: np.ndarray, normals: np.ndarray, radius: float, kind
     e1 = np.cross(axis, helper)
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = np.cross(axis, e1)
+    return middle, e1, e2, ring
+
+
+def outline_points(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str,
+                   count: int = OUTLINE_POINTS) -> np.ndarray:
+    """(N, count, 3) camera-frame points whose images outline each marker's image (see :func:`_outline_circles`)."""
+    middle, e1, e2, ring = _outline_circles(centres, normals, radius, kind)
+    phase = 2 * np.pi * np.arange(count) / count
     return middle[:, None, :] + ring[:, None, None] * (np.cos(phase)[None, :, None] * e1[:, None, :]
                                                         + np.sin(phase)[None, :, None] * e2[:, None, :])
 
@@ -94,6 +102,12 @@ def project_image_centroids(camera: Camera, centres: np.ndarray, normals: np.nda
     with the blob's size and the lens's curvature: 0.05-0.1 px for a 20 px blob
     near the edge of a k1 = -0.3 lens.
     """
+    if camera.kernel_coefficients is not None:
+        return camera_kernels.marker_outline_centroids(
+            camera.kernel_intrinsics, camera.kernel_coefficients,
+            np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3),
+            np.ascontiguousarray(normals, dtype=np.float64).reshape(-1, 3), float(radius), kind == "sphere",
+            OUTLINE_POINTS)
     outline = outline_points(centres, normals, radius, kind)
     count, samples = outline.shape[:2]
     uv = camera.project(outline.reshape(-1, 3)).reshape(count, samples, 2)

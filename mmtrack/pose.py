@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from mmtrack import camera_kernels
 from mmtrack.rig import StereoRig
 
 MAX_ITERATIONS = 15
@@ -105,6 +106,7 @@ class PoseFit:
 
 
 _EYE3 = np.eye(3)
+_ZERO3 = np.zeros(3)
 
 
 def project_body(rig: StereoRig, model: np.ndarray, R: np.ndarray, t: np.ndarray,
@@ -114,12 +116,20 @@ def project_body(rig: StereoRig, model: np.ndarray, R: np.ndarray, t: np.ndarray
     The Jacobian is with respect to the contract's perturbation ``(dt, dtheta)``:
     ``d p / d(dt) = I`` and ``d p / d(dtheta) = -[R m]x`` for ``p = R m + t``.
     """
-    rotated = model @ R.T
+    rotated = np.ascontiguousarray(model @ R.T)
+    out = {}
+    if all(rig.camera(side).kernel_coefficients is not None for side in sides):
+        t = np.asarray(t, dtype=np.float64)
+        for side in sides:
+            camera = rig.camera(side)
+            R_camera, T_camera = (_EYE3, _ZERO3) if side == "left" else (rig.kernel_rotation, rig.kernel_translation)
+            out[side] = camera_kernels.project_pose(camera.kernel_intrinsics, camera.kernel_coefficients, R_camera,
+                                                    T_camera, rotated, t)
+        return out
     points_left = rotated + t
     d_point = np.empty((len(rotated), 3, 6))
     d_point[:, :, :3] = _EYE3
     d_point[:, :, 3:] = -_skew(rotated)
-    out = {}
     for side in sides:
         if side == "left":
             projected, d_uv = _project_with_jacobian(rig.left.K, rig.left.D, points_left)

@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 import yaml
 
+from mmtrack import camera_kernels
 from mmtrack.errors import InputFileError
 from mmtrack.io.files import read_yaml
 
@@ -85,8 +86,22 @@ class Camera:
         points_cam = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
         if len(points_cam) == 0:
             return np.zeros((0, 2))
+        if self.kernel_coefficients is not None:
+            return camera_kernels.project(self.kernel_intrinsics, self.kernel_coefficients, points_cam)
         uv, _ = cv2.projectPoints(points_cam, np.zeros(3), np.zeros(3), self.K, self.D)
         return uv.reshape(-1, 2)
+
+    @cached_property
+    def kernel_coefficients(self) -> np.ndarray | None:
+        """D padded for the compiled lens model (``mmtrack/camera_kernels.py``); None for models it lacks."""
+        return camera_kernels.padded_coefficients(self.D)
+
+    @cached_property
+    def kernel_intrinsics(self) -> np.ndarray:
+        """K for the kernels, without skew: OpenCV's projection and undistortion ignore K[0, 1] too."""
+        K = np.array(self.K, dtype=np.float64)
+        K[0, 1] = 0.0
+        return K
 
     def normalize(self, uv: np.ndarray, initial: np.ndarray | None = None) -> np.ndarray:
         """Undistort (N, 2) pixels to (N, 2) normalised image coordinates (x/z, y/z).
@@ -98,6 +113,8 @@ class Camera:
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
+        if initial is None and self.kernel_coefficients is not None:
+            return camera_kernels.normalize(self.kernel_intrinsics, self.kernel_coefficients, uv)
         if initial is None:
             xy = cv2.undistortPoints(_points2(uv), self.K, self.D, criteria=_UNDISTORT_CRITERIA).reshape(-1, 2)
         else:
@@ -170,6 +187,15 @@ class StereoRig:
     source: str = field(default="", compare=False)
 
     # --- derived geometry -------------------------------------------------
+    @cached_property
+    def kernel_rotation(self) -> np.ndarray:
+        """R as contiguous float64, for the compiled kernels."""
+        return np.ascontiguousarray(self.R, dtype=np.float64)
+
+    @cached_property
+    def kernel_translation(self) -> np.ndarray:
+        return np.ascontiguousarray(self.T, dtype=np.float64).ravel()
+
     @property
     def baseline(self) -> float:
         """Distance between the optical centres, metres."""
@@ -225,11 +251,31 @@ class StereoRig:
         rect = self.rectification
         return (rect.R1, rect.P1) if side == "left" else (rect.R2, rect.P2)
 
+    @cached_property
+    def _rectifying_maps(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per side, ``M = P[:, :3] R`` (undistorted ray → rectified pixel) and its inverse."""
+        maps = {}
+        for side in ("left", "right"):
+            R_rect, P_rect = self._rectifying(side)
+            M = np.ascontiguousarray(P_rect[:, :3] @ R_rect)
+            maps[side] = (M, np.ascontiguousarray(np.linalg.inv(M)))
+        return maps
+
+    def _rectifying_map(self, side: str) -> np.ndarray:
+        return self._rectifying_maps[side][0]
+
+    def _unrectifying_map(self, side: str) -> np.ndarray:
+        return self._rectifying_maps[side][1]
+
     def rectify_points(self, uv: np.ndarray, side: str) -> np.ndarray:
         """Distorted pixels of one camera → (N, 2) rectified pixels (rows agree across cameras)."""
         uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
         if len(uv) == 0:
             return np.zeros((0, 2))
+        camera = self.camera(side)
+        if camera.kernel_coefficients is not None:
+            return camera_kernels.rectify(camera.kernel_intrinsics, camera.kernel_coefficients,
+                                          self._rectifying_map(side), uv)
         R_rect, P_rect = self._rectifying(side)
         rays = np.hstack([self.camera(side).normalize(uv), np.ones((len(uv), 1))]) @ (P_rect[:, :3] @ R_rect).T
         return rays[:, :2] / rays[:, 2:]
@@ -239,6 +285,10 @@ class StereoRig:
         uv_rect = np.asarray(uv_rect, dtype=np.float64).reshape(-1, 2)
         if len(uv_rect) == 0:
             return np.zeros((0, 2))
+        camera = self.camera(side)
+        if camera.kernel_coefficients is not None:
+            return camera_kernels.unrectify(camera.kernel_intrinsics, camera.kernel_coefficients,
+                                            self._unrectifying_map(side), uv_rect)
         R_rect, P_rect = self._rectifying(side)
         rays_rect = np.hstack([uv_rect, np.ones((len(uv_rect), 1))]) @ np.linalg.inv(P_rect[:, :3]).T
         return self.camera(side).project(rays_rect @ R_rect)  # R^T applied to each row

@@ -170,6 +170,8 @@ class BodyWindow:
         return smoothed
 
     def _smoothed(self, frames: list) -> list[PoseEstimate]:
+        if not self.settings.wants_smoothed:
+            return []
         out = []
         for k, t, markers in frames:
             R, position, covariance = gtsam_to_contract(self.smoother.calculateEstimatePose3(X(k)),

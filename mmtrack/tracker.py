@@ -14,6 +14,7 @@ and feeds its sliding-window factor graph (:mod:`mmtrack.smoother`)::
 from __future__ import annotations
 
 from collections.abc import Iterable, Iterator, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -54,7 +55,8 @@ class Tracker:
         Returns the latest estimate of every body being tracked: per-frame fits
         with ``smoother: none``, else the smoother's filtered estimates
         (coasting ones with ``valid = False``). The lag-delayed smoothed
-        estimates that became final are in :attr:`smoothed`.
+        estimates that became final are in :attr:`smoothed` when asked for
+        (``smoother.smoothed``, ``smoother.estimate: smoothed`` or :meth:`keep_smoothed`).
         """
         if self.tracks is None:
             measurement = self.pipeline.process(left_image, right_image, t)
@@ -64,6 +66,14 @@ class Tracker:
                                        "frame") for o in measurement.bodies if o.fit is not None]
         filtered, self.smoothed, self.last_measurement = self.tracks.update(left_image, right_image, t)
         return filtered
+
+    def keep_smoothed(self) -> None:
+        """Keep the lag-delayed smoothed estimates from now on (``smoother.smoothed: true``)."""
+        if self.config.smoother.wants_smoothed:
+            return
+        self.config = replace(self.config, smoother=replace(self.config.smoother, smoothed=True))
+        if self.tracks is not None:
+            self.tracks.keep_smoothed(self.config)
 
     def finish(self) -> list[PoseEstimate]:
         """At the end of a stream: the smoothed estimates still inside the lag window."""
@@ -78,6 +88,8 @@ class Tracker:
         moved past it; the last ones when the stream ends).
         """
         estimate = estimate or self.config.smoother.estimate
+        if estimate == "smoothed":
+            self.keep_smoothed()
         index = -1
         for frame in frames:
             index = frame.index

@@ -230,6 +230,12 @@ class TrackManager:
         self.since_check.pop(name, None)
         return self.windows.pop(name).close()
 
+    def keep_smoothed(self, config: TrackerConfig) -> None:
+        """Switch to a configuration that keeps smoothed estimates, open windows included."""
+        self.config = config
+        for window in self.windows.values():
+            window.settings = config.smoother
+
     def finish(self) -> list[PoseEstimate]:
         """End of stream: every frame left in the windows, smoothed with all there is."""
         out = []

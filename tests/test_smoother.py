@@ -24,6 +24,7 @@ TESTBED = load_config(Path(__file__).resolve().parents[1] / "hardware" / "testbe
 def run(scenario: Scenario, frames, config: TrackerConfig, corrupt=None):
     """Track ``frames``; returns (filtered, smoothed) estimates of the first body by frame time."""
     tracker = Tracker(RIG, scenario.bodies, config)
+    tracker.keep_smoothed()
     if corrupt is not None:
         detect = tracker.pipeline.detect
         tracker.pipeline.detect = lambda left, right: corrupt(*detect(left, right))

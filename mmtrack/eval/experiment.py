@@ -140,6 +140,7 @@ def run_trial(scenario: Scenario, seed: int, frames: int | None = None) -> tuple
     apriltag = AprilTagBaseline(camera, tag_size=scenario.tag_plate().tag_size, threads=2)
     trackers = {"paper": Tracker(rig, scenario.bodies, paper_pipeline_config()),
                 "mmtrack": Tracker(rig, scenario.bodies, load_config(TESTBED_CONFIG))}
+    trackers["mmtrack"].keep_smoothed()
     body = scenario.bodies[0].name
     estimates: dict[str, list] = {name: [] for name in SYSTEMS}
     smoothed: list = []  # mmtrack's lag-delayed estimates: no filter lag, so they fix the clock offset

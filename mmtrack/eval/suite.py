@@ -92,6 +92,7 @@ def score_scene(scene: GeneratedScene, seed: int | None = None, config: TrackerC
     per_frame = Tracker(scene.rig, scene.bodies, TrackerConfig(**{**config.__dict__,
                                                                   "smoother": SmootherConfig(enabled=False)}))
     smoother = Tracker(scene.rig, scene.bodies, config)
+    smoother.keep_smoothed()
     frame_estimates, filtered, smoothed, decisions = [], [], {}, []
     for frame in frames:
         frame_estimates.append({e.body: e for e in per_frame.process(frame.left, frame.right, frame.t)})

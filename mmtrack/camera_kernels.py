@@ -1,0 +1,261 @@
+"""OpenCV's lens model, point by point, compiled with numba.
+
+The hot path projects and undistorts a handful of points at a time (a body's
+markers, their outlines), dozens of times a frame. ``cv2.projectPoints`` and
+numpy pay ~10-100 us of call overhead for each such handful; these kernels pay
+~1 us. They implement OpenCV's rational model with tangential terms, which
+contains the plumb-bob model (``k4 = k5 = k6 = 0``)::
+
+    r^2 = x^2 + y^2,   a = (1 + k1 r^2 + k2 r^4 + k3 r^6) / (1 + k4 r^2 + k5 r^4 + k6 r^6)
+    x_d = a x + 2 p1 x y + p2 (r^2 + 2 x^2),   y_d = a y + p1 (r^2 + 2 y^2) + 2 p2 x y
+    u = fx x_d + skew y_d + cx,   v = fy y_d + cy
+
+Thin-prism and tilted models (12 and 14 terms) stay with OpenCV
+(``mmtrack/rig.py`` chooses). Written by hand because OpenCV has no
+per-point entry points and numpy's per-call cost is the whole budget here;
+checked against ``cv2.projectPoints`` in the tests.
+
+Undistortion is OpenCV's fixed-point iteration as a seed, then Newton's
+method on the forward model, which converges quadratically where the
+fixed point stalls (the corners of strong wide-angle lenses).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+#: coefficients the kernels take: k1 k2 p1 p2 k3 k4 k5 k6
+MODEL_LENGTH = 8
+_SEED_STEPS = 20
+_NEWTON_STEPS = 8
+_NEWTON_TOLERANCE_PX = 1e-9
+
+
+def padded_coefficients(D: np.ndarray) -> np.ndarray | None:
+    """OpenCV's distortion vector padded to the kernels' 8 terms, or None for models they do not cover."""
+    D = np.asarray(D, dtype=np.float64).ravel()
+    if len(D) > MODEL_LENGTH:
+        return None
+    return np.concatenate([D, np.zeros(MODEL_LENGTH - len(D))])
+
+
+@numba.njit(cache=True, inline="always")
+def _distort(D, x, y):
+    """(x_d, y_d) and the four entries of d(x_d, y_d)/d(x, y)."""
+    k1, k2, p1, p2, k3, k4, k5, k6 = D[0], D[1], D[2], D[3], D[4], D[5], D[6], D[7]
+    r2 = x * x + y * y
+    numerator = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    denominator = 1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))
+    a = numerator / denominator
+    da = ((k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)) * denominator
+          - numerator * (k4 + r2 * (2.0 * k5 + 3.0 * k6 * r2))) / (denominator * denominator)  # da / d(r^2)
+    xd = x * a + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * a + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    j00 = a + 2.0 * da * x * x + 2.0 * p1 * y + 6.0 * p2 * x
+    j01 = 2.0 * da * x * y + 2.0 * p1 * x + 2.0 * p2 * y
+    j11 = a + 2.0 * da * y * y + 6.0 * p1 * y + 2.0 * p2 * x
+    return xd, yd, j00, j01, j01, j11
+
+
+@numba.njit(cache=True)
+def project(K, D, points):
+    """(N, 3) camera-frame points → (N, 2) distorted pixels."""
+    n = points.shape[0]
+    out = np.empty((n, 2))
+    for i in range(n):
+        x, y = points[i, 0] / points[i, 2], points[i, 1] / points[i, 2]
+        xd, yd, _, _, _, _ = _distort(D, x, y)
+        out[i, 0] = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+        out[i, 1] = K[1, 1] * yd + K[1, 2]
+    return out
+
+
+@numba.njit(cache=True)
+def normalize(K, D, uv):
+    """(N, 2) distorted pixels → (N, 2) normalised coordinates, to 1e-9 px of reprojection where the lens allows."""
+    n = uv.shape[0]
+    out = np.empty((n, 2))
+    fx, fy, skew, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
+    k1, k2, p1, p2, k3, k4, k5, k6 = D[0], D[1], D[2], D[3], D[4], D[5], D[6], D[7]
+    for i in range(n):
+        y0 = (uv[i, 1] - cy) / fy
+        x0 = (uv[i, 0] - cx - skew * y0) / fx
+        x, y = x0, y0
+        for _ in range(_SEED_STEPS):  # OpenCV's fixed point: divide out the radial term, remove the tangential
+            r2 = x * x + y * y
+            inverse = (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6))) / (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3)))
+            x_next = (x0 - 2.0 * p1 * x * y - p2 * (r2 + 2.0 * x * x)) * inverse
+            y = (y0 - p1 * (r2 + 2.0 * y * y) - 2.0 * p2 * x * y) * inverse
+            x = x_next
+        # Newton with backtracking: a step that raises the reprojection error is halved, so a seed past the
+        # lens's fold walks back instead of diverging, and a pixel outside the one-to-one range keeps the best point
+        xd, yd, j00, j01, j10, j11 = _distort(D, x, y)
+        ru = uv[i, 0] - (fx * xd + skew * yd + cx)
+        rv = uv[i, 1] - (fy * yd + cy)
+        error = ru * ru + rv * rv
+        best_x, best_y = x, y
+        for _ in range(_NEWTON_STEPS * 3):
+            if abs(ru) < _NEWTON_TOLERANCE_PX and abs(rv) < _NEWTON_TOLERANCE_PX:
+                break
+            a00, a01 = fx * j00 + skew * j10, fx * j01 + skew * j11  # [[fx, skew], [0, fy]] @ J
+            a10, a11 = fy * j10, fy * j11
+            det = a00 * a11 - a01 * a10
+            if abs(det) < 1e-12:
+                break
+            step_x, step_y = (a11 * ru - a01 * rv) / det, (a00 * rv - a10 * ru) / det
+            improved = False
+            for _ in range(12):
+                x, y = best_x + step_x, best_y + step_y
+                xd, yd, j00, j01, j10, j11 = _distort(D, x, y)
+                ru_new = uv[i, 0] - (fx * xd + skew * yd + cx)
+                rv_new = uv[i, 1] - (fy * yd + cy)
+                error_new = ru_new * ru_new + rv_new * rv_new
+                if error_new < error:
+                    improved = True
+                    break
+                step_x, step_y = 0.5 * step_x, 0.5 * step_y
+            if not improved:
+                break
+            best_x, best_y, ru, rv, error = x, y, ru_new, rv_new, error_new
+        out[i, 0], out[i, 1] = best_x, best_y
+    return out
+
+
+@numba.njit(cache=True)
+def outline_centroids(K, D, middles, e1, e2, rings, count):
+    """(N, 2) area centroids of the distorted images of N circles ``middle + ring (cos p e1 + sin p e2)``.
+
+    Each circle is sampled at ``count`` points, projected through the lens and
+    closed into a polygon whose centroid is the shoelace formula's. A circle
+    seen edge-on (zero area) gives the mean of its projected points.
+    """
+    n = middles.shape[0]
+    out = np.empty((n, 2))
+    us = np.empty(count)
+    vs = np.empty(count)
+    for i in range(n):
+        for k in range(count):
+            phase = 2.0 * np.pi * k / count
+            c, s = np.cos(phase) * rings[i], np.sin(phase) * rings[i]
+            px = middles[i, 0] + c * e1[i, 0] + s * e2[i, 0]
+            py = middles[i, 1] + c * e1[i, 1] + s * e2[i, 1]
+            pz = middles[i, 2] + c * e1[i, 2] + s * e2[i, 2]
+            xd, yd, _, _, _, _ = _distort(D, px / pz, py / pz)
+            us[k] = K[0, 0] * xd + K[0, 1] * yd + K[0, 2]
+            vs[k] = K[1, 1] * yd + K[1, 2]
+        area, cu, cv = 0.0, 0.0, 0.0
+        for k in range(count):
+            kn = (k + 1) % count
+            cross = us[k] * vs[kn] - us[kn] * vs[k]
+            area += cross
+            cu += (us[k] + us[kn]) * cross
+            cv += (vs[k] + vs[kn]) * cross
+        area *= 0.5
+        if abs(area) < 1e-9:
+            out[i, 0], out[i, 1] = us.mean(), vs.mean()
+        else:
+            out[i, 0], out[i, 1] = cu / (6.0 * area), cv / (6.0 * area)
+    return out
+
+
+@numba.njit(cache=True)
+def project_pose(K, D, R_camera, T_camera, rotated, t):
+    """Pixels of body points at a pose in one camera, and their Jacobian in the pose.
+
+    ``p = rotated + t`` in the left frame (``rotated = R m``), ``q = R_camera p +
+    T_camera`` in this camera's; the Jacobian (N, 2, 6) is with respect to the
+    contract's left perturbation ``(dt, dtheta)``: ``dq/d(dt) = R_camera``,
+    ``dq/d(dtheta) = -R_camera [R m]x``.
+    """
+    n = rotated.shape[0]
+    uv = np.empty((n, 2))
+    J = np.empty((n, 2, 6))
+    fx, fy, skew, cx, cy = K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]
+    dq = np.empty((3, 6))
+    for i in range(n):
+        p0, p1, p2 = rotated[i, 0] + t[0], rotated[i, 1] + t[1], rotated[i, 2] + t[2]
+        q = np.empty(3)
+        for r in range(3):
+            q[r] = R_camera[r, 0] * p0 + R_camera[r, 1] * p1 + R_camera[r, 2] * p2 + T_camera[r]
+        inverse_z = 1.0 / q[2]
+        x, y = q[0] * inverse_z, q[1] * inverse_z
+        xd, yd, j00, j01, j10, j11 = _distort(D, x, y)
+        uv[i, 0] = fx * xd + skew * yd + cx
+        uv[i, 1] = fy * yd + cy
+        # d(pixel)/d(q) = [[fx, skew], [0, fy]] J_distortion [[1/z, 0, -x/z], [0, 1/z, -y/z]]
+        a00, a01 = fx * j00 + skew * j10, fx * j01 + skew * j11
+        a10, a11 = fy * j10, fy * j11
+        b = np.empty((2, 3))
+        b[0, 0], b[0, 1], b[0, 2] = a00 * inverse_z, a01 * inverse_z, -(a00 * x + a01 * y) * inverse_z
+        b[1, 0], b[1, 1], b[1, 2] = a10 * inverse_z, a11 * inverse_z, -(a10 * x + a11 * y) * inverse_z
+        m0, m1, m2 = rotated[i, 0], rotated[i, 1], rotated[i, 2]
+        for r in range(3):
+            # columns: R_camera, then -R_camera [m]x = R_camera [[0, m2, -m1], [-m2, 0, m0], [m1, -m0, 0]]
+            dq[r, 0], dq[r, 1], dq[r, 2] = R_camera[r, 0], R_camera[r, 1], R_camera[r, 2]
+            dq[r, 3] = -R_camera[r, 1] * m2 + R_camera[r, 2] * m1
+            dq[r, 4] = R_camera[r, 0] * m2 - R_camera[r, 2] * m0
+            dq[r, 5] = -R_camera[r, 0] * m1 + R_camera[r, 1] * m0
+        for row in range(2):
+            for c in range(6):
+                J[i, row, c] = b[row, 0] * dq[0, c] + b[row, 1] * dq[1, c] + b[row, 2] * dq[2, c]
+    return uv, J
+
+
+@numba.njit(cache=True)
+def rectify(K, D, M, uv):
+    """Distorted pixels → rectified pixels, ``M = P_rect[:, :3] R_rect`` applied to the undistorted ray."""
+    xy = normalize(K, D, uv)
+    out = np.empty_like(xy)
+    for i in range(xy.shape[0]):
+        x, y = xy[i, 0], xy[i, 1]
+        w = M[2, 0] * x + M[2, 1] * y + M[2, 2]
+        out[i, 0] = (M[0, 0] * x + M[0, 1] * y + M[0, 2]) / w
+        out[i, 1] = (M[1, 0] * x + M[1, 1] * y + M[1, 2]) / w
+    return out
+
+
+@numba.njit(cache=True)
+def unrectify(K, D, M_inverse, uv_rect):
+    """Rectified pixels → distorted pixels: the ray ``M^-1 (u, v, 1)`` through the lens."""
+    rays = np.empty((uv_rect.shape[0], 3))
+    for i in range(uv_rect.shape[0]):
+        for r in range(3):
+            rays[i, r] = M_inverse[r, 0] * uv_rect[i, 0] + M_inverse[r, 1] * uv_rect[i, 1] + M_inverse[r, 2]
+    return project(K, D, rays)
+
+
+@numba.njit(cache=True)
+def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
+    """(N, 2) image centroids of discs (``normals``) or spheres (``sphere``) of ``radius`` at camera-frame centres.
+
+    A disc's outline is its rim; a sphere's, its limb: the circle of tangency
+    seen from the camera, centre ``c (1 - r^2/|c|^2)``, radius ``r sqrt(1 - r^2/|c|^2)``,
+    perpendicular to the line of sight (see ``mmtrack/marker_image.py``).
+    """
+    n = centres.shape[0]
+    middles = np.empty((n, 3))
+    e1 = np.empty((n, 3))
+    e2 = np.empty((n, 3))
+    rings = np.empty(n)
+    for i in range(n):
+        c0, c1, c2 = centres[i, 0], centres[i, 1], centres[i, 2]
+        if sphere:
+            distance2 = c0 * c0 + c1 * c1 + c2 * c2
+            scale = 1.0 - radius * radius / distance2
+            a0, a1, a2 = c0, c1, c2
+            middles[i, 0], middles[i, 1], middles[i, 2] = c0 * scale, c1 * scale, c2 * scale
+            rings[i] = radius * np.sqrt(max(scale, 0.0))
+        else:
+            a0, a1, a2 = normals[i, 0], normals[i, 1], normals[i, 2]
+            middles[i, 0], middles[i, 1], middles[i, 2] = c0, c1, c2
+            rings[i] = radius
+        length = np.sqrt(a0 * a0 + a1 * a1 + a2 * a2)
+        a0, a1, a2 = a0 / length, a1 / length, a2 / length
+        h0, h1 = (1.0, 0.0) if abs(a0) < 0.9 else (0.0, 1.0)  # a helper not along the axis
+        u0, u1, u2 = -a2 * h1, a2 * h0, a0 * h1 - a1 * h0  # axis x helper
+        length = np.sqrt(u0 * u0 + u1 * u1 + u2 * u2)
+        u0, u1, u2 = u0 / length, u1 / length, u2 / length
+        e1[i, 0], e1[i, 1], e1[i, 2] = u0, u1, u2
+        e2[i, 0], e2[i, 1], e2[i, 2] = a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0
+    return outline_centroids(K, D, middles, e1, e2, rings, count)
