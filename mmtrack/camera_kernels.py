@@ -259,3 +259,41 @@ def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
         e1[i, 0], e1[i, 1], e1[i, 2] = u0, u1, u2
         e2[i, 0], e2[i, 1], e2[i, 2] = a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0
     return outline_centroids(K, D, middles, e1, e2, rings, count)
+
+
+@numba.njit(cache=True)
+def stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
+                     sigma_right):
+    """Sigma-whitened residuals (measured - predicted) of a body's detections in both cameras, and their Jacobian.
+
+    Rows: every finite left detection (u, v), then every finite right one,
+    in marker order; the Jacobian (rows, 6) is in the left perturbation
+    ``(dt, dtheta)`` (see :func:`project_pose`).
+    """
+    n = model.shape[0]
+    rotated = np.empty((n, 3))
+    for i in range(n):
+        for r in range(3):
+            rotated[i, r] = R[r, 0] * model[i, 0] + R[r, 1] * model[i, 1] + R[r, 2] * model[i, 2]
+    rows = 0
+    for i in range(n):
+        rows += 2 * (np.isfinite(uv_left[i, 0]) + np.isfinite(uv_right[i, 0]))
+    residuals = np.empty(rows)
+    jacobian = np.empty((rows, 6))
+    identity, zero = np.eye(3), np.zeros(3)
+    row = 0
+    for side in range(2):
+        K, D = (K_left, D_left) if side == 0 else (K_right, D_right)
+        R_camera, T_camera = (identity, zero) if side == 0 else (R_rig, T_rig)
+        uv, sigma = (uv_left, sigma_left) if side == 0 else (uv_right, sigma_right)
+        projected, J = project_pose(K, D, R_camera, T_camera, rotated, t)
+        for i in range(n):
+            if not np.isfinite(uv[i, 0]):
+                continue
+            weight = 1.0 / sigma[i]
+            for a in range(2):
+                residuals[row] = (uv[i, a] - projected[i, a]) * weight
+                for c in range(6):
+                    jacobian[row, c] = J[i, a, c] * weight
+                row += 1
+    return residuals, jacobian

@@ -147,6 +147,12 @@ def residuals_and_jacobian(rig: StereoRig, obs: StereoObservations, R: np.ndarra
 
     The Jacobian is with respect to the left perturbation ``(dt, dtheta)``.
     """
+    if rig.left.kernel_coefficients is not None and rig.right.kernel_coefficients is not None:
+        return camera_kernels.stereo_residuals(
+            rig.left.kernel_intrinsics, rig.left.kernel_coefficients, rig.right.kernel_intrinsics,
+            rig.right.kernel_coefficients, rig.kernel_rotation, rig.kernel_translation,
+            np.ascontiguousarray(obs.model, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
+            np.asarray(t, dtype=np.float64), obs.uv_left, obs.uv_right, obs.sigma_left, obs.sigma_right)
     residuals, jacobians = [], []
     for side, uv, sigma in (("left", obs.uv_left, obs.sigma_left), ("right", obs.uv_right, obs.sigma_right)):
         seen = np.isfinite(uv[:, 0])

@@ -96,6 +96,7 @@ class BodyWindow:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(_RELINEARIZE)
         params.relinearizeSkip = 1
+        params.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(settings.lag, params)
         self.k, self.t, self.t_seen = 0, t, t
         self.window: deque[tuple[int, float, np.ndarray]] = deque()  # (k, t, markers) of frames inside the lag
