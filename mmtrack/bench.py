@@ -85,15 +85,84 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
         lines.append(StageTiming(name, 1e3 * np.array(values)).line())
     from mmtrack.config import SmootherConfig
 
-    for label, settings in (("per frame (smoother: none)", TrackerConfig(smoother=SmootherConfig(enabled=False))),
-                            ("followed by prediction + smoother", config)):
-        tracker = Tracker(rig, scenario.bodies, settings)
-        ms = 1e3 * np.array([_times(lambda f=f, tr=tracker: tr.process(f.left, f.right, f.t), 1)[0]
-                             for f in sim_frames])
-        ms = ms[min(10, len(ms) // 5):]  # after the first frames have warmed the caches
-        lines.append(StageTiming(f"end to end, {label}", ms).line())
+    per_frame_ms = _end_to_end_ms(Tracker(rig, scenario.bodies, TrackerConfig(smoother=SmootherConfig(enabled=False))),
+                                  sim_frames)
+    lines.append(StageTiming("end to end, per frame (smoother: none)", per_frame_ms).line())
+    ms = _end_to_end_ms(Tracker(rig, scenario.bodies, config), sim_frames)
+    lines.append(StageTiming("end to end, followed by prediction + smoother", ms).line())
+    lines.append(f"  latency, image pair in to filtered pose with covariance out: p50 {np.median(ms):.3f} ms  "
+                 f"p99 {np.percentile(ms, 99):.3f} ms  max {ms.max():.3f} ms")
     lines.append(f"  throughput {1e3 / np.mean(ms):.0f} stereo frames/s with the smoother")
+    two = get_scenario("two-bodies")
+    two_ms = _end_to_end_ms(Tracker(rig, two.bodies, config), list(render_frames(two, rig, seed=seed, frames=frames)))
+    lines.append(StageTiming(f"end to end, two bodies ({two.name})", two_ms).line())
+    tag_ms, tag_found = apriltag_ms(frames, seed)
+    lines.append(StageTiming("AprilTag 3 (tag36h11, quad_decimate 2, 1 thread)", tag_ms).line()
+                 + f"   tag found in {100 * tag_found:.0f}% of frames")
+    lines.append(f"  throughput against AprilTag 3 on the same core: {np.mean(tag_ms) / np.mean(ms):.1f}x")
+    lines += run_pipelined(rig, scenario.bodies, sim_frames, config)
     return lines
+
+
+def _end_to_end_ms(tracker: Tracker, frames: list) -> np.ndarray:
+    """Per-frame wall time of ``tracker.process``, after the first frames have warmed the caches."""
+    ms = 1e3 * np.array([_times(lambda f=f: tracker.process(f.left, f.right, f.t), 1)[0] for f in frames])
+    return ms[min(10, len(ms) // 5):]
+
+
+def apriltag_ms(frames: int, seed: int = 0) -> tuple[np.ndarray, float]:
+    """AprilTag 3 per 640x480 frame on this core, and the fraction of frames it found the tag in.
+
+    A 52 mm tag36h11 at 1 m, rendered by the simulator through the testbed's RGB
+    camera (f = 286 px: the tag is ~15 px wide, where quad_decimate 2 starts to miss it).
+    """
+    from mmtrack.eval.apriltag import AprilTagBaseline
+    from mmtrack.sim.render import RgbRenderer, TagPlate
+    from mmtrack.sim.testbed import rgb_camera
+
+    camera, _ = rgb_camera()
+    renderer = RgbRenderer(camera, (640, 480), TagPlate(tag_size=0.052), seed=seed)
+    baseline = AprilTagBaseline(camera, tag_size=0.052, quad_decimate=2.0, threads=1)
+
+    def pose_at(t: float) -> np.ndarray:  # the tag 1 m ahead, drifting slowly so that frames differ
+        T = np.eye(4)
+        T[:3, :3] = cv2.Rodrigues(np.array([0.2 * np.sin(t), 0.3 * np.cos(0.7 * t), 0.1 * t]))[0]
+        T[:3, 3] = [0.05 * np.sin(t), 0.03 * np.cos(t), 1.0]
+        return T
+
+    images = [cv2.cvtColor(renderer.render(pose_at, k / 30.0, k), cv2.COLOR_BGR2GRAY) for k in range(min(frames, 60))]
+    found = sum(1 for image in images if baseline.detect(image))
+    ms = 1e3 * np.array([_times(lambda image=image: baseline.detect(image), 1)[0] for image in images * 2])
+    return ms, found / len(images)
+
+
+def run_pipelined(rig, bodies, frames: list, config: TrackerConfig) -> list[str]:
+    """``Tracker.track`` one-threaded and pipelined on two cores: throughputs, and whether outputs agree bit for bit."""
+    try:
+        cores = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
+        available = len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        cores, available = None, os.cpu_count() or 1
+    cv2.setNumThreads(1)
+    from mmtrack.io.sources import StereoFrame
+
+    stream = [StereoFrame(k, f.t, f.left, f.right) for k, f in enumerate(frames)]
+    results, rates = {}, {}
+    for pipelined in (False, True):
+        best = np.inf
+        for _ in range(3):  # the best of three: other processes only ever slow a run down
+            tracker = Tracker(rig, bodies, config)
+            start = time.perf_counter()
+            out = [(index, [(e.body, e.t, e.position.tobytes(), e.quaternion.tobytes(), e.covariance.tobytes(), e.valid)
+                            for e in estimates]) for index, estimates in tracker.track(stream, pipelined=pipelined)]
+            best = min(best, time.perf_counter() - start)
+        results[pipelined], rates[pipelined] = out, len(stream) / best
+    if cores is not None:
+        os.sched_setaffinity(0, set(cores))
+    same = results[False] == results[True]
+    return [f"  Tracker.track one thread: {rates[False]:.0f} frames/s; pipelined (detection in a second thread, "
+            f"{available} cores): {rates[True]:.0f} frames/s; outputs {'identical bit for bit' if same else 'DIFFER'}"]
 
 
 def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,

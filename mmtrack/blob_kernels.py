@@ -61,7 +61,7 @@ MAX_ITERATIONS = 12
 CONVERGED_PX = 2e-3
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _find(parent: np.ndarray, i: int) -> int:
     root = i
     while parent[root] != root:
@@ -73,7 +73,7 @@ def _find(parent: np.ndarray, i: int) -> int:
     return root
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def label_foreground(points: np.ndarray) -> tuple[np.ndarray, int]:
     """Component label (0..n_components-1) of each of (n, 2) int (x, y) foreground pixels in raster order."""
     n = points.shape[0]
@@ -110,7 +110,7 @@ def label_foreground(points: np.ndarray) -> tuple[np.ndarray, int]:
     return labels, count
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def component_moments(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, count: int,
                       background: float) -> np.ndarray:
     """Per component: area, flux, peak, mean x, mean y, mu20, mu02, mu11, x0, y0, x1, y1, first pixel, spread.
@@ -163,7 +163,7 @@ def component_moments(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, 
     return out
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _erf(x: float, exp_minus_x2: float) -> float:
     """erf from the exp(-x^2) the template computes anyway (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7)."""
     t = 1.0 / (1.0 + 0.3275911 * abs(x))
@@ -172,7 +172,7 @@ def _erf(x: float, exp_minus_x2: float) -> float:
     return value if x >= 0 else -value
 
 
-@numba.njit(cache=True, fastmath=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
               var_bg: float, kappa: float, sweeps: int, J: np.ndarray, r: np.ndarray, w: np.ndarray,
               signal: np.ndarray) -> None:
@@ -232,7 +232,7 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
         r[n] = values[n] - model
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                  var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray, J: np.ndarray,
                  r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> float:
@@ -252,7 +252,7 @@ def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarr
     return np.sum(w * r * r) + prior
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _clamp(p: np.ndarray) -> None:
     p[6] = max(p[6], 0.05)
     p[7] = min(max(p[7], S_BOUNDS[0]), S_BOUNDS[1])
@@ -262,7 +262,7 @@ def _clamp(p: np.ndarray) -> None:
         p[9] *= E_BOUND / norm
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int, x1: int, y1: int,
                    saturation: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Coordinates and grey levels of a window's usable pixels: not saturated, not of or next to another blob."""
@@ -298,7 +298,7 @@ def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int
     return xs, ys, values
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _inverse(H: np.ndarray) -> np.ndarray:
     """H^-1; a window with too few usable pixels (saturated, crowded, no light) leaves parameters undetermined,
     which a ridge of 1e-9 of the largest information then pins to their priors."""
@@ -312,12 +312,12 @@ def _inverse(H: np.ndarray) -> np.ndarray:
         return np.linalg.pinv(ridged)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     return _inverse(A) @ b
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _start(p: np.ndarray, moment: np.ndarray, background: float, s0: float, swept: bool) -> None:
     """Fill p with a first guess from a component's moments: a disc on an elliptical metric, or a swept disc."""
     mu20, mu02, mu11 = moment[5], moment[6], moment[7]
@@ -347,7 +347,7 @@ def _start(p: np.ndarray, moment: np.ndarray, background: float, s0: float, swep
     p[3] = background
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                          var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray,
                          J: np.ndarray, r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> tuple[float, float]:
@@ -388,7 +388,7 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
     return cost, converged
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _centroid(p: np.ndarray, grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int, x1: int, y1: int,
               xc: float, yc: float, var_bg: float, kappa: float, stats: np.ndarray) -> None:
     """Centre of the light above the fitted background plane, over the blob's own (above-threshold) pixels.
@@ -424,7 +424,7 @@ def _centroid(p: np.ndarray, grey: np.ndarray, owner: np.ndarray, k: int, x0: in
     stats[0], stats[1], stats[2] = vu / total**2, vv / total**2, cuv / total**2
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _has_saturated(grey: np.ndarray, x0: int, y0: int, x1: int, y1: int, saturation: float) -> bool:
     for j in range(y0, y1 + 1):
         for i in range(x0, x1 + 1):
@@ -433,7 +433,7 @@ def _has_saturated(grey: np.ndarray, x0: int, y0: int, x1: int, y1: int, saturat
     return False
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments: np.ndarray,
               chosen: np.ndarray, background: float, var_bg: float, kappa: float, s0: float,
               margin: int, saturation: float, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

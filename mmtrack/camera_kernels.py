@@ -58,7 +58,7 @@ def _distort(D, x, y):
     return xd, yd, j00, j01, j01, j11
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def project(K, D, points):
     """(N, 3) camera-frame points → (N, 2) distorted pixels."""
     n = points.shape[0]
@@ -71,7 +71,7 @@ def project(K, D, points):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def normalize(K, D, uv):
     """(N, 2) distorted pixels → (N, 2) normalised coordinates, to 1e-9 px of reprojection where the lens allows."""
     n = uv.shape[0]
@@ -122,7 +122,7 @@ def normalize(K, D, uv):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def outline_centroids(K, D, middles, e1, e2, rings, count):
     """(N, 2) area centroids of the distorted images of N circles ``middle + ring (cos p e1 + sin p e2)``.
 
@@ -159,7 +159,7 @@ def outline_centroids(K, D, middles, e1, e2, rings, count):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def project_pose(K, D, R_camera, T_camera, rotated, t):
     """Pixels of body points at a pose in one camera, and their Jacobian in the pose.
 
@@ -202,7 +202,7 @@ def project_pose(K, D, R_camera, T_camera, rotated, t):
     return uv, J
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def rectify(K, D, M, uv):
     """Distorted pixels → rectified pixels, ``M = P_rect[:, :3] R_rect`` applied to the undistorted ray."""
     xy = normalize(K, D, uv)
@@ -215,7 +215,7 @@ def rectify(K, D, M, uv):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def unrectify(K, D, M_inverse, uv_rect):
     """Rectified pixels → distorted pixels: the ray ``M^-1 (u, v, 1)`` through the lens."""
     rays = np.empty((uv_rect.shape[0], 3))
@@ -225,7 +225,7 @@ def unrectify(K, D, M_inverse, uv_rect):
     return project(K, D, rays)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
     """(N, 2) image centroids of discs (``normals``) or spheres (``sphere``) of ``radius`` at camera-frame centres.
 
@@ -261,7 +261,7 @@ def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
     return outline_centroids(K, D, middles, e1, e2, rings, count)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
                      sigma_right):
     """Sigma-whitened residuals (measured - predicted) of a body's detections in both cameras, and their Jacobian.

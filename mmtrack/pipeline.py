@@ -81,7 +81,11 @@ class FramePipeline:
 
     def process(self, left: np.ndarray, right: np.ndarray, t: float = 0.0) -> FrameMeasurement:
         """Every stage on one frame, every body identified afresh."""
-        blobs_left, blobs_right, matches, points = self.markers(left, right)
+        return self.process_detected(*self.detect(left, right), t)
+
+    def process_detected(self, blobs_left: Blobs, blobs_right: Blobs, t: float = 0.0) -> FrameMeasurement:
+        """:meth:`process` after detection."""
+        matches, points = self.stereo(blobs_left, blobs_right)
         identification = self.identifier.identify(blobs_left, blobs_right, points, self.row_offset)
         return FrameMeasurement(t, blobs_left, blobs_right, matches, points, identification,
                                 list(identification.accepted))

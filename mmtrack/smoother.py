@@ -96,6 +96,9 @@ class BodyWindow:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(_RELINEARIZE)
         params.relinearizeSkip = 1
+        # GTSAM's fixed-lag smoother marginalises old factors but, by default, never reuses their slots: the graph
+        # and every update's cost grow with the stream (1.5 -> 6.5 ms an update over 40k frames). Reusing them
+        # keeps both flat for hours.
         params.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(settings.lag, params)
         self.k, self.t, self.t_seen = 0, t, t

@@ -13,7 +13,9 @@ and feeds its sliding-window factor graph (:mod:`mmtrack.smoother`)::
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,6 +23,7 @@ import numpy as np
 
 from mmtrack.bodies import BodyModel, load_bodies
 from mmtrack.config import TrackerConfig, load_config
+from mmtrack.detect import Blobs
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.io.sources import StereoFrame
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
@@ -58,14 +61,40 @@ class Tracker:
         estimates that became final are in :attr:`smoothed` when asked for
         (``smoother.smoothed``, ``smoother.estimate: smoothed`` or :meth:`keep_smoothed`).
         """
+        return self.process_detected(*self.pipeline.detect(left_image, right_image), t)
+
+    def process_detected(self, blobs_left: Blobs, blobs_right: Blobs, t: float) -> list[PoseEstimate]:
+        """:meth:`process` on a frame whose blobs were detected already (pipelined mode)."""
         if self.tracks is None:
-            measurement = self.pipeline.process(left_image, right_image, t)
+            measurement = self.pipeline.process_detected(blobs_left, blobs_right, t)
             self.last_measurement = measurement
             self.smoothed = []
             return [estimate_from_pose(o.body.name, t, o.fit.R, o.fit.t, o.fit.covariance, True, o.marker_index,
                                        "frame") for o in measurement.bodies if o.fit is not None]
-        filtered, self.smoothed, self.last_measurement = self.tracks.update(left_image, right_image, t)
+        filtered, self.smoothed, self.last_measurement = self.tracks.update_detected(blobs_left, blobs_right, t)
         return filtered
+
+    #: frames detected ahead of the one being tracked in pipelined mode
+    PIPELINE_DEPTH = 2
+
+    def _detected_ahead(self, frames: Iterable[StereoFrame]) -> Iterator[tuple[StereoFrame, tuple[Blobs, Blobs]]]:
+        """Frames with their detections, detected in a worker thread up to ``PIPELINE_DEPTH`` frames ahead.
+
+        Detection keeps no tracking state (only each camera's own noise
+        estimate, updated in frame order by the one worker), and OpenCV and the
+        compiled kernels release the GIL, so it overlaps the tracking of the
+        previous frame. Frames are read here, in the caller's thread.
+        """
+        pending: deque[tuple[StereoFrame, Future]] = deque()
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mmtrack-detect") as worker:
+            for frame in frames:
+                pending.append((frame, worker.submit(self.pipeline.detect, frame.left, frame.right)))
+                if len(pending) > self.PIPELINE_DEPTH:
+                    ready, detection = pending.popleft()
+                    yield ready, detection.result()
+            while pending:
+                ready, detection = pending.popleft()
+                yield ready, detection.result()
 
     def keep_smoothed(self) -> None:
         """Keep the lag-delayed smoothed estimates from now on (``smoother.smoothed: true``)."""
@@ -79,21 +108,25 @@ class Tracker:
         """At the end of a stream: the smoothed estimates still inside the lag window."""
         return self.tracks.finish() if self.tracks is not None else []
 
-    def track(self, frames: Iterable[StereoFrame],
-              estimate: str | None = None) -> Iterator[tuple[int, list[PoseEstimate]]]:
+    def track(self, frames: Iterable[StereoFrame], estimate: str | None = None,
+              pipelined: bool | None = None) -> Iterator[tuple[int, list[PoseEstimate]]]:
         """Yield ``(frame index, estimates)`` for a stereo source.
 
         ``estimate`` is ``"filtered"`` (the latest estimate per frame) or
         ``"smoothed"`` (lag-delayed, each frame's estimate once the window has
-        moved past it; the last ones when the stream ends).
+        moved past it; the last ones when the stream ends). ``pipelined``
+        (default ``tracking.pipelined``) detects the next frames in a second
+        thread while this one is tracked: the same estimates, in the same order.
         """
         estimate = estimate or self.config.smoother.estimate
         if estimate == "smoothed":
             self.keep_smoothed()
+        pipelined = self.config.tracking.pipelined if pipelined is None else pipelined
         index = -1
-        for frame in frames:
+        for frame, (blobs_left, blobs_right) in (self._detected_ahead(frames) if pipelined else
+                                                 ((f, self.pipeline.detect(f.left, f.right)) for f in frames)):
             index = frame.index
-            filtered = self.process(frame.left, frame.right, frame.t)
+            filtered = self.process_detected(blobs_left, blobs_right, frame.t)
             if estimate == "smoothed" and self.tracks is not None:
                 yield index, self.smoothed
             else:

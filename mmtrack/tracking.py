@@ -32,6 +32,7 @@ from scipy.stats import chi2
 from mmtrack.associate import associate, associated_observation
 from mmtrack.bodies import BodyModel
 from mmtrack.config import TrackerConfig
+from mmtrack.detect import Blobs
 from mmtrack.estimate import PoseEstimate
 from mmtrack.factors import MeasurementFactors
 from mmtrack.identify import Identification
@@ -84,6 +85,11 @@ class TrackManager:
     def update(self, left: np.ndarray, right: np.ndarray, t: float) -> tuple[list[PoseEstimate],
                                                                               list[PoseEstimate], FrameMeasurement]:
         """One stereo frame: (filtered estimates, smoothed estimates that became final, what was measured)."""
+        return self.update_detected(*self.pipeline.detect(left, right), t)
+
+    def update_detected(self, blobs_left: Blobs, blobs_right: Blobs,
+                        t: float) -> tuple[list[PoseEstimate], list[PoseEstimate], FrameMeasurement]:
+        """:meth:`update` on a frame already detected (detection keeps no tracking state, so it may run ahead)."""
         tracking = self.config.tracking
         smoothed: list[PoseEstimate] = []
         gap = 0.0 if self.last_frame_t is None else t - self.last_frame_t
@@ -93,7 +99,6 @@ class TrackManager:
             if gap > tracking.max_frame_gap or t - window.t_seen > tracking.coast_time:
                 # frames lost for longer than the motion model bridges, or unseen too long: the body may be anywhere
                 smoothed += self._drop(name)
-        blobs_left, blobs_right = self.pipeline.detect(left, right)
         free_left, free_right = np.ones(len(blobs_left), bool), np.ones(len(blobs_right), bool)
         followed: dict[str, Followed] = {}
         for name, window in self.windows.items():

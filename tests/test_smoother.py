@@ -211,3 +211,70 @@ def test_covariance_conversion_matches_sampled_perturbations() -> None:
     scale = np.sqrt(np.outer(np.diag(predicted), np.diag(predicted)))
     # a sample covariance entry scatters by about scale * sqrt(2 / N): allow five of those
     assert np.all(np.abs(sampled - predicted) / scale < 5 * np.sqrt(2 / len(samples)))
+
+
+def test_pipelined_tracking_gives_the_same_estimates_bit_for_bit() -> None:
+    """Detection run ahead in a second thread keeps no tracking state: outputs and their order are unchanged."""
+    from mmtrack.io.sources import StereoFrame
+
+    scenario = get_scenario("two-bodies")
+    frames = [StereoFrame(f.index, f.t, f.left, f.right) for f in render_frames(scenario, RIG, seed=2, frames=40)]
+
+    def outputs(pipelined: bool) -> list:
+        tracker = Tracker(RIG, scenario.bodies, TrackerConfig())
+        return [(index, [(e.body, e.t, e.valid, e.position.tobytes(), e.quaternion.tobytes(), e.covariance.tobytes())
+                         for e in estimates]) for index, estimates in tracker.track(frames, pipelined=pipelined)]
+
+    serial = outputs(False)
+    assert sum(len(estimates) for _, estimates in serial) >= 70  # both bodies tracked through most frames
+    assert outputs(True) == serial
+
+
+def test_smoothed_estimates_only_when_asked_for() -> None:
+    scenario = get_scenario("demo")
+    frames = list(render_frames(scenario, RIG, seed=3, frames=20))
+    plain = Tracker(RIG, scenario.bodies, TrackerConfig())
+    for frame in frames:
+        plain.process(frame.left, frame.right, frame.t)
+        assert plain.smoothed == []
+    assert plain.finish() == []
+    _, smoothed = run(scenario, frames, TrackerConfig())  # run() asks for them
+    assert len(smoothed) == len(frames)
+    assert all(e.kind == "smoothed" and np.all(np.isfinite(e.covariance)) for e in smoothed.values())
+
+
+def test_the_window_holds_a_bounded_graph_over_a_long_stream() -> None:
+    """iSAM2 reuses the slots of marginalised factors: the graph, and so the cost a frame, stays flat.
+
+    Without slot reuse GTSAM's fixed-lag smoother keeps every factor slot it
+    ever filled, and an update grew from 1.5 to 6.5 ms over 40k frames.
+    """
+    from mmtrack.factors import MeasurementFactors
+    from mmtrack.observation import MarkerCorrections, observe
+    from mmtrack.pose import PoseFit
+    from mmtrack.smoother import BodyWindow
+
+    scenario = get_scenario("demo")
+    body, settings = scenario.bodies[0], TrackerConfig().smoother
+    markers = len(body.markers)
+    rng = np.random.default_rng(1)
+
+    def observation(k: int):
+        R, t = np.eye(3), np.array([0.02 * np.sin(k / 50), 0.0, 1.3])
+        uv_left, uv_right = RIG.project(body.markers @ R.T + t)
+        blobs = [Blobs(uv + rng.normal(0, 0.02, uv.shape), *(np.full(markers, v) for v in (3.0, 20.0, 100.0, 1.0,
+                                                                                               0.02)), 10.0, 2.0)
+                 for uv in (uv_left, uv_right)]
+        zero = np.zeros((markers, 2))
+        index = np.arange(markers)
+        return observe(RIG, body, index, *blobs, index, index, MarkerCorrections(zero, zero, np.zeros(markers)),
+                       settings.pixel_sigma, "predicted", PoseFit(R, t, 1e-6 * np.eye(6), 0.0, 2 * markers - 6, 0.02))
+
+    fps = 60.0
+    window = BodyWindow(body, MeasurementFactors(RIG, settings), settings, observation(0), 0.0)
+    sizes = []
+    for k in range(1, 1500):
+        window.add(observation(k), k / fps)
+        if k % 250 == 0:
+            sizes.append(window.smoother.getFactors().size())
+    assert max(sizes) == min(sizes), sizes
