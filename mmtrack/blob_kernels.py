@@ -536,3 +536,38 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
     for i in range(points.shape[0]):
         owner[points[i, 1], points[i, 0]] = -1
     return params, stats
+
+
+@numba.njit(cache=True, nogil=True)
+def _histogram_quantile(counts: np.ndarray, first_edge: float, level: float) -> float:
+    """Quantile of integer data from its histogram, each value spread evenly over its unit bin."""
+    total = 0.0
+    for c in counts:
+        total += c
+    target = level * total
+    cumulative = 0.0
+    for i in range(len(counts)):
+        if counts[i] > 0 and cumulative + counts[i] >= target:
+            return first_edge + i + (target - cumulative) / counts[i]
+        cumulative += counts[i]
+    return first_edge + len(counts)
+
+
+@numba.njit(cache=True, nogil=True)
+def sample_statistics(grey: np.ndarray, stride: int) -> tuple[float, float, float, float, float]:
+    """On a sparse grid of pixels and their right neighbours: (q75, q90 of the levels, q25, q75 of the
+    neighbour differences, fraction of black pixels) — what ``detect.background_and_noise`` reads the
+    background and the noise from, in one pass instead of a dozen array calls."""
+    levels = np.zeros(256)
+    differences = np.zeros(511)
+    rows, columns = grey.shape
+    n = 0
+    for v in range(0, rows, stride):
+        for u in range(0, columns - 1, stride):
+            value = grey[v, u]
+            levels[value] += 1.0
+            differences[int(value) - int(grey[v, u + 1]) + 255] += 1.0
+            n += 1
+    return (_histogram_quantile(levels, -0.5, 0.75), _histogram_quantile(levels, -0.5, 0.90),
+            _histogram_quantile(differences, -255.5, 0.25), _histogram_quantile(differences, -255.5, 0.75),
+            levels[0] / max(n, 1))

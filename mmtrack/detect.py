@@ -134,14 +134,6 @@ def to_grey(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
 _UPPER_QUANTILE_SPAN = 0.6071
 _Z75 = 0.6745
 _IQR_TO_SIGMA = 1.349
-_LEVEL_EDGES = np.arange(257) - 0.5
-_DIFFERENCE_EDGES = np.arange(512) - 255.5
-
-
-def _quantiles(counts: np.ndarray, edges: np.ndarray, levels: list[float]) -> np.ndarray:
-    """Quantiles of integer data from its histogram, each value spread over its unit bin."""
-    cumulative = np.concatenate([[0.0], np.cumsum(counts, dtype=np.float64)])
-    return np.interp(levels, cumulative / cumulative[-1], edges)
 
 
 def background_and_noise(grey: np.ndarray) -> tuple[float, float]:
@@ -157,16 +149,11 @@ def background_and_noise(grey: np.ndarray) -> tuple[float, float]:
     that they are not rounded to whole grey levels (25 % off at sigma ~2). The
     noise is the background's, quantisation included; never below half a grey level.
     """
-    sample = grey[::_SAMPLE_STRIDE, : grey.shape[1] - 1 : _SAMPLE_STRIDE]
-    neighbour = grey[::_SAMPLE_STRIDE, 1::_SAMPLE_STRIDE][:, : sample.shape[1]]
-    counts = np.bincount(sample.ravel(), minlength=256)
-    q75, q90 = _quantiles(counts, _LEVEL_EDGES, [0.75, 0.90])
-    if counts[0] > 0.1 * sample.size:
+    q75, q90, difference_q25, difference_q75, black = blob_kernels.sample_statistics(grey, _SAMPLE_STRIDE)
+    if black > 0.1:
         noise = float(q90 - q75) / _UPPER_QUANTILE_SPAN
     else:
-        difference = sample.astype(np.int16).ravel() - neighbour.astype(np.int16).ravel()
-        q25, q75_d = _quantiles(np.bincount(difference + 255, minlength=511), _DIFFERENCE_EDGES, [0.25, 0.75])
-        noise = float(q75_d - q25) / _IQR_TO_SIGMA / np.sqrt(2.0)
+        noise = float(difference_q75 - difference_q25) / _IQR_TO_SIGMA / np.sqrt(2.0)
     noise = max(noise, 0.5)
     return float(q75) - _Z75 * noise, noise
 
