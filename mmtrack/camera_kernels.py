@@ -297,3 +297,84 @@ def stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t
                     jacobian[row, c] = J[i, a, c] * weight
                 row += 1
     return residuals, jacobian
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _rodrigues(w0, w1, w2):
+    """exp([w]x): the rotation by |w| about w."""
+    angle = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    out = np.eye(3)
+    if angle < 1e-12:
+        out[0, 1], out[0, 2], out[1, 0], out[1, 2], out[2, 0], out[2, 1] = -w2, w1, w2, -w0, -w1, w0
+        return out
+    k0, k1, k2 = w0 / angle, w1 / angle, w2 / angle
+    s, c = np.sin(angle), np.cos(angle)
+    v = 1.0 - c
+    out[0, 0], out[0, 1], out[0, 2] = c + k0 * k0 * v, k0 * k1 * v - k2 * s, k0 * k2 * v + k1 * s
+    out[1, 0], out[1, 1], out[1, 2] = k1 * k0 * v + k2 * s, c + k1 * k1 * v, k1 * k2 * v - k0 * s
+    out[2, 0], out[2, 1], out[2, 2] = k2 * k0 * v - k1 * s, k2 * k1 * v + k0 * s, c + k2 * k2 * v
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
+                 sigma_right, iterations, cauchy_width):
+    """Gauss–Newton on the whitened stereo reprojection error from (R, t), left perturbation.
+
+    With ``cauchy_width > 0`` it is iteratively reweighted: each detection's two
+    rows weighted by Cauchy's ``1 / (1 + |e|^2 / c^2)`` at the current pose, so
+    that a wrong detection loses its pull (the smoother's kernel, per detection).
+
+    ``t <- t + dt``, ``R <- exp([dtheta]x) R``; stops once a step is below a
+    micrometre / microradian or chi2 changes by less than a thousandth (these
+    small-residual problems converge ~30x a step). Returns the pose, the
+    covariance ``(J^T J)^-1`` there (a pseudo-inverse where J is rank-deficient),
+    chi2 and the RMS residual in pixels.
+    """
+    R = R.copy()
+    t = t.copy()
+    r, J = stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
+                            sigma_left, sigma_right)
+    cost = np.dot(r, r)
+    for _ in range(iterations):
+        if cauchy_width > 0.0:
+            weighted_r, weighted_J = r.copy(), J.copy()
+            for row in range(0, len(r), 2):
+                root = 1.0 / np.sqrt(1.0 + (r[row] ** 2 + r[row + 1] ** 2) / cauchy_width**2)
+                weighted_r[row:row + 2] *= root
+                weighted_J[row:row + 2] *= root
+            H = weighted_J.T @ weighted_J
+            g = weighted_J.T @ weighted_r
+        else:
+            H = J.T @ J
+            g = J.T @ r
+        # a (nearly) rank-deficient system — too few detections — takes no step: the caller sees it in the
+        # covariance. det(H) / prod(diag H) is 1 for orthogonal columns and 0 for dependent ones, at any scale.
+        scale = 1.0
+        for i in range(6):
+            scale *= max(H[i, i], 1e-300)
+        if np.linalg.det(H) / scale < 1e-14:
+            break
+        step = np.linalg.solve(H, g)
+        t = t + step[:3]
+        R = _rodrigues(step[3], step[4], step[5]) @ R
+        r, J = stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
+                                sigma_left, sigma_right)
+        previous, cost = cost, np.dot(r, r)
+        if np.abs(step).max() < 1e-6 or abs(previous - cost) < 1e-3:
+            break
+    H = J.T @ J
+    scale = 1.0
+    for i in range(6):
+        scale *= max(H[i, i], 1e-300)
+    covariance = np.linalg.inv(H) if np.linalg.det(H) / scale > 1e-12 else np.linalg.pinv(H)
+    covariance = 0.5 * (covariance + covariance.T)
+    squared_px = 0.0  # residuals are whitened: put the sigmas back for the pixel RMS
+    row = 0
+    for side in range(2):
+        uv, sigma = (uv_left, sigma_left) if side == 0 else (uv_right, sigma_right)
+        for i in range(uv.shape[0]):
+            if np.isfinite(uv[i, 0]):
+                squared_px += (r[row] ** 2 + r[row + 1] ** 2) * sigma[i] ** 2
+                row += 2
+    return R, t, covariance, np.dot(r, r), len(r), np.sqrt(squared_px / max(len(r), 1))

@@ -24,6 +24,7 @@ import numpy as np
 
 from mmtrack.config import SmootherConfig
 from mmtrack.observation import BodyObservation
+from mmtrack.pose import StereoObservations
 from mmtrack.rig import StereoRig
 
 _ESTIMATORS = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
@@ -55,10 +56,13 @@ class MeasurementFactors:
         return gtsam.noiseModel.Robust.Create(_ESTIMATORS[kernel].Create(self.settings.kernel_width), base)
 
     def add(self, graph: gtsam.NonlinearFactorGraph, observation: BodyObservation, pose_key: int,
-            landmark_key) -> None:
-        """Add the factors of one frame's observation on ``pose_key`` and ``landmark_key(marker)``."""
+            landmark_key, centres: StereoObservations | None = None) -> None:
+        """Add the factors of one frame's observation on ``pose_key`` and ``landmark_key(marker)``.
+
+        ``centres``: ``observation.centres(rig)``, when the caller has them already.
+        """
         rig = self.rig
-        centres = observation.centres(rig)
+        centres = observation.centres(rig) if centres is None else centres
         seen_left, seen_right = observation.seen_left, observation.seen_right
         stereo = seen_left & seen_right
         rect_left = np.full_like(centres.uv_left, np.nan)

@@ -170,8 +170,20 @@ def _exp(rotvec: np.ndarray) -> np.ndarray:
 
 
 def gauss_newton(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.ndarray,
-                 iterations: int = MAX_ITERATIONS) -> PoseFit:
-    """Minimise the weighted stereo reprojection error from (R, t)."""
+                 iterations: int = MAX_ITERATIONS, cauchy_width: float = 0.0) -> PoseFit:
+    """Minimise the weighted stereo reprojection error from (R, t).
+
+    ``cauchy_width > 0``: iteratively reweighted by Cauchy's kernel per
+    detection (compiled path only; the covariance is then the unweighted one).
+    """
+    if rig.left.kernel_coefficients is not None and rig.right.kernel_coefficients is not None:
+        R, t, covariance, chi2, rows, rms = camera_kernels.gauss_newton(
+            rig.left.kernel_intrinsics, rig.left.kernel_coefficients, rig.right.kernel_intrinsics,
+            rig.right.kernel_coefficients, rig.kernel_rotation, rig.kernel_translation,
+            np.ascontiguousarray(obs.model, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
+            np.array(t, dtype=np.float64), obs.uv_left, obs.uv_right, obs.sigma_left, obs.sigma_right, iterations,
+            float(cauchy_width))
+        return PoseFit(R, t, covariance, float(chi2), int(rows) - 6, float(rms))
     R, t = R.copy(), t.copy()
     r, J = residuals_and_jacobian(rig, obs, R, t)
     cost = float(r @ r)
@@ -189,6 +201,11 @@ def gauss_newton(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.n
         # a step moves the markers by a micrometre, or no longer changes chi2 by a thousandth
         if np.abs(step).max() < 1e-6 or abs(previous - cost) < 1e-3:
             break
+    return _fit(obs, R, t, r, J)
+
+
+def _fit(obs: StereoObservations, R: np.ndarray, t: np.ndarray, r: np.ndarray, J: np.ndarray) -> PoseFit:
+    """The fit at (R, t) from its whitened residuals and Jacobian: covariance ``(J^T J)^-1``, chi2, pixel RMS."""
     H = J.T @ J
     covariance = np.linalg.pinv(H)
     # residuals are sigma-normalised; report the pixel RMS with the sigmas put back

@@ -39,6 +39,7 @@ from mmtrack.config import SmootherConfig
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.factors import MeasurementFactors
 from mmtrack.observation import BodyObservation
+from mmtrack.pose import StereoObservations, gauss_newton, residuals_and_jacobian
 
 #: prior on the first velocity of a track: the body may already be moving
 _FIRST_VELOCITY_SIGMA = np.array([2.0, 2.0, 2.0, 3.0, 3.0, 3.0])  # rad/s, m/s
@@ -46,6 +47,8 @@ _FIRST_VELOCITY_SIGMA = np.array([2.0, 2.0, 2.0, 3.0, 3.0, 3.0])  # rad/s, m/s
 _RELINEARIZE = 1e-4
 #: whitened residual at the prediction below which one iSAM2 step is converged
 _ONE_STEP_RESIDUAL = 3.0
+#: iterations of a frame's robust fit, the start of a frame the prediction misses
+_START_ITERATIONS = 5
 #: frames between refreshes of the velocity's marginal covariance
 _VELOCITY_COVARIANCE_EVERY = 5
 
@@ -149,29 +152,50 @@ class BodyWindow:
         smoothed = self._smoothed(leaving)
         k = self.k + 1
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        # Start from the constant-velocity prediction, not the per-frame fit: a wrong marker that
-        # pulled the fit would start with a small residual and keep its full weight, while from the
-        # prediction its residual is large and the robust kernel down-weights it from the first step.
         predicted, _ = self.predict_gtsam(t)
-        values.insert(X(k), predicted)
+        centres = observation.centres(self.factors.rig)
+        start = predicted
+        if residual_at_prediction > _ONE_STEP_RESIDUAL:
+            start, residual_at_prediction = self._robust_start(predicted, centres)
+        values.insert(X(k), start)
         values.insert(V(k), self.velocity)
         graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), self.t),
                                               gtsam.StateData(X(k), V(k), t), self.q))
-        self.factors.add(graph, observation, X(k), L)
+        self.factors.add(graph, observation, X(k), L, centres)
         stamps = {X(k): t, V(k): t}
         stamps.update({L(i): t for i in range(len(self.body))})
         self.smoother.update(graph, values, stamps)
-        # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started (the
-        # prediction). When the prediction misses the detections by more than their noise, the robust
-        # weights evaluated there under-count the frame's information and the pose is a step short of
-        # the optimum: a second, empty update relinearises at the new estimate. Within a sigma the
-        # problem is linear to well below the noise and the weights are those of the optimum.
+        # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started. Where even the
+        # robust start misses the detections by more than their noise (an outlier, too few detections to fit),
+        # the robust weights evaluated there under-count the frame's information and the pose is a step short
+        # of the optimum: a second, empty update relinearises at the new estimate.
         if residual_at_prediction > _ONE_STEP_RESIDUAL:
             self.smoother.update()
         self.k, self.t, self.t_seen = k, t, t
         self.window.append((k, t, observation.marker_index))
         self._read_back()
         return smoothed
+
+    def _robust_start(self, predicted: gtsam.Pose3, centres: StereoObservations) -> tuple[gtsam.Pose3, float]:
+        """Where a frame that the prediction misses should start: its own robust fit from the prediction.
+
+        The prediction is a few pixel sigmas off whenever the body accelerates,
+        and the detections (sigmas of hundredths of a pixel) outweigh it, so the
+        window's optimum lies near the frame's own fit. Starting there, iSAM2's
+        one step lands on it, with the robust weights of the optimum — where a
+        start at the prediction needs a second update. The fit is reweighted
+        with Cauchy's kernel so that a wrong detection cannot pull the start
+        (its residual stays large, and the caller relinearises as before).
+        Returns the start and the largest whitened residual there.
+        """
+        rig = self.factors.rig
+        T = predicted.inverse()  # T_left_body
+        width = 0.0 if self.settings.robust_kernel == "none" else self.settings.kernel_width
+        fit = gauss_newton(rig, centres, T.rotation().matrix(), T.translation(), _START_ITERATIONS, width)
+        residuals, _ = residuals_and_jacobian(rig, centres, fit.R, fit.t)
+        T_left_body = np.eye(4)
+        T_left_body[:3, :3], T_left_body[:3, 3] = fit.R, fit.t
+        return gtsam.Pose3(T_left_body).inverse(), float(np.abs(residuals).max())
 
     def _smoothed(self, frames: list) -> list[PoseEstimate]:
         if not self.settings.wants_smoothed:

@@ -110,3 +110,37 @@ def test_models_the_kernels_lack_stay_with_opencv() -> None:
     points = points_in_view(camera, np.random.default_rng(5), 10)
     expected = cv2.projectPoints(points, np.zeros(3), np.zeros(3), camera.K, camera.D)[0].reshape(-1, 2)
     np.testing.assert_allclose(camera.project(points), expected, atol=1e-9)
+
+
+def without_kernels(rig: StereoRig) -> StereoRig:
+    """The same rig on OpenCV's and numpy's code paths (the kernels' cached coefficients hidden)."""
+    plain = StereoRig(rig.image_size, Camera(rig.left.K, rig.left.D), Camera(rig.right.K, rig.right.D), rig.R, rig.T)
+    for camera in (plain.left, plain.right):
+        camera.__dict__["kernel_coefficients"] = None
+    return plain
+
+
+def test_compiled_gauss_newton_agrees_with_numpy() -> None:
+    from mmtrack.pose import gauss_newton
+
+    rng = np.random.default_rng(6)
+    for trial in range(20):
+        rig = StereoRig((640, 480), random_camera(rng, 5), random_camera(rng, 8),
+                        cv2.Rodrigues(rng.normal(0, 0.02, 3))[0], np.array([-rng.uniform(0.05, 0.15), 0.0, 0.0]))
+        model = rng.normal(0, 0.05, (5, 3))
+        R, t = cv2.Rodrigues(rng.normal(0, 0.5, 3))[0], np.array([0.0, 0.0, rng.uniform(0.5, 3.0)])
+        uv_left, uv_right = rig.project(model @ R.T + t)
+        sigma = rng.uniform(0.01, 0.1, 5)
+        uv_left, uv_right = uv_left + rng.normal(0, 1, uv_left.shape) * sigma[:, None], uv_right + 0.05
+        if trial % 3 == 0:
+            uv_right[2] = np.nan
+        obs = StereoObservations(model, uv_left, uv_right, sigma, np.full(5, 0.05))
+        R0, t0 = cv2.Rodrigues(rng.normal(0, 0.03, 3))[0] @ R, t + rng.normal(0, 0.01, 3)
+        compiled, reference = gauss_newton(rig, obs, R0, t0), gauss_newton(without_kernels(rig), obs, R0, t0)
+        np.testing.assert_allclose(compiled.R, reference.R, atol=1e-9)
+        np.testing.assert_allclose(compiled.t, reference.t, atol=1e-9)
+        np.testing.assert_allclose(compiled.covariance, reference.covariance, rtol=1e-6,
+                                   atol=1e-9 * np.abs(reference.covariance).max())
+        assert compiled.dof == reference.dof
+        np.testing.assert_allclose([compiled.chi2, compiled.reprojection_rms],
+                                   [reference.chi2, reference.reprojection_rms], rtol=1e-6)
