@@ -12,8 +12,9 @@ it is needed:
   finds it elsewhere the body really moved (a jump, a wrong track): **restart**
   there at once, so nothing is smoothed across the jump; else **coast** on the
   prediction (``valid = False``) until ``coast_time``, then drop the track;
-* every ``check_every`` frames a followed body is identified anyway, and a
-  track whose detections identification assigns otherwise is restarted.
+* every ``check_every`` frames a followed body is identified anyway (one body
+  a frame, the most overdue first), and a track whose detections
+  identification assigns otherwise is restarted.
 
 The gate is the innovation's Mahalanobis distance with every detection's
 noise and the prediction's covariance, at ``gate_probability``: a correct frame
@@ -107,8 +108,11 @@ class TrackManager:
             if followed[name].passed and observation is not None:
                 free_left[observation.blob_left[observation.seen_left]] = False
                 free_right[observation.blob_right[observation.seen_right]] = False
-        checking = {name for name in followed if tracking.check_every and followed[name].passed
-                    and self.since_check.get(name, 0) >= tracking.check_every}
+        due = [name for name in followed if tracking.check_every and followed[name].passed
+               and self.since_check.get(name, 0) >= tracking.check_every]
+        # one check a frame, the most overdue first: bodies acquired together would otherwise all be
+        # identified on the same frames, and those frames would cost a full identification per body
+        checking = {max(due, key=lambda name: self.since_check[name])} if due else set()
         wanted = [b for b in self.bodies if b.name not in followed or not followed[b.name].passed
                   or b.name in checking]
         identification, matches, points = None, None, None
