@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
@@ -98,6 +99,32 @@ def predicted_pixels(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarr
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _gated_distances(predicted, J, in_view, covariance, uv, sigmas, gate):
+    """(M, N) Mahalanobis d^2 of every marker-detection pair and the assignment's cost (``_OUTSIDE`` past the gate).
+
+    Compiled: it runs for every tracked body, camera and frame, on a handful of
+    markers, where numpy's per-call overhead is the whole cost.
+    """
+    markers, detections = predicted.shape[0], uv.shape[0]
+    d2 = np.empty((markers, detections))
+    cost = np.empty((markers, detections))
+    for m in range(markers):
+        # the pose's share of the innovation covariance, J C J^T (2 x 2)
+        JC = J[m] @ covariance
+        p00 = JC[0] @ J[m, 0]
+        p01 = JC[0] @ J[m, 1]
+        p11 = JC[1] @ J[m, 1]
+        for n in range(detections):
+            variance = sigmas[n] * sigmas[n]
+            a, b, d = p00 + variance, p01, p11 + variance
+            ex, ey = uv[n, 0] - predicted[m, 0], uv[n, 1] - predicted[m, 1]
+            distance = (d * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / (a * d - b * b)
+            d2[m, n] = distance
+            cost[m, n] = distance if (distance <= gate and in_view[m]) else _OUTSIDE
+    return d2, cost
+
+
 def _assign(predicted: np.ndarray, J: np.ndarray, in_view: np.ndarray, covariance: np.ndarray, blobs: Blobs,
             free: np.ndarray, sigmas: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
     """Global one-to-one assignment of markers to free detections of one camera inside the gate."""
@@ -107,15 +134,9 @@ def _assign(predicted: np.ndarray, J: np.ndarray, in_view: np.ndarray, covarianc
     candidates = np.flatnonzero(free)
     if len(candidates) == 0 or not in_view.any():
         return blob, distance
-    pose_part = J @ covariance @ np.transpose(J, (0, 2, 1))  # (M, 2, 2)
-    e = blobs.uv[candidates][None, :, :] - predicted[:, None, :]  # (M, N, 2)
-    variance = sigmas[candidates] ** 2
-    a = pose_part[:, None, 0, 0] + variance[None]
-    b = pose_part[:, None, 0, 1]
-    d = pose_part[:, None, 1, 1] + variance[None]
-    det = a * d - b * b
-    d2 = (d * e[..., 0] ** 2 - 2 * b * e[..., 0] * e[..., 1] + a * e[..., 1] ** 2) / det
-    cost = np.where((d2 <= gate) & in_view[:, None], d2, _OUTSIDE)
+    d2, cost = _gated_distances(np.ascontiguousarray(predicted), np.ascontiguousarray(J), in_view,
+                                np.ascontiguousarray(covariance), np.ascontiguousarray(blobs.uv[candidates]),
+                                np.ascontiguousarray(sigmas[candidates]), float(gate))
     rows, cols = linear_sum_assignment(cost)
     keep = cost[rows, cols] < _OUTSIDE
     blob[rows[keep]] = candidates[cols[keep]]

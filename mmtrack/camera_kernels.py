@@ -378,3 +378,11 @@ def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv
                 squared_px += (r[row] ** 2 + r[row + 1] ** 2) * sigma[i] ** 2
                 row += 2
     return R, t, covariance, np.dot(r, r), len(r), np.sqrt(squared_px / max(len(r), 1))
+
+
+@numba.njit(cache=True, nogil=True)
+def marker_outline_shifts(K, D, centres, normals, radius, sphere, count):
+    """(N, 2) image centroid minus projected centre of each marker (see :func:`marker_outline_centroids`)."""
+    shifts = marker_outline_centroids(K, D, centres, normals, radius, sphere, count)
+    shifts -= project(K, D, centres)
+    return shifts

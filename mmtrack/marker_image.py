@@ -142,6 +142,17 @@ def image_centroid_shift(rig: StereoRig, markers: np.ndarray, normal: np.ndarray
     centre that projection models predict. It varies slowly with the pose, so
     evaluating it at a prediction or a first fit is accurate to second order.
     """
+    if rig.left.kernel_coefficients is not None and rig.right.kernel_coefficients is not None:
+        centres = np.ascontiguousarray(np.asarray(markers, dtype=np.float64) @ R.T + t)
+        normals = np.ascontiguousarray(np.broadcast_to(R @ np.asarray(normal, dtype=np.float64), centres.shape))
+        shifts = []
+        for camera, points, directions in ((rig.left, centres, normals),
+                                           (rig.right, np.ascontiguousarray(rig.to_right_frame(centres)),
+                                            np.ascontiguousarray(normals @ rig.R.T))):
+            shifts.append(camera_kernels.marker_outline_shifts(camera.kernel_intrinsics, camera.kernel_coefficients,
+                                                               points, directions, float(radius), kind == "sphere",
+                                                               OUTLINE_POINTS))
+        return shifts[0], shifts[1]
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     centroid_left, centroid_right = marker_image_centres(rig, markers, normal, radius, kind, T)

@@ -141,7 +141,10 @@ class EpipolarMatcher:
 
     def offset(self, rect_left: np.ndarray, disparity: np.ndarray) -> np.ndarray:
         """The learned row offset for pairs at rectified left positions with these disparities."""
-        return self._design(rect_left[:, 0], rect_left[:, 1], disparity) @ self.coefficients
+        width, height = self.rig.image_size
+        c = self.coefficients  # the model of _design, written out: this runs for every tracked body and frame
+        return (c[0] + c[1] * (rect_left[:, 0] / width - 0.5) + c[2] * (rect_left[:, 1] / height - 0.5)
+                + c[3] * (np.asarray(disparity) / width))
 
     @cached_property
     def min_disparity(self) -> float:
