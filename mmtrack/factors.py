@@ -48,12 +48,13 @@ class MeasurementFactors:
         T_right_left = np.eye(4)
         T_right_left[:3, :3], T_right_left[:3, 3] = rig.R, rig.T
         self.right_in_left = gtsam.Pose3(T_right_left).inverse()
+        kernel = settings.robust_kernel
+        self.estimator = None if kernel == "none" else _ESTIMATORS[kernel].Create(settings.kernel_width)
 
     def _robust(self, base: gtsam.noiseModel.Base) -> gtsam.noiseModel.Base:
-        kernel = self.settings.robust_kernel
-        if kernel == "none":
+        if self.estimator is None:
             return base
-        return gtsam.noiseModel.Robust.Create(_ESTIMATORS[kernel].Create(self.settings.kernel_width), base)
+        return gtsam.noiseModel.Robust.Create(self.estimator, base)
 
     def add(self, graph: gtsam.NonlinearFactorGraph, observation: BodyObservation, pose_key: int,
             landmark_key, centres: StereoObservations | None = None) -> None:
@@ -77,21 +78,24 @@ class MeasurementFactors:
             undistorted_left[mono_left] = rig.left.undistort(centres.uv_left[mono_left])
         if mono_right.any():
             undistorted_right[mono_right] = rig.right.undistort(centres.uv_right[mono_right])
-        sigma_left, sigma_right = centres.sigma_left, centres.sigma_right
-        for j, marker in enumerate(observation.marker_index):
-            landmark = landmark_key(int(marker))
-            if stereo[j]:
+        # plain Python numbers for the loop: indexing numpy arrays element by element costs more than the factors
+        sigma_left, sigma_right = centres.sigma_left.tolist(), centres.sigma_right.tolist()
+        rect_l, rect_r = rect_left.tolist(), rect_right.tolist()
+        kinds = (stereo * 1 + mono_left * 2 + mono_right * 3).tolist()
+        for j, marker in enumerate(observation.marker_index.tolist()):
+            landmark = landmark_key(marker)
+            if kinds[j] == 1:
                 w_l, w_r = 1.0 / sigma_left[j] ** 2, 1.0 / sigma_right[j] ** 2
-                row = (w_l * rect_left[j, 1] + w_r * rect_right[j, 1]) / (w_l + w_r)
+                row = (w_l * rect_l[j][1] + w_r * rect_r[j][1]) / (w_l + w_r)
                 noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(
-                    np.array([sigma_left[j], sigma_right[j], 1.0 / np.sqrt(w_l + w_r)])))
-                graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(rect_left[j, 0], rect_right[j, 0], row), noise,
+                    np.array([sigma_left[j], sigma_right[j], (w_l + w_r) ** -0.5])))
+                graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(rect_l[j][0], rect_r[j][0], row), noise,
                                                       pose_key, landmark, self.stereo_calibration, self.left_rectified))
-            elif mono_left[j]:
-                noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, float(sigma_left[j])))
+            elif kinds[j] == 2:
+                noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma_left[j]))
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(undistorted_left[j], noise, pose_key, landmark,
                                                                self.left_calibration))
-            elif mono_right[j]:
-                noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, float(sigma_right[j])))
+            elif kinds[j] == 3:
+                noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma_right[j]))
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(undistorted_right[j], noise, pose_key, landmark,
                                                                self.right_calibration, self.right_in_left))
