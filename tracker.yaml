@@ -70,7 +70,7 @@ tracking:                       # track management (mmtrack/tracking.py)
   gate_probability: 0.999999    # chi-square gate of a frame against the prediction (a correct frame fails 1e-6)
   max_frame_gap: 0.25           # seconds; a longer gap between frames restarts the track
   check_every: 30               # frames between identifications of a followed body (0: never)
-  pipelined: false              # Tracker.track: detect the next frames in a worker thread (same output; not faster yet)
+  pipelined: false              # detect the next frames in a second process, on a second core (same output)
 
 markers:                        # `mmtrack markers`
   persistent_ids: false         # Kalman-filtered marker identities across frames instead of per-frame indices

@@ -136,8 +136,13 @@ def apriltag_ms(frames: int, seed: int = 0) -> tuple[np.ndarray, float]:
     return ms, found / len(images)
 
 
-def run_pipelined(rig, bodies, frames: list, config: TrackerConfig) -> list[str]:
-    """``Tracker.track`` one-threaded and pipelined on two cores: throughputs, and whether outputs agree bit for bit."""
+def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int = 4) -> list[str]:
+    """``Tracker.track`` one-threaded and pipelined on two cores: throughputs, and whether outputs agree bit for bit.
+
+    Throughput is timed from the tenth estimate on, so that the worker
+    process's start (an interpreter, the compiled kernels loaded) is not counted
+    as tracking; the stream is the scenario's frames ``repeat`` times over.
+    """
     try:
         cores = sorted(os.sched_getaffinity(0))
         os.sched_setaffinity(0, set(range(os.cpu_count() or 1)))
@@ -147,21 +152,24 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig) -> list[str]
     cv2.setNumThreads(1)
     from mmtrack.io.sources import StereoFrame
 
-    stream = [StereoFrame(k, f.t, f.left, f.right) for k, f in enumerate(frames)]
+    period = frames[-1].t - frames[0].t + (frames[1].t - frames[0].t)
+    stream = [StereoFrame(k, f.t + lap * period, f.left, f.right)
+              for lap in range(repeat) for k, f in enumerate(frames, start=lap * len(frames))]
     results, rates = {}, {}
     for pipelined in (False, True):
-        best = np.inf
-        for _ in range(3):  # the best of three: other processes only ever slow a run down
-            tracker = Tracker(rig, bodies, config)
-            start = time.perf_counter()
-            out = [(index, [(e.body, e.t, e.position.tobytes(), e.quaternion.tobytes(), e.covariance.tobytes(), e.valid)
-                            for e in estimates]) for index, estimates in tracker.track(stream, pipelined=pipelined)]
-            best = min(best, time.perf_counter() - start)
-        results[pipelined], rates[pipelined] = out, len(stream) / best
+        tracker = Tracker(rig, bodies, config)
+        out, start, end = [], 0.0, 0.0
+        for index, estimates in tracker.track(stream, pipelined=pipelined):
+            out.append((index, [(e.body, e.t, e.position.tobytes(), e.quaternion.tobytes(), e.covariance.tobytes(),
+                                 e.valid) for e in estimates]))
+            end = time.perf_counter()
+            if len(out) == 10:
+                start = end
+        results[pipelined], rates[pipelined] = out, (len(out) - 10) / (end - start)
     if cores is not None:
         os.sched_setaffinity(0, set(cores))
     same = results[False] == results[True]
-    return [f"  Tracker.track one thread: {rates[False]:.0f} frames/s; pipelined (detection in a second thread, "
+    return [f"  Tracker.track one thread: {rates[False]:.0f} frames/s; pipelined (detection in a second process, "
             f"{available} cores): {rates[True]:.0f} frames/s; outputs {'identical bit for bit' if same else 'DIFFER'}"]
 
 

@@ -76,8 +76,8 @@ class TrackingConfig:
     gate_probability: float = 0.999999  # chi-square gate of a frame against the prediction: jumps and outlier sets only
     max_frame_gap: float = 0.25  # s: a longer gap restarts the track (the body may have moved anywhere)
     check_every: int = 30  # frames between identifications of a body that association keeps tracking; 0: never
-    # Tracker.track: detect the next frames in a worker thread while this one is tracked. The same
-    # estimates in the same order; not faster yet (the GIL: see the README's Speed section).
+    # Tracker.track (and `mmtrack track`): detect the next frames in a second process while this one is
+    # tracked, on a second core. The same estimates in the same order.
     pipelined: bool = False
 
 

@@ -13,9 +13,7 @@ and feeds its sliding-window factor graph (:mod:`mmtrack.smoother`)::
 
 from __future__ import annotations
 
-from collections import deque
 from collections.abc import Iterable, Iterator, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -24,6 +22,7 @@ import numpy as np
 from mmtrack.bodies import BodyModel, load_bodies
 from mmtrack.config import TrackerConfig, load_config
 from mmtrack.detect import Blobs
+from mmtrack.detection_process import DetectionProcess
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.io.sources import StereoFrame
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
@@ -78,23 +77,15 @@ class Tracker:
     PIPELINE_DEPTH = 2
 
     def _detected_ahead(self, frames: Iterable[StereoFrame]) -> Iterator[tuple[StereoFrame, tuple[Blobs, Blobs]]]:
-        """Frames with their detections, detected in a worker thread up to ``PIPELINE_DEPTH`` frames ahead.
+        """Frames with their detections, detected in a second process up to ``PIPELINE_DEPTH`` frames ahead.
 
-        Detection keeps no tracking state (only each camera's own noise
-        estimate, updated in frame order by the one worker), and OpenCV and the
-        compiled kernels release the GIL, so it overlaps the tracking of the
-        previous frame. Frames are read here, in the caller's thread.
+        Detection keeps no tracking state — only each camera's noise estimate,
+        which the worker's own detectors update in frame order — so the blobs
+        are those this process would have found (``mmtrack/detection_process.py``).
+        Frames are read here, in the caller's thread.
         """
-        pending: deque[tuple[StereoFrame, Future]] = deque()
-        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="mmtrack-detect") as worker:
-            for frame in frames:
-                pending.append((frame, worker.submit(self.pipeline.detect, frame.left, frame.right)))
-                if len(pending) > self.PIPELINE_DEPTH:
-                    ready, detection = pending.popleft()
-                    yield ready, detection.result()
-            while pending:
-                ready, detection = pending.popleft()
-                yield ready, detection.result()
+        with DetectionProcess(self.config.detection, self.PIPELINE_DEPTH) as worker:
+            yield from worker.detected(frames)
 
     def keep_smoothed(self) -> None:
         """Keep the lag-delayed smoothed estimates from now on (``smoother.smoothed: true``)."""
@@ -116,7 +107,8 @@ class Tracker:
         ``"smoothed"`` (lag-delayed, each frame's estimate once the window has
         moved past it; the last ones when the stream ends). ``pipelined``
         (default ``tracking.pipelined``) detects the next frames in a second
-        thread while this one is tracked: the same estimates, in the same order.
+        process while this one is tracked: the same estimates, in the same
+        order, on two cores. (The tracker's own detectors then stay unused.)
         """
         estimate = estimate or self.config.smoother.estimate
         if estimate == "smoothed":

@@ -93,12 +93,13 @@ class TrackManager:
         """:meth:`update` on a frame already detected (detection keeps no tracking state, so it may run ahead)."""
         tracking = self.config.tracking
         smoothed: list[PoseEstimate] = []
-        gap = 0.0 if self.last_frame_t is None else t - self.last_frame_t
+        gap = np.inf if self.last_frame_t is None else t - self.last_frame_t
         self.last_frame_t = t
         for name in list(self.windows):
             window = self.windows[name]
-            if gap > tracking.max_frame_gap or t - window.t_seen > tracking.coast_time:
-                # frames lost for longer than the motion model bridges, or unseen too long: the body may be anywhere
+            if gap > tracking.max_frame_gap or gap <= 0 or t - window.t_seen > tracking.coast_time:
+                # frames lost for longer than the motion model bridges, unseen too long, or time that did not
+                # advance (a looped recording, a repeated stamp: no motion model spans it): start again
                 smoothed += self._drop(name)
         free_left, free_right = np.ones(len(blobs_left), bool), np.ones(len(blobs_right), bool)
         followed: dict[str, Followed] = {}

@@ -41,3 +41,20 @@ def test_no_checks_when_switched_off() -> None:
         tracker.process(frame.left, frame.right, frame.t)
         identified += tracker.last_measurement.identification is not None
     assert identified == 1
+
+
+def test_time_that_does_not_advance_restarts_the_tracks() -> None:
+    """A recording played twice, or a repeated stamp: the windows start again instead of failing."""
+    from mmtrack.config import TrackerConfig
+    from mmtrack.sim.record import render_frames
+    from mmtrack.sim.testbed import get_scenario, paper_rig
+    from mmtrack.tracker import Tracker
+
+    rig, scenario = paper_rig(), get_scenario("demo")
+    frames = list(render_frames(scenario, rig, seed=4, frames=12))
+    tracker = Tracker(rig, scenario.bodies, TrackerConfig())
+    seen = []
+    for frame in frames + frames[:6] + frames[5:6]:  # back to the start, then one stamp twice
+        seen += [e for e in tracker.process(frame.left, frame.right, frame.t) if e.valid]
+    assert len(seen) == len(frames) + 7
+    assert tracker.tracks.decisions.get("acquire", 0) == 3

@@ -1,0 +1,181 @@
+"""Detection in a second process, a few frames ahead of tracking: the pipelined mode's front end.
+
+Tracking cannot overlap detection in a thread: the Python between the
+compiled calls and GTSAM's binding hold the GIL, so two threads only take turns
+(measured slower than one). A process has its own interpreter. Frames go to it
+through shared memory — a ring of slots, each holding one stereo pair, written
+by the caller and read in place by the worker — and the blobs (a few hundred
+bytes) come back through a pipe. The worker runs the same detectors, in frame
+order, so the blobs are bit for bit those of :meth:`FramePipeline.detect`.
+
+Frames whose shape or type differs from the first frame's (which sized the
+slots) are sent through the pipe instead, pickled.
+"""
+
+from __future__ import annotations
+
+import pickle
+import subprocess
+import sys
+import threading
+from collections import deque
+from collections.abc import Iterable, Iterator
+from multiprocessing import shared_memory
+
+import numpy as np
+
+from mmtrack.config import DetectorConfig
+from mmtrack.detect import BlobDetector, Blobs
+from mmtrack.io.sources import StereoFrame
+
+#: a request whose slot is this carries its images in the message
+_INLINE = -1
+
+
+def serve(requests, results) -> None:
+    """The worker's loop: its settings first, then each requested pair, in order, until None.
+
+    Messages are pickles on the worker's stdin and stdout (a separate program,
+    started with ``python -c``: nothing of the caller's ``__main__`` is re-run).
+    """
+    import cv2
+
+    cv2.setNumThreads(1)  # one core is this process's share; OpenCV's own pool would compete with tracking
+    config, memory_name, slots, shape, dtype = pickle.load(requests)
+    memory = shared_memory.SharedMemory(name=memory_name)
+    # The caller owns the segment. Python < 3.13 registers every attachment with a resource tracker that
+    # would unlink it when this process ends (and warn of a leak): only the creator's tracker should.
+    try:
+        from multiprocessing import resource_tracker
+
+        resource_tracker.unregister(memory._name, "shared_memory")  # noqa: SLF001 - no public handle before 3.13
+    except (ImportError, AttributeError, KeyError):
+        pass
+    ring = np.ndarray((slots, 2, *shape), dtype=np.dtype(dtype), buffer=memory.buf)
+    left = right = None
+    left_detector, right_detector = BlobDetector(config), BlobDetector(config)
+    try:
+        while True:
+            request = pickle.load(requests)
+            if request is None:
+                break
+            slot, images = request
+            left, right = (ring[slot, 0], ring[slot, 1]) if slot != _INLINE else images
+            try:
+                answer = (left_detector.detect(left), right_detector.detect(right), None)
+            except Exception as exc:  # noqa: BLE001 - handed to the caller, who raises it
+                answer = (None, None, f"{type(exc).__name__}: {exc}")
+            pickle.dump(answer, results, protocol=pickle.HIGHEST_PROTOCOL)
+            results.flush()
+    finally:
+        del ring, left, right
+        memory.close()
+
+
+class DetectionProcess:
+    """A worker process that detects stereo frames ``depth`` frames ahead of the caller.
+
+    Use as a context manager; :meth:`detected` yields each frame with its blobs,
+    in order. The worker starts on the first frame (its shape sizes the slots)
+    and stops when the context ends, whatever happened.
+    """
+
+    def __init__(self, config: DetectorConfig, depth: int = 2) -> None:
+        self.config = config
+        self.depth = depth
+        self.slots = depth + 1  # the slot the worker reads never collides with the one being written
+        self._process: subprocess.Popen | None = None
+        self._memory: shared_memory.SharedMemory | None = None
+        self._ring: np.ndarray | None = None
+
+    def __enter__(self) -> DetectionProcess:
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        self.close()
+
+    def _start(self, frame: StereoFrame) -> None:
+        shape, dtype = frame.left.shape, frame.left.dtype
+        self._memory = shared_memory.SharedMemory(create=True, size=self.slots * 2 * frame.left.nbytes)
+        self._ring = np.ndarray((self.slots, 2, *shape), dtype=dtype, buffer=self._memory.buf)
+        self._process = subprocess.Popen([sys.executable, "-c", "from mmtrack.detection_process import main; main()"],
+                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+        self._put((self.config, self._memory.name, self.slots, shape, dtype.str))
+
+    def _put(self, message) -> None:
+        assert self._process is not None and self._process.stdin is not None
+        pickle.dump(message, self._process.stdin, protocol=pickle.HIGHEST_PROTOCOL)
+        self._process.stdin.flush()
+
+    def _send(self, slot: int, frame: StereoFrame) -> int:
+        assert self._ring is not None
+        fits = all(image.shape == self._ring.shape[2:] and image.dtype == self._ring.dtype
+                   for image in (frame.left, frame.right))
+        if not fits:
+            self._put((_INLINE, (np.ascontiguousarray(frame.left), np.ascontiguousarray(frame.right))))
+            return _INLINE
+        self._ring[slot, 0] = frame.left
+        self._ring[slot, 1] = frame.right
+        self._put((slot, None))
+        return slot
+
+    def _receive(self) -> tuple[Blobs, Blobs]:
+        assert self._process is not None and self._process.stdout is not None
+        try:
+            left, right, error = pickle.load(self._process.stdout)
+        except EOFError:
+            raise RuntimeError(f"the detection process stopped (exit status {self._process.poll()})") from None
+        if error is not None:
+            raise RuntimeError(f"detection failed in the worker process: {error}")
+        return left, right
+
+    def detected(self, frames: Iterable[StereoFrame]) -> Iterator[tuple[StereoFrame, tuple[Blobs, Blobs]]]:
+        """Each frame with its (left, right) blobs, in order."""
+        pending: deque[StereoFrame] = deque()
+        slot = 0
+        for frame in frames:
+            if self._process is None:
+                self._start(frame)
+            self._send(slot, frame)
+            slot = (slot + 1) % self.slots
+            pending.append(frame)
+            if len(pending) > self.depth:
+                yield pending.popleft(), self._receive()
+        while pending:
+            yield pending.popleft(), self._receive()
+
+    def close(self) -> None:
+        if self._process is not None:
+            process, self._process = self._process, None
+            try:
+                pickle.dump(None, process.stdin)
+                process.stdin.close()
+            except OSError:  # it is gone already
+                process.kill()
+            # An interpreter takes a few tenths of a second to exit: reap it in the background instead of
+            # holding up the end of the caller's stream (unlinking the memory below is safe meanwhile).
+            threading.Thread(target=_reap, args=(process,), daemon=True).start()
+        if self._memory is not None:
+            self._ring = None
+            self._memory.close()
+            self._memory.unlink()
+            self._memory = None
+
+
+def _reap(process: subprocess.Popen) -> None:
+    try:
+        process.wait(timeout=10.0)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+
+
+def main() -> None:
+    """The worker program's entry: protocol on stdin and the original stdout."""
+    import os
+
+    # answers go out on the original stdout; anything a library prints lands on stderr, not in the protocol
+    answers = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)
+    sys.stdout = sys.stderr
+    serve(sys.stdin.buffer, answers)
