@@ -69,7 +69,18 @@ class BodyObservation:
         return int(np.sum(self.seen_left & self.seen_right))
 
     def centres(self, rig: StereoRig) -> StereoObservations:
-        """Measurements of the markers' projected centres: shifts removed, right rows corrected."""
+        """Measurements of the markers' projected centres: shifts removed, right rows corrected.
+
+        Kept once computed (the gate, the robust start and the factors all ask for them).
+        """
+        cached = self.__dict__.get("_centres")
+        if cached is not None and cached[0] is rig:
+            return cached[1]
+        centres = self._centres(rig)
+        object.__setattr__(self, "_centres", (rig, centres))  # a cache, not state: the dataclass stays frozen
+        return centres
+
+    def _centres(self, rig: StereoRig) -> StereoObservations:
         obs = self.observations
         uv_left = obs.uv_left - self.shift_left
         uv_right = obs.uv_right - self.shift_right

@@ -105,6 +105,7 @@ class BodyWindow:
         params.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(settings.lag, params)
         self.k, self.t, self.t_seen = 0, t, t
+        self._prediction: tuple[int, float, tuple[gtsam.Pose3, np.ndarray]] | None = None
         self.window: deque[tuple[int, float, np.ndarray]] = deque()  # (k, t, markers) of frames inside the lag
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         T_left_body = np.eye(4)
@@ -134,7 +135,16 @@ class BodyWindow:
             self.velocity_covariance = self.smoother.marginalCovariance(V(self.k))
 
     def predict_gtsam(self, t: float) -> tuple[gtsam.Pose3, np.ndarray]:
-        """Constant-velocity prediction of X at t with a first-order covariance (WNOA process noise)."""
+        """Constant-velocity prediction of X at t with a first-order covariance (WNOA process noise).
+
+        Kept for the newest frame and t: the gate and the new frame's start both use it.
+        """
+        if self._prediction is not None and self._prediction[:2] == (self.k, t):
+            return self._prediction[2]
+        self._prediction = (self.k, t, self._predict(t))
+        return self._prediction[2]
+
+    def _predict(self, t: float) -> tuple[gtsam.Pose3, np.ndarray]:
         dt = t - self.t
         pose = self.pose.compose(gtsam.Pose3.Expmap(self.velocity * dt))
         covariance = self.covariance + dt**2 * self.velocity_covariance + np.diag(self.q) * dt**3 / 3.0
