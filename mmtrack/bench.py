@@ -66,7 +66,9 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
     sim_frames = list(render_frames(scenario, rig, seed=seed, frames=frames))
     config = TrackerConfig()
     pipeline = Tracker(rig, scenario.bodies, config).pipeline
-    pipeline.detect(sim_frames[0].left, sim_frames[0].right)  # loads the compiled kernels
+    # every stage once first: the compiled kernels are loaded from numba's cache on their first call
+    warm_left, warm_right = pipeline.detect(sim_frames[0].left, sim_frames[0].right)
+    pipeline.identifier.identify(warm_left, warm_right, pipeline.stereo(warm_left, warm_right)[1], pipeline.row_offset)
     stage: dict[str, list[float]] = {k: [] for k in ("detect (one image)", "match + triangulate",
                                                      "identify (every hypothesis, per-frame poses)")}
     for frame in sim_frames:
@@ -171,6 +173,35 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int 
     same = results[False] == results[True]
     return [f"  Tracker.track one thread: {rates[False]:.0f} frames/s; pipelined (detection in a second process, "
             f"{available} cores): {rates[True]:.0f} frames/s; outputs {'identical bit for bit' if same else 'DIFFER'}"]
+
+
+def run_generalization_speed(scenes: int = 40, frames: int = 30, first_seed: int = 0) -> list[str]:
+    """Per-frame time of the tracker (smoother on, default settings) on generated scenes, one core.
+
+    Each scene's median over its frames after the first three (acquisition);
+    grouped by image size and number of bodies, since the targets are stated
+    for 640x480 pairs.
+    """
+    from mmtrack.sim.generalization import generate_scenes
+
+    lines = [f"speed on {scenes} generated scenes (seeds {first_seed}-{first_seed + scenes - 1}), {pin_to_one_core()}: "
+             "each scene's median ms a frame, end to end with the smoother"]
+    groups: dict[str, list[float]] = {}
+    for scene in generate_scenes(scenes, frames, first_seed):
+        sim_frames = list(render_frames(scene, scene.rig, seed=scene.seed))
+        tracker = Tracker(scene.rig, scene.bodies, TrackerConfig())
+        ms = 1e3 * np.array([_times(lambda f=f, tr=tracker: tr.process(f.left, f.right, f.t), 1)[0]
+                             for f in sim_frames])
+        width, height = scene.rig.image_size
+        size = "640x480" if (width, height) == (640, 480) else "larger images"
+        bodies = f"{len(scene.bodies)} bod{'y' if len(scene.bodies) == 1 else 'ies'}"
+        for key in (f"{size}, {bodies}", "all scenes"):
+            groups.setdefault(key, []).append(float(np.median(ms[3:])))
+    for key in sorted(groups):
+        values = np.array(groups[key])
+        lines.append(f"  {key:<26s} {len(values):3d} scenes  median {np.median(values):6.3f} ms  90% "
+                     f"{np.percentile(values, 90):6.3f}  max {values.max():6.3f}")
+    return lines
 
 
 def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,

@@ -284,6 +284,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raise MmtrackError(f"--scenes must be at least 1, got {args.scenes}")
         for line in run_suite(args.scenes, frames=args.scene_frames, first_seed=args.first_seed):
             print(line, flush=True)
+        for line in bench.run_generalization_speed(args.scenes, frames=args.scene_frames, first_seed=args.first_seed):
+            print(line, flush=True)
     return 0
 
 
