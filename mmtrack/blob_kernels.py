@@ -57,6 +57,8 @@ CENTROID_CHI2 = 6.0
 S_BOUNDS = (0.25, 4.0)
 E_BOUND = 0.95
 MAX_ITERATIONS = 12
+#: |R - rho| / (sqrt2 s) beyond which a pixel is flat template (inside or outside the rim)
+FLAT_ERF = 4.0
 #: a step moving the centre less than this ends the fit: far below any blob's precision
 CONVERGED_PX = 2e-3
 
@@ -175,13 +177,14 @@ def _erf(x: float, exp_minus_x2: float) -> float:
 @numba.njit(cache=True, fastmath=True, nogil=True)
 def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
               var_bg: float, kappa: float, sweeps: int, J: np.ndarray, r: np.ndarray, w: np.ndarray,
-              signal: np.ndarray) -> None:
+              signal: np.ndarray, shaped: np.ndarray) -> None:
     """Residuals, weights, template signal and d(model)/d(params) at the window's pixels.
 
     The template is the mean of ``sweeps`` copies of the elliptical disc spread
     along the motion ``(l1, l2)`` (half the sweep): a disc moving during the
     exposure. Its derivative with respect to the sweep is that of the centre,
-    weighted by each copy's place along it.
+    weighted by each copy's place along it. ``shaped[n]``: whether pixel n is
+    near some copy's rim (elsewhere only amplitude and background move it).
     """
     u, v, A, b0, bx, by, R, s, e1, e2, l1, l2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], \
         p[11]
@@ -191,12 +194,21 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
     for n in range(xs.shape[0]):
         x, y = xs[n], ys[n]
         T = dT_du = dT_dv = dT_dR = dT_ds = dT_de1 = dT_de2 = dT_dl1 = dT_dl2 = 0.0
+        edge = False  # whether any copy's edge passes near this pixel
         for q in range(sweeps):
             f = (2.0 * q + 1.0) / sweeps - 1.0 if sweeps > 1 else 0.0
             dx, dy = x - u - f * l1, y - v - f * l2
             rho2 = (1.0 + e1) * dx * dx + 2.0 * e2 * dx * dy + (1.0 - e1) * dy * dy
             rho = math.sqrt(max(rho2, 1e-18))
             a = (R - rho) * inv
+            if a > FLAT_ERF or a < -FLAT_ERF:
+                # more than FLAT_ERF blur widths inside or outside the rim: the template is 1 or 0 and every
+                # shape derivative vanishes, to exp(-FLAT_ERF^2) ~ 1e-7 — the erf approximation's own accuracy.
+                # Most pixels of a big blob are such (its inside and the background ring), and skip the exps.
+                if a > 0.0:
+                    T += 1.0
+                continue
+            edge = True
             b = (R + rho) * inv
             ea, eb = math.exp(-a * a), math.exp(-b * b)
             k = (eb - ea) * norm / rho
@@ -213,6 +225,7 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
             dT_de2 += k * dx * dy
         T *= weight
         Aw = A * weight
+        shaped[n] = edge
         J[n, 0] = Aw * dT_du
         J[n, 1] = Aw * dT_dv
         J[n, 2] = T
@@ -236,11 +249,36 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
 def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                  var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray, J: np.ndarray,
                  r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> float:
-    """The Gauss–Newton information H = J^T W J (+ priors) and gradient g = J^T W r; returns the cost."""
-    _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal)
-    weighted = J * w[:, None]
-    H[:, :] = weighted.T @ J
-    g[:] = weighted.T @ r
+    """The Gauss–Newton information H = J^T W J (+ priors) and gradient g = J^T W r; returns the cost.
+
+    Accumulated by hand: a pixel away from every rim has only four non-zero
+    derivatives (amplitude and background plane), so its row adds 10 products,
+    not 78 — on a big blob most pixels are such.
+    """
+    pixels = xs.shape[0]
+    shaped = np.empty(pixels, np.bool_)
+    _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal, shaped)
+    H[:, :] = 0.0
+    g[:] = 0.0
+    chi2 = 0.0
+    for n in range(pixels):
+        wn, rn = w[n], r[n]
+        chi2 += wn * rn * rn
+        if shaped[n]:
+            for a in range(N_PARAMS):
+                wa = wn * J[n, a]
+                g[a] += wa * rn
+                for b in range(a, N_PARAMS):
+                    H[a, b] += wa * J[n, b]
+        else:
+            for a in range(2, 6):
+                wa = wn * J[n, a]
+                g[a] += wa * rn
+                for b in range(a, 6):
+                    H[a, b] += wa * J[n, b]
+    for a in range(N_PARAMS):
+        for b in range(a + 1, N_PARAMS):
+            H[b, a] = H[a, b]
     ds = (p[7] - s0) / S_PRIOR_SIGMA
     H[7, 7] += 1.0 / (S_PRIOR_SIGMA * S_PRIOR_SIGMA)
     g[7] -= ds / S_PRIOR_SIGMA
@@ -249,7 +287,7 @@ def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarr
         H[a, a] += 1.0 / (width * width)
         g[a] -= p[a] / (width * width)
         prior += (p[a] / width) ** 2
-    return np.sum(w * r * r) + prior
+    return chi2 + prior
 
 
 @numba.njit(cache=True, nogil=True)
