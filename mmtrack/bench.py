@@ -204,6 +204,72 @@ def run_generalization_speed(scenes: int = 40, frames: int = 30, first_seed: int
     return lines
 
 
+def _resident_mb() -> float:
+    """This process's resident memory now (Linux), else its peak."""
+    try:
+        with open("/proc/self/status") as status:
+            return next(float(line.split()[1]) / 1024 for line in status if line.startswith("VmRSS:"))
+    except (OSError, StopIteration):
+        import resource
+
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def soak_scenario(period_s: float = 10.0):
+    """The rail and servo moving periodically (one period rendered), so that a stream can loop it seamlessly."""
+    from mmtrack.sim.testbed import FPS, PLATE4_MARKERS, Motion, Scenario, plate_body
+
+    phase = 2 * np.pi / period_s
+    return Scenario(name="soak", description=f"rail 1.0-1.6 m and servo +-0.25 rad, periodic ({period_s:g} s)",
+                    motion=Motion(lambda t: 1.3 + 0.3 * np.sin(phase * t), lambda t: 0.25 * np.sin(2 * phase * t)),
+                    frames=int(round(period_s * FPS)), bodies=[plate_body(PLATE4_MARKERS, "plate4")], kind="soak")
+
+
+def run_soak(minutes: float = 60.0, interval_minutes: float = 10.0, seed: int = 0) -> list[str]:
+    """A simulated stream of ``minutes`` at 30 Hz through one tracker, faster than real time.
+
+    One period of a periodic motion is rendered and replayed with the clock
+    running on, so the tracker sees one continuous stream. Per interval of
+    stream time: ms a frame (median, p99), resident memory, and the filtered
+    error against the truth — cost and accuracy must both stay flat.
+    """
+    from mmtrack.eval.metrics import pose_error
+
+    lines = [f"soak: {minutes:g} min of stream at 30 Hz through one tracker, {pin_to_one_core()}"]
+    scenario = soak_scenario()
+    rig = paper_rig()
+    period = list(render_frames(scenario, rig, seed=seed))
+    tracker = Tracker(rig, scenario.bodies, TrackerConfig())
+    body = scenario.bodies[0].name
+    per_interval = int(round(interval_minutes * 60 * scenario.fps))
+    total = int(round(minutes * 60 * scenario.fps))
+    ms, errors, valid, first = [], [], 0, None
+    for k in range(total):
+        lap, index = divmod(k, len(period))
+        frame = period[index]
+        t = frame.t + lap * len(period) / scenario.fps
+        start = time.perf_counter()
+        estimates = tracker.process(frame.left, frame.right, t)
+        ms.append(1e3 * (time.perf_counter() - start))
+        for e in estimates:
+            if e.valid:
+                valid += 1
+                errors.append(np.linalg.norm(pose_error(e.position, e.rotation, frame.truth[body])[:3]))
+        if len(ms) == per_interval or k == total - 1:
+            rss = _resident_mb()
+            values = np.array(ms)
+            summary = (float(np.median(values)), rss)
+            first = first or summary
+            lines.append(f"  minutes {(k + 1 - len(ms)) / scenario.fps / 60:5.1f}-{(k + 1) / scenario.fps / 60:5.1f}: "
+                         f"median {summary[0]:.3f} ms  p99 {np.percentile(values, 99):.3f} ms  RSS {rss:.0f} MB  "
+                         f"valid {100 * valid / len(ms):5.1f}%  position RMSE "
+                         f"{1e3 * np.sqrt(np.mean(np.square(errors))) if errors else float('nan'):.3f} mm")
+            ms, errors, valid = [], [], 0
+    last = (float(np.median(values)), rss)
+    lines.append(f"  last interval / first: time {last[0] / first[0]:.2f}x, memory +{last[1] - first[1]:.0f} MB")
+    return lines
+
+
 def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,
                  config: TrackerConfig | None = None) -> list[str]:
     """Per-frame, filtered and smoothed RMSE against the simulator's truth, and the mean NEES."""

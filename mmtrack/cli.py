@@ -277,6 +277,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.detection:
         for line in bench.run_detection(cells=args.cells):
             print(line, flush=True)
+    if args.soak is not None:
+        if not np.isfinite(args.soak) or args.soak <= 0:
+            raise MmtrackError(f"--soak must be a positive number of minutes, got {args.soak}")
+        for line in bench.run_soak(args.soak, interval_minutes=min(10.0, args.soak / 2)):
+            print(line, flush=True)
     if args.generalization:
         from mmtrack.eval.suite import run_suite
 
@@ -369,6 +374,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--detection", action="store_true",
                    help="also the detection grid: scatter / Cramer-Rao bound, bias and reported sigma per blob")
     p.add_argument("--cells", type=int, default=150, help="cells of the detection grid (default 150)")
+    p.add_argument("--soak", type=float, nargs="?", const=60.0, default=None, metavar="MINUTES",
+                   help="also a simulated stream of MINUTES (default 60) at 30 Hz: ms a frame and memory per "
+                        "interval, which must stay flat")
     p.add_argument("--generalization", action="store_true",
                    help="also the generalization suite: generated rigs, bodies, ranges and motion, scored")
     p.add_argument("--scenes", type=int, default=200, help="scenes of the generalization suite (default 200)")
