@@ -29,3 +29,10 @@ class ConfigError(InputFileError):
 
 class SourceError(MmtrackError):
     """Stereo input sources disagree (frame counts, stamps) or cannot be read."""
+
+
+class FrameError(MmtrackError, ValueError):
+    """A frame handed to the tracker cannot be what the rig saw: the wrong image size, a time that is not finite.
+
+    A ``ValueError`` too, for callers of the Python API.
+    """

@@ -23,6 +23,7 @@ from mmtrack.bodies import BodyModel, load_bodies
 from mmtrack.config import TrackerConfig, load_config
 from mmtrack.detect import Blobs
 from mmtrack.detection_process import DetectionProcess
+from mmtrack.errors import FrameError
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.io.sources import StereoFrame
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
@@ -59,8 +60,26 @@ class Tracker:
         (coasting ones with ``valid = False``). The lag-delayed smoothed
         estimates that became final are in :attr:`smoothed` when asked for
         (``smoother.smoothed``, ``smoother.estimate: smoothed`` or :meth:`keep_smoothed`).
+
+        Raises :class:`~mmtrack.errors.FrameError` (a ``ValueError``) for an
+        image whose size is not the rig's — its calibration does not hold for
+        it, and the poses would be wrong — or a time that is not finite. Time
+        that does not advance restarts every track.
         """
+        self.check_frame(left_image, right_image, t)
         return self.process_detected(*self.pipeline.detect(left_image, right_image), t)
+
+    def check_frame(self, left_image: np.ndarray, right_image: np.ndarray, t: float) -> None:
+        """Refuse a frame the rig cannot have taken (see :meth:`process`)."""
+        if not np.isfinite(t):
+            raise FrameError(f"frame time must be a finite number of seconds, got {t}")
+        width, height = self.rig.image_size
+        for side, image in (("left", left_image), ("right", right_image)):
+            shape = np.shape(image)
+            if len(shape) < 2 or (shape[1], shape[0]) != (width, height):
+                size = f"{shape[1]}x{shape[0]}" if len(shape) >= 2 else f"of shape {shape}"
+                raise FrameError(f"{side} image is {size}, but the rig was calibrated at {width}x{height} "
+                                 f"(rig image_size{f': {self.rig.source}' if self.rig.source else ''})")
 
     def process_detected(self, blobs_left: Blobs, blobs_right: Blobs, t: float) -> list[PoseEstimate]:
         """:meth:`process` on a frame whose blobs were detected already (pipelined mode)."""
@@ -115,8 +134,9 @@ class Tracker:
             self.keep_smoothed()
         pipelined = self.config.tracking.pipelined if pipelined is None else pipelined
         index = -1
-        for frame, (blobs_left, blobs_right) in (self._detected_ahead(frames) if pipelined else
-                                                 ((f, self.pipeline.detect(f.left, f.right)) for f in frames)):
+        checked = (f for f in frames if self.check_frame(f.left, f.right, f.t) is None)
+        for frame, (blobs_left, blobs_right) in (self._detected_ahead(checked) if pipelined else
+                                                 ((f, self.pipeline.detect(f.left, f.right)) for f in checked)):
             index = frame.index
             filtered = self.process_detected(blobs_left, blobs_right, frame.t)
             if estimate == "smoothed" and self.tracks is not None:

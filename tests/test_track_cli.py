@@ -206,3 +206,18 @@ def test_eval_command_against_truth(recording: Path, tmp_path: Path, capsys) -> 
 def test_eval_bad_inputs(tmp_path: Path, capsys) -> None:
     assert main(["eval", str(tmp_path / "none.csv"), "--truth", str(tmp_path / "t.tum")]) == 2
     assert "no such file" in capsys.readouterr().err
+
+
+def test_a_frame_of_another_size_is_refused_in_one_line(recording: Path, tmp_path: Path, capsys) -> None:
+    """The rig's calibration holds at its image size only: a bigger frame would give poses far off, marked valid."""
+    rec = tmp_path / "rec"
+    shutil.copytree(recording, rec)
+    odd = sorted((rec / "right").iterdir())[12]
+    image = cv2.imread(str(odd), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(odd), cv2.resize(image, (1280, 960)))
+    out = tmp_path / "poses.csv"
+    assert main(track_args(rec, out)) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "right image is 1280x960" in error[0] and "640x480" in error[0]
+    poses = read_pose_csv(out)  # what was tracked before the odd frame is kept
+    assert 10 <= len(poses["plate"]) <= 12

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
+import pytest
+
 from mmtrack.config import SmootherConfig, TrackerConfig, TrackingConfig
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.testbed import paper_rig, wander_scenario
@@ -58,3 +61,24 @@ def test_time_that_does_not_advance_restarts_the_tracks() -> None:
         seen += [e for e in tracker.process(frame.left, frame.right, frame.t) if e.valid]
     assert len(seen) == len(frames) + 7
     assert tracker.tracks.decisions.get("acquire", 0) == 3
+
+
+def test_frames_the_rig_cannot_have_taken_are_refused() -> None:
+    from mmtrack.config import TrackerConfig
+    from mmtrack.errors import FrameError
+    from mmtrack.sim.record import render_frames
+    from mmtrack.sim.testbed import get_scenario, paper_rig
+    from mmtrack.tracker import Tracker
+
+    rig, scenario = paper_rig(), get_scenario("demo")
+    frame = next(iter(render_frames(scenario, rig, seed=1, frames=1)))
+    tracker = Tracker(rig, scenario.bodies, TrackerConfig())
+    for t in (float("nan"), float("inf")):
+        with pytest.raises(FrameError, match="finite"):
+            tracker.process(frame.left, frame.right, t)
+    big = np.zeros((960, 1280), np.uint8)
+    with pytest.raises(ValueError, match="left image is 1280x960"):
+        tracker.process(big, frame.right, 0.0)
+    with pytest.raises(FrameError, match="right image is 640x481"):
+        tracker.process(frame.left, np.zeros((481, 640), np.uint8), 0.0)
+    assert tracker.process(frame.left, frame.right, 0.0)  # a good frame after the refused ones is tracked
