@@ -9,6 +9,7 @@ example ``tracker.yaml`` at the repository's top level lists them all.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -134,6 +135,9 @@ def _check_range(key: str, value: Any) -> None:
         raise ValueError(f"must be between 0 and 1, got {value}")
     if isinstance(value, bool) or isinstance(value, str):
         return
+    if not math.isfinite(value):
+        # a NaN passes every comparison test below and then silently disables what it feeds
+        raise ValueError(f"must be a finite number, got {value}")
     if key in _AT_LEAST_ONE and value < 1:
         raise ValueError(f"must be at least 1, got {value}")
     if key in _NON_NEGATIVE:

@@ -4,7 +4,7 @@ from pathlib import Path
 
 import pytest
 
-from mmtrack.config import TrackerConfig, load_config
+from mmtrack.config import TrackerConfig, config_from_dict, load_config
 from mmtrack.errors import ConfigError
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "tracker.yaml"
@@ -56,3 +56,20 @@ def test_smoother_none_and_fixed_threshold(tmp_path: Path) -> None:
     config = load_config(path)
     assert not config.smoother.enabled
     assert config.detection.threshold == 100 and config.detection.method == "paper"
+
+
+def test_every_non_finite_number_is_refused() -> None:
+    """A NaN passes every comparison and silently disables what it feeds (0 % tracked, no smoother)."""
+    import dataclasses
+
+    checked = 0
+    for section in dataclasses.fields(TrackerConfig):
+        for setting in dataclasses.fields(section.default_factory):
+            default = getattr(section.default_factory(), setting.name)
+            if isinstance(default, bool) or not isinstance(default, float):
+                continue
+            for value in (float("nan"), float("inf"), float("-inf")):
+                with pytest.raises(ConfigError, match=f"{section.name}.{setting.name}"):
+                    config_from_dict({section.name: {setting.name: value}})
+            checked += 1
+    assert checked >= 20
