@@ -221,3 +221,14 @@ def test_a_frame_of_another_size_is_refused_in_one_line(recording: Path, tmp_pat
     assert len(error) == 1 and "right image is 1280x960" in error[0] and "640x480" in error[0]
     poses = read_pose_csv(out)  # what was tracked before the odd frame is kept
     assert 10 <= len(poses["plate"]) <= 12
+
+
+@pytest.mark.parametrize("fps", ["nan", "inf", "0", "-30"])
+def test_a_frame_rate_that_is_not_positive_and_finite_is_refused(recording: Path, tmp_path: Path, capsys,
+                                                                 fps: str) -> None:
+    args = ["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"),
+            "--left", str(recording / "left"), "--right", str(recording / "right"), "--fps", fps,
+            "--out", str(tmp_path / "poses.csv")]
+    assert main(args) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "--fps must be a positive finite frame rate" in error[0]

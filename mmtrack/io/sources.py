@@ -171,8 +171,8 @@ class StereoSource:
             )
         if self.stamps is not None and folders and len(self.stamps) != self.left.count:
             raise InputFileError(stamps, f"{len(self.stamps)} rows but the image folders hold {self.left.count} frames")
-        if fps is not None and fps <= 0:
-            raise SourceError(f"--fps must be positive, got {fps}")
+        if fps is not None and not (np.isfinite(fps) and fps > 0):
+            raise SourceError(f"--fps must be a positive finite frame rate, got {fps}")
         self.fps = fps or self.left.fps or self.right.fps
         if self.stamps is None and self.fps is None and not self.left.has_stamps:
             raise SourceError(f"{self.left.name}: no frame rate known; give --fps or --stamps")
