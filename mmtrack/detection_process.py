@@ -56,7 +56,10 @@ def serve(requests, results) -> None:
     left_detector, right_detector = BlobDetector(config), BlobDetector(config)
     try:
         while True:
-            request = pickle.load(requests)
+            try:
+                request = pickle.load(requests)
+            except EOFError:  # the caller is gone: nothing left to answer
+                break
             if request is None:
                 break
             slot, images = request
