@@ -55,14 +55,34 @@ class BodyModel:
 
 
 def _congruent_subset(small: np.ndarray, large: np.ndarray, tolerance: float) -> bool:
-    """Whether some ordering of a subset of ``large``'s markers has ``small``'s distances."""
-    d_small = np.linalg.norm(small[:, None] - small[None], axis=2)
-    d_large = np.linalg.norm(large[:, None] - large[None], axis=2)
-    m = len(small)
-    for subset in itertools.permutations(range(len(large)), m):
-        if np.all(np.abs(d_large[np.ix_(subset, subset)] - d_small) <= tolerance):
+    """Whether some ordering of a subset of ``large``'s markers has ``small``'s distances.
+
+    Depth first: ``small``'s markers are matched one at a time to unused markers
+    of ``large`` whose distances to every marker matched so far agree within
+    ``tolerance``, backtracking at the first disagreement. Trying every ordering
+    instead costs n!/(n-m)! (40 s for two 10-marker bodies); distinct bodies
+    disagree by the second or third marker, so this visits about n^2 nodes.
+    """
+    d_small = np.linalg.norm(small[:, None] - small[None], axis=2).tolist()
+    d_large = np.linalg.norm(large[:, None] - large[None], axis=2).tolist()
+    m, n = len(small), len(large)
+    chosen: list[int] = []
+
+    def extend(k: int) -> bool:
+        if k == m:
             return True
-    return False
+        for candidate in range(n):
+            if candidate in chosen:
+                continue
+            row = d_large[candidate]
+            if all(abs(row[chosen[j]] - d_small[k][j]) <= tolerance for j in range(k)):
+                chosen.append(candidate)
+                if extend(k + 1):
+                    return True
+                chosen.pop()
+        return False
+
+    return extend(0)
 
 
 def check_distinguishable(bodies: Sequence[BodyModel], tolerance: float, source: str | Path = "bodies") -> None:

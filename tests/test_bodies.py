@@ -135,3 +135,50 @@ def test_empty_and_not_yaml(tmp_path: Path) -> None:
     path.write_text("bodies: [\n")
     with pytest.raises(InputFileError, match="not valid YAML"):
         load_bodies(path)
+
+
+def test_congruence_search_agrees_with_trying_every_ordering() -> None:
+    """The pruned search finds exactly the clashes that trying every ordering of every subset finds."""
+    import itertools
+
+    from mmtrack.bodies import _congruent_subset
+
+    def every_ordering(small, large, tolerance):
+        d_small = np.linalg.norm(small[:, None] - small[None], axis=2)
+        d_large = np.linalg.norm(large[:, None] - large[None], axis=2)
+        return any(np.all(np.abs(d_large[np.ix_(s, s)] - d_small) <= tolerance)
+                   for s in itertools.permutations(range(len(large)), len(small)))
+
+    rng = np.random.default_rng(7)
+    clashes = 0
+    for trial in range(300):
+        n = int(rng.integers(3, 7))
+        m = int(rng.integers(3, n + 1))
+        large = rng.uniform(-0.1, 0.1, (n, 3))
+        if trial % 3 == 0:  # a moved, reordered, noisy subset of the larger body: a clash within a loose tolerance
+            R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+            small = large[rng.permutation(n)[:m]] @ R.T + rng.normal(0, 0.001, (m, 3))
+        else:
+            small = rng.uniform(-0.1, 0.1, (m, 3))
+        tolerance = float(rng.choice([0.002, 0.006, 0.02]))
+        expected = every_ordering(small, large, tolerance)
+        assert _congruent_subset(small, large, tolerance) == expected
+        clashes += expected
+    assert 60 <= clashes <= 250  # both outcomes exercised
+
+
+def test_bodies_of_twelve_markers_load(tmp_path) -> None:
+    """Four 12-marker bodies: trying every ordering would take hours (12!/0! per pair)."""
+    rng = np.random.default_rng(3)
+    bodies = []
+    for i in range(4):
+        markers = []
+        while len(markers) < 12:  # at least 4 cm apart
+            candidate = rng.uniform(-0.2, 0.2, 3) * [1, 1, 0.3]
+            if all(np.linalg.norm(candidate - other) > 0.04 for other in markers):
+                markers.append(candidate)
+        bodies.append({"name": f"body{i}", "id": i + 1, "marker_diameter": 0.015,
+                       "markers": np.round(markers, 4).tolist()})
+    path = tmp_path / "bodies.yaml"
+    path.write_text(yaml.safe_dump({"bodies": bodies}))
+    assert [len(b) for b in load_bodies(path)] == [12] * 4
