@@ -14,6 +14,7 @@ detection:                      # frame -> blobs (mmtrack/detect.py)
   max_elongation: 4.0           # sqrt of the second-moment ratio; motion blur elongates markers a little
   min_peak: 0.0                 # brightest pixel above the background
   max_blobs: 64                 # the brightest this many per frame
+  cluttered_blobs: 256          # more candidate blobs than this: the frame is measured by centroids (one warning)
   reject_green: true            # colour frames: drop green-dominant (visible-light) pixels
   green_ratio: 1.25
   canny_low: 50.0               # paper method only

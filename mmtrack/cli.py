@@ -158,10 +158,18 @@ def cmd_track(args: argparse.Namespace) -> int:
         sink_context = BagPoseSink(args.out, names)
     else:
         sink_context = PoseSink(args.out, names, fmt=args.format)
+    warned_clutter = False
     with sink_context as sink:
         try:
             for index, estimates in tracker.track(source):
                 sink.write(estimates)
+                measurement = tracker.last_measurement
+                clutter = max(measurement.blobs_left.cluttered, measurement.blobs_right.cluttered) if measurement else 0
+                if clutter and not warned_clutter:
+                    warned_clutter = True
+                    sys.stderr.write(f"\nwarning: frame {index} has {clutter} candidate blobs (more than "
+                                     f"detection.cluttered_blobs = {config.detection.cluttered_blobs}): such frames "
+                                     f"are measured by centroids, the brightest {config.detection.max_blobs} kept\n")
                 frames = max(frames, index + 1)
                 tracked += sum(1 for e in estimates if e.valid)
                 progress.step(frames)

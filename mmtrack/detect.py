@@ -65,6 +65,9 @@ class DetectorConfig:
     max_elongation: float = 4.0  # sqrt of the ratio of the principal second moments
     min_peak: float = 0.0  # brightest pixel above the background
     max_blobs: int = 64
+    # a frame with more candidate blobs than this (sun through foliage, a noisy sensor) is measured by plain
+    # centroids: the model fit costs ~0.1-2 ms a blob, and thousands would stall the stream
+    cluttered_blobs: int = 256
     reject_green: bool = True  # colour frames only
     green_ratio: float = 1.25  # green > ratio * max(red, blue) + 8 is a visible light
     canny_low: float = 50.0  # paper method
@@ -87,6 +90,8 @@ class Blobs:
         score: (N,) integrated intensity above the background.
         sigma: (N,) estimated standard deviation of each centre, pixels.
         background, noise: the frame's background level and noise sigma.
+        cluttered: the number of candidate blobs when the frame had more than
+            ``cluttered_blobs`` (and was measured by centroids); 0 otherwise.
     """
 
     uv: np.ndarray
@@ -97,6 +102,7 @@ class Blobs:
     sigma: np.ndarray
     background: float = 0.0
     noise: float = 0.0
+    cluttered: int = 0
 
     def __len__(self) -> int:
         return len(self.uv)
@@ -108,7 +114,7 @@ class Blobs:
 
     def select(self, keep: np.ndarray) -> Blobs:
         return Blobs(self.uv[keep], self.radius[keep], self.area[keep], self.peak[keep], self.score[keep],
-                     self.sigma[keep], self.background, self.noise)
+                     self.sigma[keep], self.background, self.noise, self.cluttered)
 
 
 def to_grey(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
@@ -214,13 +220,14 @@ class BlobDetector:
         keep &= (minor > 0) | (area <= 2)  # a blob of one or two pixels has no second moment to speak of
         keep &= elongation <= config.max_elongation
         chosen = np.flatnonzero(keep)
+        cluttered = len(chosen) if len(chosen) > config.cluttered_blobs else 0
         chosen = chosen[np.argsort(-flux[chosen], kind="stable")][: config.max_blobs]
         if len(chosen) == 0:
             return Blobs.empty(background, noise)
         saturated = peak[chosen] + background >= 255
         floor = np.where(saturated, config.saturated_floor_px, config.sigma_floor_px)
         radius = 2.0 * np.sqrt(np.maximum(0.5 * (mu20 + mu02), 0.0))[chosen]
-        if config.method == "centroid":
+        if config.method == "centroid" or cluttered:
             uv = moments[chosen, 3:5]
             sigma = np.sqrt(noise**2 * moments[chosen, 13] / flux[chosen] ** 2 + floor**2)
         else:
@@ -234,7 +241,7 @@ class BlobDetector:
             uv = params[:, :2]
             sigma = np.sqrt(0.5 * (stats[:, 0] + stats[:, 1]) + floor**2)
             radius = 2.0 * np.sqrt(params[:, 6] ** 2 / 4 + params[:, 7] ** 2)
-        return Blobs(uv, radius, area[chosen], peak[chosen], flux[chosen], sigma, background, noise)
+        return Blobs(uv, radius, area[chosen], peak[chosen], flux[chosen], sigma, background, noise, cluttered)
 
     def _learn_shot_noise(self, stats: np.ndarray) -> None:
         """``kappa = sum (r^2 - var_bg) signal / sum signal^2`` over the converged fits of recent frames."""

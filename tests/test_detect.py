@@ -178,3 +178,21 @@ def test_two_merged_markers_are_measured_between_them_far_outside_either_gate() 
     assert len(blobs) == 1
     for marker in ([78.0, 60.0], [85.0, 62.0]):
         assert np.linalg.norm(blobs.uv[0] - marker) > 20 * blobs.sigma[0]
+
+
+def test_a_cluttered_frame_is_measured_by_centroids_keeping_the_brightest() -> None:
+    """5000 dots (sun through foliage): the model fit would cost seconds; the frame says it was cluttered."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    image = np.full((480, 640), 10, np.uint8)
+    for _ in range(5000):
+        x, y = rng.integers(2, 638), rng.integers(2, 478)
+        cv2.circle(image, (int(x), int(y)), 1, int(rng.integers(60, 250)), -1)
+    image = cv2.GaussianBlur(image, (3, 3), 0.7)
+    config = DetectorConfig()
+    blobs = BlobDetector(config).detect(image)
+    assert blobs.cluttered > config.cluttered_blobs and len(blobs) == config.max_blobs
+    everything = BlobDetector(DetectorConfig(max_blobs=100000, cluttered_blobs=100000, method="centroid")).detect(image)
+    assert blobs.score.min() >= np.sort(everything.score)[-config.max_blobs]  # the brightest were kept
+    assert BlobDetector(config).detect(image[:40, :40]).cluttered == 0

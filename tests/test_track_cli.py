@@ -232,3 +232,16 @@ def test_a_frame_rate_that_is_not_positive_and_finite_is_refused(recording: Path
     assert main(args) == 2
     error = capsys.readouterr().err.strip().splitlines()
     assert len(error) == 1 and "--fps must be a positive finite frame rate" in error[0]
+
+
+def test_a_cluttered_frame_is_reported_once(recording: Path, tmp_path: Path, capsys) -> None:
+    config = tmp_path / "tracker.yaml"
+    config.write_text("detection:\n  cluttered_blobs: 4\n")  # the recording has 7 blobs a camera: every frame
+    out = tmp_path / "poses.csv"
+    assert main(track_args(recording, out, "--config", str(config))) == 0
+    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
+    assert len(warnings) == 1 and "candidate blobs (more than detection.cluttered_blobs = 4)" in warnings[0]
+    # such frames are measured exactly as the centroid method measures every frame
+    config.write_text("detection:\n  method: centroid\n")
+    assert main(track_args(recording, tmp_path / "centroid.csv", "--config", str(config))) == 0
+    assert (tmp_path / "centroid.csv").read_text() == out.read_text()
