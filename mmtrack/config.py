@@ -205,7 +205,21 @@ def config_from_dict(data: Any, path: str | Path = "tracker.yaml") -> TrackerCon
             values[name] = SmootherConfig(enabled=False)
             continue
         values[name] = _section(path, name, cls, section_data)
-    return TrackerConfig(**values)
+    config = TrackerConfig(**values)
+    _check_bounds(path, config)
+    return config
+
+
+#: (lower, upper) settings that must not cross: either alone is in range, together they leave nothing
+_BOUNDS = (("detection.min_area", "detection.max_area"), ("matching.min_depth", "matching.max_depth"))
+
+
+def _check_bounds(path: Path, config: TrackerConfig) -> None:
+    for lower, upper in _BOUNDS:
+        low = getattr(getattr(config, lower.split(".")[0]), lower.split(".")[1])
+        high = getattr(getattr(config, upper.split(".")[0]), upper.split(".")[1])
+        if low > high:
+            raise ConfigError(path, f"{lower} ({low}) is above {upper} ({high}): nothing can pass both")
 
 
 def load_config(path: str | Path | None) -> TrackerConfig:

@@ -23,7 +23,7 @@ from mmtrack.bodies import BodyModel, load_bodies
 from mmtrack.config import TrackerConfig, load_config
 from mmtrack.detect import Blobs
 from mmtrack.detection_process import DetectionProcess
-from mmtrack.errors import FrameError
+from mmtrack.errors import FrameError, MmtrackError
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.io.sources import StereoFrame
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
@@ -37,6 +37,11 @@ class Tracker:
         self.rig = rig
         self.bodies = list(bodies)
         self.config = config or TrackerConfig()
+        needed = self.config.identification.min_markers
+        for body in self.bodies:
+            if len(body) < needed:
+                raise MmtrackError(f"body '{body.name}' has {len(body)} markers but identification.min_markers is "
+                                   f"{needed}: it could never be found")
         self.pipeline = FramePipeline(rig, self.bodies, self.config)
         self.tracks = None
         if self.config.smoother.enabled:

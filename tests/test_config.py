@@ -73,3 +73,13 @@ def test_every_non_finite_number_is_refused() -> None:
                     config_from_dict({section.name: {setting.name: value}})
             checked += 1
     assert checked >= 20
+
+
+@pytest.mark.parametrize("section, low, high, values", [
+    ("detection", "min_area", "max_area", (50, 20)),
+    ("matching", "min_depth", "max_depth", (3.0, 2.0)),
+])
+def test_bounds_that_cross_are_refused(section: str, low: str, high: str, values: tuple) -> None:
+    with pytest.raises(ConfigError, match=f"{section}.{low} .* is above {section}.{high}"):
+        config_from_dict({section: {low: values[0], high: values[1]}})
+    config_from_dict({section: {low: values[1], high: values[0]}})  # the right way round is fine

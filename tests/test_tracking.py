@@ -82,3 +82,14 @@ def test_frames_the_rig_cannot_have_taken_are_refused() -> None:
     with pytest.raises(FrameError, match="right image is 640x481"):
         tracker.process(frame.left, np.zeros((481, 640), np.uint8), 0.0)
     assert tracker.process(frame.left, frame.right, 0.0)  # a good frame after the refused ones is tracked
+
+
+def test_a_body_with_fewer_markers_than_identification_needs_is_refused() -> None:
+    from mmtrack.errors import MmtrackError
+    from mmtrack.sim.testbed import get_scenario
+
+    scenario = get_scenario("demo")  # a body of 4 markers
+    config = dataclasses.replace(TrackerConfig(), identification=dataclasses.replace(
+        TrackerConfig().identification, min_markers=5))
+    with pytest.raises(MmtrackError, match="'plate4' has 4 markers but identification.min_markers is 5"):
+        Tracker(paper_rig(), scenario.bodies, config)
