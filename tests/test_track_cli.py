@@ -245,3 +245,23 @@ def test_a_cluttered_frame_is_reported_once(recording: Path, tmp_path: Path, cap
     config.write_text("detection:\n  method: centroid\n")
     assert main(track_args(recording, tmp_path / "centroid.csv", "--config", str(config))) == 0
     assert (tmp_path / "centroid.csv").read_text() == out.read_text()
+
+
+def test_a_full_disk_keeps_every_whole_frame_and_says_so_in_one_line(recording: Path, tmp_path: Path) -> None:
+    """A file-size limit stands in for a full disk: the writer cuts back to its last whole frame."""
+    import resource
+
+    out = tmp_path / "poses.csv"
+    limit = 12_000  # bytes: about 20 rows of 46 columns, a few frames of two bodies
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    result = subprocess.run([sys.executable, "-c", "import sys; from mmtrack.cli import main; sys.exit(main())",
+                             *track_args(recording, out)], capture_output=True, text=True, preexec_fn=limited,
+                            timeout=120)
+    assert result.returncode == 2
+    error = result.stderr.strip().splitlines()
+    assert len(error) == 1 and "cannot write" in error[0] and "frames before are kept whole" in error[0]
+    poses = read_pose_csv(out)  # readable: no row cut short
+    assert out.stat().st_size <= limit and len(poses["plate"]) == len(poses["wand"]) >= 3

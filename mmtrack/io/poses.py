@@ -15,6 +15,8 @@ Writers flush every row: a crash loses nothing already tracked.
 from __future__ import annotations
 
 import csv
+import io
+import os
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,16 +83,16 @@ class PoseSink:
             raise MmtrackError(f"unknown pose format {self.format!r}; use csv or tum")
         self.bodies = list(bodies)
         self._handles: dict[str, IO[str]] = {}
+        self._whole: dict[str, int] = {}  # per file, its length after the last whole frame written
+        self.frames = 0
         try:
             if self.format == "csv":
-                handle = self.path.open("w", newline="", encoding="utf-8")
-                self._csv = csv.writer(handle)
-                self._csv.writerow(CSV_COLUMNS)
-                handle.flush()
-                self._handles[""] = handle
+                self._handles[""] = self.path.open("w", newline="", encoding="utf-8")
+                self._put({"": _csv_text([CSV_COLUMNS])})
             else:
                 for body in self.bodies:
                     self._handles[body] = self.tum_path(body).open("w", encoding="utf-8")
+                    self._whole[body] = 0
         except OSError as exc:
             self.close()
             raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}") from None
@@ -106,21 +108,53 @@ class PoseSink:
         return [self.path] if self.format == "csv" else [self.tum_path(b) for b in self.bodies]
 
     def write(self, estimates: Iterable[PoseLike]) -> None:
+        """One frame's estimates, written whole or not at all (see :meth:`_put`)."""
+        texts: dict[str, list[str]] = {}
+        rows = []
         for e in estimates:
             if self.format == "csv":
                 cov = np.asarray(e.covariance, dtype=np.float64).reshape(36)
-                self._csv.writerow([_fmt(e.t), e.body, *map(_fmt, e.position), *map(_fmt, e.quaternion),
-                                    int(bool(e.valid)), *map(_fmt, cov)])
-            elif e.valid:
-                handle = self._handles.get(e.body)
-                if handle is not None:
-                    handle.write(" ".join(map(_fmt, [e.t, *e.position, *e.quaternion])) + "\n")
-        for handle in self._handles.values():
-            handle.flush()
+                rows.append([_fmt(e.t), e.body, *map(_fmt, e.position), *map(_fmt, e.quaternion),
+                             int(bool(e.valid)), *map(_fmt, cov)])
+            elif e.valid and e.body in self._handles:
+                texts.setdefault(e.body, []).append(" ".join(map(_fmt, [e.t, *e.position, *e.quaternion])) + "\n")
+        self._put({"": _csv_text(rows)} if self.format == "csv" else {k: "".join(v) for k, v in texts.items()})
+        self.frames += 1
+
+    def _put(self, texts: dict[str, str]) -> None:
+        """Write and flush each file's text; on a write error (a full disk) cut every file back to its last
+        whole frame, close them, and say so in one line: a half-written row would make the file unreadable."""
+        try:
+            for key, text in texts.items():
+                handle = self._handles[key]
+                handle.write(text)
+                handle.flush()
+                self._whole[key] = handle.tell()
+        except OSError as exc:
+            self._cut_back()
+            raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}; the {self.frames} frames before "
+                               "are kept whole") from None
+
+    def _cut_back(self) -> None:
+        for key, handle in self._handles.items():
+            name = handle.name
+            try:
+                handle.close()
+            except OSError:
+                pass  # its buffer could not be written either; the file is cut below
+            try:
+                os.truncate(name, self._whole.get(key, 0))
+            except OSError:
+                pass
+        self._handles = {}
 
     def close(self) -> None:
-        for handle in self._handles.values():
-            handle.close()
+        try:
+            for handle in self._handles.values():
+                handle.close()
+        except OSError as exc:
+            self._cut_back()
+            raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}") from None
         self._handles = {}
 
     def __enter__(self) -> PoseSink:
@@ -128,6 +162,12 @@ class PoseSink:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _csv_text(rows: Iterable[Sequence[object]]) -> str:
+    buffer = io.StringIO()
+    csv.writer(buffer).writerows(rows)
+    return buffer.getvalue()
 
 
 def write_truth_csv(path: str | Path, rows: Iterable[tuple[float, str, np.ndarray, np.ndarray]]) -> None:
