@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from mmtrack.errors import InputFileError
+from mmtrack.errors import InputFileError, hint
 from mmtrack.io.files import read_yaml
 
 #: default tolerance on a pairwise distance when identifying markers, metres
@@ -161,7 +161,15 @@ def load_bodies(path: str | Path, tolerance: float = DEFAULT_DISTANCE_TOLERANCE)
     data = read_yaml(path)
     if not isinstance(data, dict) or not isinstance(data.get("bodies"), list) or not data["bodies"]:
         raise InputFileError(path, "expected a mapping with a non-empty list 'bodies'")
+    unknown = sorted(set(data) - {"bodies"})
+    if unknown:
+        hint(path, f"unknown top-level key '{unknown[0]}' ignored (the file holds a list 'bodies')")
     bodies = [_parse_body(path, i, entry) for i, entry in enumerate(data["bodies"])]
+    for body in bodies:
+        extent = float(np.abs(body.markers).max())
+        if extent > 2.0:
+            hint(path, f"body '{body.name}' has a marker {extent:g} m from its origin: body files are in metres — "
+                       "are its markers in millimetres?")
     for attr in ("name", "id"):
         values = [getattr(b, attr) for b in bodies]
         duplicates = sorted({v for v in values if values.count(v) > 1}, key=str)

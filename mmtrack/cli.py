@@ -177,6 +177,11 @@ def cmd_track(args: argparse.Namespace) -> int:
             progress.close()
     elapsed = time.perf_counter() - start
     fraction = tracked / max(frames * len(bodies), 1)
+    if frames and tracked == 0:
+        from mmtrack.errors import hint
+
+        hint(args.out, f"no body was tracked in any of the {frames} frames: check the rig, the bodies and the "
+                       "exposure (mmtrack markers shows what is detected)")
     outputs = ", ".join(str(p) for p in sink.paths)
     print(f"{frames} frames, {len(bodies)} bodies, tracked {100 * fraction:.1f}% of body-frames, "
           f"{frames / max(elapsed, 1e-9):.0f} frames/s -> {outputs}")
@@ -394,12 +399,27 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_hints() -> None:
+    """The package's hints as one stderr line each (once per process)."""
+    import logging
+
+    from mmtrack.errors import log
+
+    if not any(getattr(h, "_mmtrack", False) for h in log.handlers):
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("mmtrack: warning: %(message)s"))
+        handler._mmtrack = True  # type: ignore[attr-defined]
+        log.addHandler(handler)
+        log.propagate = False
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if getattr(args, "command", None) is None:
         parser.print_help()
         return EXIT_USAGE
+    _show_hints()
     try:
         return int(args.run(args) or 0)
     except MmtrackError as exc:

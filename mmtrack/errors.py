@@ -7,7 +7,17 @@ was found, so the command line can print it as it is and exit with status 2.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
+
+#: where hints go: a warning a user plainly needs (their input is legal but looks wrong); the command line
+#: prints each as one line, ``mmtrack: warning: ...``
+log = logging.getLogger("mmtrack")
+
+
+def hint(source: str | Path, message: str) -> None:
+    """One warning line about ``source``: not an error, but most likely a mistake."""
+    log.warning("%s: %s", source, message)
 
 
 class MmtrackError(Exception):

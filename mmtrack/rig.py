@@ -25,7 +25,7 @@ import numpy as np
 import yaml
 
 from mmtrack import camera_kernels
-from mmtrack.errors import InputFileError
+from mmtrack.errors import InputFileError, hint
 from mmtrack.io.files import read_yaml
 
 #: distortion vector lengths OpenCV's plumb-bob/rational/thin-prism models use
@@ -361,7 +361,7 @@ def rig_from_arrays(
     translation = _as_matrix(path, "T", T, (3,))
     if np.linalg.norm(translation) < 1e-6:
         raise InputFileError(path, "T is zero: the two cameras have no baseline")
-    return StereoRig(
+    rig = StereoRig(
         image_size=_as_image_size(path, image_size),
         left=Camera(K=_as_intrinsics(path, "left.K", K1), D=_as_distortion(path, "left.D", D1)),
         right=Camera(K=_as_intrinsics(path, "right.K", K2), D=_as_distortion(path, "right.D", D2)),
@@ -369,6 +369,24 @@ def rig_from_arrays(
         T=translation,
         source=str(path),
     )
+    _hint_implausible(path, rig)
+    return rig
+
+
+def _hint_implausible(path: Path, rig: StereoRig) -> None:
+    """Warn (one line each) about a rig that is legal but almost certainly not what was meant."""
+    baseline = rig.baseline
+    if baseline > 2.0:
+        hint(path, f"the baseline |T| is {baseline:g} m: rig files are in metres — is T in millimetres?")
+    if rig.T[0] > 0 and abs(rig.T[0]) > abs(rig.T[1]):
+        hint(path, "T[0] > 0 puts the right camera to the left of the left one: are left and right swapped?")
+    width, height = rig.image_size
+    for side in ("left", "right"):
+        K = rig.camera(side).K
+        if not (0 <= K[0, 2] <= width and 0 <= K[1, 2] <= height):
+            hint(path, f"{side} principal point ({K[0, 2]:g}, {K[1, 2]:g}) is outside the {width}x{height} image")
+        if not (0.1 * width <= K[0, 0] <= 20 * width):
+            hint(path, f"{side} focal length {K[0, 0]:g} px is implausible for a {width} px wide image")
 
 
 # --------------------------------------------------------------------------

@@ -182,3 +182,14 @@ def test_bodies_of_twelve_markers_load(tmp_path) -> None:
     path = tmp_path / "bodies.yaml"
     path.write_text(yaml.safe_dump({"bodies": bodies}))
     assert [len(b) for b in load_bodies(path)] == [12] * 4
+
+
+def test_markers_in_millimetres_and_unknown_keys_get_hints(tmp_path, caplog) -> None:
+    path = tmp_path / "bodies.yaml"
+    path.write_text(yaml.safe_dump({"bodys": 1, "bodies": [{"name": "plate", "id": 1, "marker_diameter": 0.03,
+                                                             "markers": [[-90, -50, 0], [70, -50, 0], [60, 75, 0]]}]}))
+    with caplog.at_level("WARNING", logger="mmtrack"):
+        load_bodies(path)
+    messages = [r.getMessage() for r in caplog.records]
+    assert len(messages) == 2
+    assert "unknown top-level key 'bodys'" in messages[0] and "in millimetres" in messages[1]

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -9,6 +10,7 @@ import yaml
 
 from mmtrack.errors import InputFileError
 from mmtrack.rig import (
+    Camera,
     load_rig,
     save_opencv_storage,
     save_rig,
@@ -166,3 +168,25 @@ def test_opencv_storage_missing_key(tmp_path: Path, rig) -> None:
     storage.release()
     with pytest.raises(InputFileError, match="missing key 'D1'"):
         load_rig(path)
+
+
+@pytest.mark.parametrize("change, expected", [
+    (lambda r: dataclasses.replace(r, T=r.T * 1000), "is T in millimetres"),
+    (lambda r: dataclasses.replace(r, T=-r.T), "are left and right swapped"),
+    (lambda r: dataclasses.replace(r, left=Camera(r.left.K * [[1, 1, 5], [1, 1, 1], [1, 1, 1]], r.left.D)),
+     "left principal point"),
+    (lambda r: dataclasses.replace(r, right=Camera(r.right.K * [[100, 1, 1], [1, 100, 1], [1, 1, 1]], r.right.D)),
+     "right focal length"),
+])
+def test_an_implausible_rig_gets_one_hint(tmp_path: Path, rig, caplog, change, expected) -> None:
+    save_rig(change(rig), tmp_path / "rig.yaml")
+    with caplog.at_level("WARNING", logger="mmtrack"):
+        load_rig(tmp_path / "rig.yaml")
+    assert len(caplog.records) == 1 and expected in caplog.records[0].getMessage()
+
+
+def test_a_plausible_rig_gets_no_hint(tmp_path: Path, rig, caplog) -> None:
+    save_rig(rig, tmp_path / "rig.yaml")
+    with caplog.at_level("WARNING", logger="mmtrack"):
+        load_rig(tmp_path / "rig.yaml")
+    assert caplog.records == []
