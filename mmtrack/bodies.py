@@ -145,7 +145,10 @@ def _parse_body(path: Path, index: int, entry: object) -> BodyModel:
     marker_type = entry.get("marker_type", "disc")
     if marker_type not in ("disc", "sphere"):
         raise InputFileError(path, f"{where}.marker_type must be 'disc' or 'sphere', got {marker_type!r}")
-    normal = np.asarray(entry.get("normal", (0.0, 0.0, -1.0)), dtype=np.float64)
+    try:
+        normal = np.asarray(entry.get("normal", (0.0, 0.0, -1.0)), dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputFileError(path, f"{where}.normal must be a non-zero [x, y, z], got {entry['normal']!r}") from None
     if normal.shape != (3,) or not np.isfinite(normal).all() or np.linalg.norm(normal) == 0:
         raise InputFileError(path, f"{where}.normal must be a non-zero [x, y, z]")
     normal = normal / np.linalg.norm(normal)

@@ -10,6 +10,7 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
 
@@ -45,6 +46,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     from mmtrack.io.sources import list_images
     from mmtrack.rig import save_rig
 
+    _check_board_numbers(args)
     cols, rows = Board.parse_size(args.board)
     kind = "charuco" if args.charuco else "chessboard"
     board = Board(kind, cols, rows, args.square, marker=args.marker or 0.0, dictionary=args.dictionary)
@@ -62,11 +64,23 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_board_numbers(args: argparse.Namespace) -> None:
+    """A board's sizes (and a print's resolution) must be finite, and the square and dpi positive."""
+    for name in ("square", "marker", "margin", "dpi"):
+        value = getattr(args, name, None)
+        if value is None:
+            continue
+        at_least = "positive" if name in ("square", "dpi") else "non-negative"
+        if not np.isfinite(value) or value < 0 or (at_least == "positive" and value == 0):
+            raise MmtrackError(f"--{name} must be a {at_least} finite number, got {value}")
+
+
 def cmd_board(args: argparse.Namespace) -> int:
     import cv2
 
     from mmtrack.calibrate import Board, render_board
 
+    _check_board_numbers(args)
     cols, rows = Board.parse_size(args.board)
     kind = "charuco" if args.charuco else "chessboard"
     board = Board(kind, cols, rows, args.square, marker=args.marker or 0.0, dictionary=args.dictionary)
@@ -91,6 +105,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
         raise MmtrackError("give a SCENARIO and --out DIR (or --list)")
     from mmtrack.sim.record import write_recording
 
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise MmtrackError(f"--out {args.out}: exists and is not a folder (a recording is a folder)")
     scenario = get_scenario(args.scenario)
     out = write_recording(scenario, args.out, seed=args.seed, frames=args.frames, rgb=not args.no_rgb)
     count = scenario.frames if args.frames is None else min(args.frames, scenario.frames)

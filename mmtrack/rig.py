@@ -454,17 +454,27 @@ def _fs_matrix(storage: cv2.FileStorage, key: str) -> np.ndarray | None:
     return mat
 
 
+def _opencv_reason(exc: BaseException) -> str:
+    """OpenCV's own words on a parse failure, on one line (it chains them as ``error: (-212:...) ... 'why'``)."""
+    cause = exc.__cause__ if isinstance(exc, SystemError) and exc.__cause__ is not None else exc
+    text = " ".join(str(cause).split())
+    return text.split("error: ", 1)[-1][:160]
+
+
 def load_opencv_storage(path: str | Path) -> StereoRig:
     """Load an OpenCV FileStorage stereo file (``M1 D1 M2 D2 R T`` and image size)."""
     path = Path(path)
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error:
-        raise InputFileError(path, "not a readable OpenCV FileStorage file") from None
+    except (cv2.error, SystemError) as exc:
+        raise InputFileError(path, f"not a readable OpenCV FileStorage file ({_opencv_reason(exc)})") from None
     if not storage.isOpened():
         raise InputFileError(path, "not a readable OpenCV FileStorage file")
     try:
-        values = {key: _fs_matrix(storage, key) for key in ("M1", "D1", "M2", "D2", "R", "T")}
+        try:
+            values = {key: _fs_matrix(storage, key) for key in ("M1", "D1", "M2", "D2", "R", "T")}
+        except (cv2.error, SystemError) as exc:  # a matrix whose rows, cols and data disagree, a cut-off file
+            raise InputFileError(path, f"malformed OpenCV matrix ({_opencv_reason(exc)})") from None
         for key, value in values.items():
             if value is None:
                 raise InputFileError(path, f"missing key '{key}'")

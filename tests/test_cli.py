@@ -52,3 +52,45 @@ def test_board_command_writes_png(tmp_path: Path) -> None:
     image = cv2.imread(str(out), cv2.IMREAD_GRAYSCALE)
     # 10 x 7 squares of 25 mm plus 10 mm margins at 200 dpi
     assert abs(image.shape[1] - (10 * 0.025 + 0.02) * 200 / 0.0254) < 2
+
+
+def _one_line_error(capsys, argv: list[str], expected: str) -> None:
+    assert main(argv) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and expected in error[0], error
+
+
+@pytest.mark.parametrize("mangle, expected", [
+    (lambda text: text[: len(text) // 2], "malformed OpenCV matrix"),                       # cut off
+    (lambda text: text.replace("data: [", "data: [ 1.2.3,", 1), "not a readable OpenCV FileStorage"),
+    (lambda text: text.replace("rows: 3", "rows: 300000", 1), "malformed OpenCV matrix"),   # 51 GB, once
+    (lambda text: text.replace("cols:", "cols", 1), "not a readable OpenCV FileStorage"),     # a typo
+])
+def test_a_malformed_opencv_rig_file_is_one_line(tmp_path: Path, capsys, mangle, expected) -> None:
+    from mmtrack.rig import save_opencv_storage
+    from mmtrack.sim.testbed import paper_rig
+
+    save_opencv_storage(paper_rig(), tmp_path / "good.yml")
+    bad = tmp_path / "rig.yml"
+    bad.write_text(mangle((tmp_path / "good.yml").read_text()))
+    _one_line_error(capsys, ["markers", "--rig", str(bad), "--left", str(tmp_path), "--right", str(tmp_path),
+                             "--out", str(tmp_path / "m.csv")], f"{bad}: {expected}")
+
+
+def test_other_hostile_input_is_one_line(tmp_path: Path, capsys) -> None:
+    bodies = tmp_path / "bodies.yaml"
+    bodies.write_text("bodies:\n  - {name: p, id: 1, marker_diameter: 0.03, normal: up,\n"
+                      "     markers: [[0, 0, 0], [0.1, 0, 0], [0, 0.12, 0]]}\n")
+    from mmtrack.bodies import load_bodies
+    from mmtrack.errors import InputFileError
+
+    with pytest.raises(InputFileError, match=r"bodies\[0\].normal must be a non-zero \[x, y, z\], got 'up'"):
+        load_bodies(bodies)
+    binary = tmp_path / "poses.csv"
+    binary.write_bytes(bytes(range(256)) * 8)
+    _one_line_error(capsys, ["eval", str(binary), "--truth", str(binary)], "not a text file")
+    _one_line_error(capsys, ["board", "--board", "9x6", "--square", "nan", "--out", str(tmp_path / "b.png")],
+                    "--square must be a positive finite number")
+    existing = tmp_path / "exists.txt"
+    existing.write_text("x")
+    _one_line_error(capsys, ["sim", "demo", "--out", str(existing)], "exists and is not a folder")

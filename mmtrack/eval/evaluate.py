@@ -28,6 +28,8 @@ def _is_motive(path: Path) -> bool:
             return handle.read(16).startswith("Format Version")
     except OSError:
         return False
+    except UnicodeDecodeError:
+        raise InputFileError(path, "not a text file (a CSV, TUM or Motive export was expected)") from None
 
 
 def load_tracks(path: str | Path) -> dict[str, PoseTrack]:
