@@ -536,6 +536,8 @@ def load_ros_camera_info_pair(folder: str | Path) -> StereoRig:
     right_path, size_r, K2, D2, R_r, P_r = arrays["right"]
     if size_l != size_r:
         raise InputFileError(right_path, f"image size {size_r} differs from left.yaml's {size_l}")
+    if abs(np.linalg.det(P_r[:, :3])) < 1e-9 * max(np.abs(P_r[:, :3]).max(), 1e-12) ** 3:
+        raise InputFileError(right_path, "projection_matrix's left 3x3 is singular: no camera projects like that")
     t_r = np.linalg.solve(P_r[:, :3], P_r[:, 3])
     return rig_from_arrays(folder, size_l, K1, D1, K2, D2, R_r.T @ R_l, R_r.T @ t_r)
 

@@ -190,3 +190,12 @@ def test_a_plausible_rig_gets_no_hint(tmp_path: Path, rig, caplog) -> None:
     with caplog.at_level("WARNING", logger="mmtrack"):
         load_rig(tmp_path / "rig.yaml")
     assert caplog.records == []
+
+
+def test_a_camera_info_with_a_singular_projection_is_refused(tmp_path: Path, rig) -> None:
+    save_ros_camera_info_pair(rig, tmp_path)
+    info = yaml.safe_load((tmp_path / "right.yaml").read_text())
+    info["projection_matrix"]["data"] = [0.0] * 12
+    (tmp_path / "right.yaml").write_text(yaml.safe_dump(info))
+    with pytest.raises(InputFileError, match="right.yaml: projection_matrix's left 3x3 is singular"):
+        load_rig(tmp_path)
