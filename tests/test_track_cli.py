@@ -265,3 +265,15 @@ def test_a_full_disk_keeps_every_whole_frame_and_says_so_in_one_line(recording: 
     assert len(error) == 1 and "cannot write" in error[0] and "frames before are kept whole" in error[0]
     poses = read_pose_csv(out)  # readable: no row cut short
     assert out.stat().st_size <= limit and len(poses["plate"]) == len(poses["wand"]) >= 3
+
+
+def test_the_same_source_for_both_cameras_gets_a_hint(recording: Path, caplog) -> None:
+    from mmtrack.io.sources import StereoSource
+
+    with caplog.at_level("WARNING", logger="mmtrack"):
+        StereoSource(recording / "left", recording / "left", fps=30.0)
+    assert len(caplog.records) == 1 and "left and right are the same source" in caplog.records[0].getMessage()
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="mmtrack"):
+        StereoSource(recording / "left", recording / "right", fps=30.0)
+    assert caplog.records == []

@@ -15,7 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mmtrack.errors import InputFileError, SourceError
+from mmtrack.errors import InputFileError, SourceError, hint
 from mmtrack.io.files import read_csv_rows
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
@@ -159,6 +159,9 @@ class StereoSource:
     def __init__(
         self, left: str | Path, right: str | Path, stamps: str | Path | None = None, fps: float | None = None
     ) -> None:
+        if str(left) == str(right) or (Path(str(left).split(":")[0]).exists()
+                                       and Path(str(left)).resolve() == Path(str(right)).resolve()):
+            hint(left, "left and right are the same source: every marker will sit at zero disparity")
         self.left = open_source(left)
         self.right = open_source(right)
         self.stamps = read_stamps(stamps) if stamps is not None else None
