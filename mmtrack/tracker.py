@@ -88,6 +88,8 @@ class Tracker:
 
     def process_detected(self, blobs_left: Blobs, blobs_right: Blobs, t: float) -> list[PoseEstimate]:
         """:meth:`process` on a frame whose blobs were detected already (pipelined mode)."""
+        if not np.isfinite(t):
+            raise FrameError(f"frame time must be a finite number of seconds, got {t}")
         if self.tracks is None:
             measurement = self.pipeline.process_detected(blobs_left, blobs_right, t)
             self.last_measurement = measurement
