@@ -106,10 +106,11 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
     return lines
 
 
-def _end_to_end_ms(tracker: Tracker, frames: list) -> np.ndarray:
-    """Per-frame wall time of ``tracker.process``, after the first frames have warmed the caches."""
+def _end_to_end_ms(tracker: Tracker, frames: list, skip: int | None = None) -> np.ndarray:
+    """Per-frame wall time of ``tracker.process``, from frame ``skip`` on (default: once the first frames
+    have warmed the caches)."""
     ms = 1e3 * np.array([_times(lambda f=f: tracker.process(f.left, f.right, f.t), 1)[0] for f in frames])
-    return ms[min(10, len(ms) // 5):]
+    return ms[min(10, len(ms) // 5) if skip is None else skip:]
 
 
 def apriltag_ms(frames: int, seed: int = 0) -> tuple[np.ndarray, float]:
@@ -189,14 +190,12 @@ def run_generalization_speed(scenes: int = 40, frames: int = 30, first_seed: int
     groups: dict[str, list[float]] = {}
     for scene in generate_scenes(scenes, frames, first_seed):
         sim_frames = list(render_frames(scene, scene.rig, seed=scene.seed))
-        tracker = Tracker(scene.rig, scene.bodies, TrackerConfig())
-        ms = 1e3 * np.array([_times(lambda f=f, tr=tracker: tr.process(f.left, f.right, f.t), 1)[0]
-                             for f in sim_frames])
+        ms = _end_to_end_ms(Tracker(scene.rig, scene.bodies, TrackerConfig()), sim_frames, skip=3)
         width, height = scene.rig.image_size
         size = "640x480" if (width, height) == (640, 480) else "larger images"
         bodies = f"{len(scene.bodies)} bod{'y' if len(scene.bodies) == 1 else 'ies'}"
         for key in (f"{size}, {bodies}", "all scenes"):
-            groups.setdefault(key, []).append(float(np.median(ms[3:])))
+            groups.setdefault(key, []).append(float(np.median(ms)))
     for key in sorted(groups):
         values = np.array(groups[key])
         lines.append(f"  {key:<26s} {len(values):3d} scenes  median {np.median(values):6.3f} ms  90% "

@@ -226,8 +226,9 @@ def unrectify(K, D, M_inverse, uv_rect):
 
 
 @numba.njit(cache=True, nogil=True)
-def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
-    """(N, 2) image centroids of discs (``normals``) or spheres (``sphere``) of ``radius`` at camera-frame centres.
+def outline_circles(centres, normals, radius, sphere):
+    """The circle each marker's image outlines, camera frame: (middles, e1, e2, rings), the circle
+    ``middle + ring (cos p e1 + sin p e2)``.
 
     A disc's outline is its rim; a sphere's, its limb: the circle of tangency
     seen from the camera, centre ``c (1 - r^2/|c|^2)``, radius ``r sqrt(1 - r^2/|c|^2)``,
@@ -258,6 +259,13 @@ def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
         u0, u1, u2 = u0 / length, u1 / length, u2 / length
         e1[i, 0], e1[i, 1], e1[i, 2] = u0, u1, u2
         e2[i, 0], e2[i, 1], e2[i, 2] = a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0
+    return middles, e1, e2, rings
+
+
+@numba.njit(cache=True, nogil=True)
+def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
+    """(N, 2) image centroids of discs (``normals``) or spheres (``sphere``) of ``radius`` at camera-frame centres."""
+    middles, e1, e2, rings = outline_circles(centres, normals, radius, sphere)
     return outline_centroids(K, D, middles, e1, e2, rings, count)
 
 
@@ -379,10 +387,3 @@ def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv
                 row += 2
     return R, t, covariance, np.dot(r, r), len(r), np.sqrt(squared_px / max(len(r), 1))
 
-
-@numba.njit(cache=True, nogil=True)
-def marker_outline_shifts(K, D, centres, normals, radius, sphere, count):
-    """(N, 2) image centroid minus projected centre of each marker (see :func:`marker_outline_centroids`)."""
-    shifts = marker_outline_centroids(K, D, centres, normals, radius, sphere, count)
-    shifts -= project(K, D, centres)
-    return shifts

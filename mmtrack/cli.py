@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmtrack.errors import MmtrackError
+from mmtrack.errors import MmtrackError, hint
 
 EXIT_USAGE = 2
 
@@ -183,9 +183,9 @@ def cmd_track(args: argparse.Namespace) -> int:
                 clutter = max(measurement.blobs_left.cluttered, measurement.blobs_right.cluttered) if measurement else 0
                 if clutter and not warned_clutter:
                     warned_clutter = True
-                    sys.stderr.write(f"\nwarning: frame {index} has {clutter} candidate blobs (more than "
-                                     f"detection.cluttered_blobs = {config.detection.cluttered_blobs}): such frames "
-                                     f"are measured by centroids, the brightest {config.detection.max_blobs} kept\n")
+                    hint(args.left, f"frame {index} has {clutter} candidate blobs (more than "
+                                    f"detection.cluttered_blobs = {config.detection.cluttered_blobs}): such frames "
+                                    f"are measured by centroids, the brightest {config.detection.max_blobs} kept")
                 frames = max(frames, index + 1)
                 tracked += sum(1 for e in estimates if e.valid)
                 progress.step(frames)
@@ -194,8 +194,6 @@ def cmd_track(args: argparse.Namespace) -> int:
     elapsed = time.perf_counter() - start
     fraction = tracked / max(frames * len(bodies), 1)
     if frames and tracked == 0:
-        from mmtrack.errors import hint
-
         hint(args.out, f"no body was tracked in any of the {frames} frames: check the rig, the bodies and the "
                        "exposure (mmtrack markers shows what is detected)")
     outputs = ", ".join(str(p) for p in sink.paths)
@@ -421,12 +419,21 @@ def _show_hints() -> None:
 
     from mmtrack.errors import log
 
-    if not any(getattr(h, "_mmtrack", False) for h in log.handlers):
-        handler = logging.StreamHandler(sys.stderr)
+    class CurrentStderr(logging.StreamHandler):
+        """Writes to whatever sys.stderr is when a hint is emitted (callers and tests redirect it)."""
+
+        @property
+        def stream(self):  # noqa: ANN202 - logging's own attribute
+            return sys.stderr
+
+        @stream.setter
+        def stream(self, _value) -> None:
+            pass
+
+    if not any(type(h).__name__ == "CurrentStderr" for h in log.handlers):
+        handler = CurrentStderr()
         handler.setFormatter(logging.Formatter("mmtrack: warning: %(message)s"))
-        handler._mmtrack = True  # type: ignore[attr-defined]
         log.addHandler(handler)
-        log.propagate = False
 
 
 def main(argv: Sequence[str] | None = None) -> int:

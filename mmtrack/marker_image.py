@@ -55,36 +55,20 @@ def disc_image_rays(centres: np.ndarray, normals: np.ndarray, radius: float | np
 OUTLINE_POINTS = 64
 
 
-def _outline_circles(centres: np.ndarray, normals: np.ndarray, radius: float,
-                     kind: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """The circle each marker's image outlines: (middles, e1, e2, rings), camera frame.
-
-    A disc's rim ``c + r (cos p e1 + sin p e2)``; a sphere's limb, the circle of
-    tangency seen from the camera: centre ``c (1 - r^2/|c|^2)``, radius
-    ``r sqrt(1 - r^2/|c|^2)``, perpendicular to the line of sight.
-    """
-    centres = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
-    if kind == "sphere":
-        distance2 = np.einsum("ni,ni->n", centres, centres)
-        axis = centres / np.sqrt(distance2)[:, None]
-        middle = centres * (1 - radius**2 / distance2)[:, None]
-        ring = radius * np.sqrt(np.maximum(1 - radius**2 / distance2, 0.0))
-    else:
-        axis = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
-        axis = axis / np.linalg.norm(axis, axis=1, keepdims=True)
-        middle = centres
-        ring = np.full(len(centres), float(radius))
-    helper = np.where(np.abs(axis[:, :1]) < 0.9, [[1.0, 0.0, 0.0]], [[0.0, 1.0, 0.0]])
-    e1 = np.cross(axis, helper)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    e2 = np.cross(axis, e1)
-    return middle, e1, e2, ring
+def _marker_arrays(centres: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) centres and normals as the kernels take them (normals broadcast to the centres)."""
+    centres = np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3)
+    return centres, np.ascontiguousarray(np.broadcast_to(np.asarray(normals, dtype=np.float64), centres.shape))
 
 
 def outline_points(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str,
                    count: int = OUTLINE_POINTS) -> np.ndarray:
-    """(N, count, 3) camera-frame points whose images outline each marker's image (see :func:`_outline_circles`)."""
-    middle, e1, e2, ring = _outline_circles(centres, normals, radius, kind)
+    """(N, count, 3) camera-frame points whose images outline each marker's image.
+
+    A disc's rim, or a sphere's limb (:func:`mmtrack.camera_kernels.outline_circles`).
+    """
+    middle, e1, e2, ring = camera_kernels.outline_circles(*_marker_arrays(centres, normals), float(radius),
+                                                          kind == "sphere")
     phase = 2 * np.pi * np.arange(count) / count
     return middle[:, None, :] + ring[:, None, None] * (np.cos(phase)[None, :, None] * e1[:, None, :]
                                                         + np.sin(phase)[None, :, None] * e2[:, None, :])
@@ -103,11 +87,9 @@ def project_image_centroids(camera: Camera, centres: np.ndarray, normals: np.nda
     near the edge of a k1 = -0.3 lens.
     """
     if camera.kernel_coefficients is not None:
-        return camera_kernels.marker_outline_centroids(
-            camera.kernel_intrinsics, camera.kernel_coefficients,
-            np.ascontiguousarray(centres, dtype=np.float64).reshape(-1, 3),
-            np.ascontiguousarray(normals, dtype=np.float64).reshape(-1, 3), float(radius), kind == "sphere",
-            OUTLINE_POINTS)
+        return camera_kernels.marker_outline_centroids(camera.kernel_intrinsics, camera.kernel_coefficients,
+                                                       *_marker_arrays(centres, normals), float(radius),
+                                                       kind == "sphere", OUTLINE_POINTS)
     outline = outline_points(centres, normals, radius, kind)
     count, samples = outline.shape[:2]
     uv = camera.project(outline.reshape(-1, 3)).reshape(count, samples, 2)
@@ -142,19 +124,10 @@ def image_centroid_shift(rig: StereoRig, markers: np.ndarray, normal: np.ndarray
     centre that projection models predict. It varies slowly with the pose, so
     evaluating it at a prediction or a first fit is accurate to second order.
     """
-    if rig.left.kernel_coefficients is not None and rig.right.kernel_coefficients is not None:
-        centres = np.ascontiguousarray(np.asarray(markers, dtype=np.float64) @ R.T + t)
-        normals = np.ascontiguousarray(np.broadcast_to(R @ np.asarray(normal, dtype=np.float64), centres.shape))
-        shifts = []
-        for camera, points, directions in ((rig.left, centres, normals),
-                                           (rig.right, np.ascontiguousarray(rig.to_right_frame(centres)),
-                                            np.ascontiguousarray(normals @ rig.R.T))):
-            shifts.append(camera_kernels.marker_outline_shifts(camera.kernel_intrinsics, camera.kernel_coefficients,
-                                                               points, directions, float(radius), kind == "sphere",
-                                                               OUTLINE_POINTS))
-        return shifts[0], shifts[1]
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    centroid_left, centroid_right = marker_image_centres(rig, markers, normal, radius, kind, T)
-    projected_left, projected_right = rig.project(np.asarray(markers, dtype=np.float64) @ R.T + t)
-    return centroid_left - projected_left, centroid_right - projected_right
+    centres = np.asarray(markers, dtype=np.float64) @ R.T + t
+    normals = R @ np.asarray(normal, dtype=np.float64)
+    shifts = []
+    for camera, points, directions in ((rig.left, centres, normals),
+                                       (rig.right, rig.to_right_frame(centres), rig.R @ normals)):
+        shifts.append(project_image_centroids(camera, points, directions, radius, kind) - camera.project(points))
+    return shifts[0], shifts[1]

@@ -71,13 +71,11 @@ class Tracker:
         it, and the poses would be wrong — or a time that is not finite. Time
         that does not advance restarts every track.
         """
-        self.check_frame(left_image, right_image, t)
+        self.check_images(left_image, right_image)
         return self.process_detected(*self.pipeline.detect(left_image, right_image), t)
 
-    def check_frame(self, left_image: np.ndarray, right_image: np.ndarray, t: float) -> None:
-        """Refuse a frame the rig cannot have taken (see :meth:`process`)."""
-        if not np.isfinite(t):
-            raise FrameError(f"frame time must be a finite number of seconds, got {t}")
+    def check_images(self, left_image: np.ndarray, right_image: np.ndarray) -> None:
+        """Refuse images the rig cannot have taken (see :meth:`process`)."""
         width, height = self.rig.image_size
         for side, image in (("left", left_image), ("right", right_image)):
             shape = np.shape(image)
@@ -98,6 +96,11 @@ class Tracker:
                                        "frame") for o in measurement.bodies if o.fit is not None]
         filtered, self.smoothed, self.last_measurement = self.tracks.update_detected(blobs_left, blobs_right, t)
         return filtered
+
+    def _checked(self, frames: Iterable[StereoFrame]) -> Iterator[StereoFrame]:
+        for frame in frames:
+            self.check_images(frame.left, frame.right)
+            yield frame
 
     #: frames detected ahead of the one being tracked in pipelined mode
     PIPELINE_DEPTH = 2
@@ -141,9 +144,9 @@ class Tracker:
             self.keep_smoothed()
         pipelined = self.config.tracking.pipelined if pipelined is None else pipelined
         index = -1
-        checked = (f for f in frames if self.check_frame(f.left, f.right, f.t) is None)
-        for frame, (blobs_left, blobs_right) in (self._detected_ahead(checked) if pipelined else
-                                                 ((f, self.pipeline.detect(f.left, f.right)) for f in checked)):
+        for frame, (blobs_left, blobs_right) in (self._detected_ahead(self._checked(frames)) if pipelined else
+                                                 ((f, self.pipeline.detect(f.left, f.right))
+                                                  for f in self._checked(frames))):
             index = frame.index
             filtered = self.process_detected(blobs_left, blobs_right, frame.t)
             if estimate == "smoothed" and self.tracks is not None:

@@ -239,7 +239,7 @@ def test_a_cluttered_frame_is_reported_once(recording: Path, tmp_path: Path, cap
     config.write_text("detection:\n  cluttered_blobs: 4\n")  # the recording has 7 blobs a camera: every frame
     out = tmp_path / "poses.csv"
     assert main(track_args(recording, out, "--config", str(config))) == 0
-    warnings = [line for line in capsys.readouterr().err.splitlines() if line.startswith("warning:")]
+    warnings = [line for line in capsys.readouterr().err.splitlines() if "warning:" in line]
     assert len(warnings) == 1 and "candidate blobs (more than detection.cluttered_blobs = 4)" in warnings[0]
     # such frames are measured exactly as the centroid method measures every frame
     config.write_text("detection:\n  method: centroid\n")
