@@ -38,6 +38,14 @@ def run_demo(scenario_name: str = "demo", seed: int = 0) -> list[str]:
                  f"({1e3 * render_s / len(frames):.1f} ms a frame, truth included)")
     configs = {"per-frame pose": TrackerConfig(smoother=SmootherConfig(enabled=False)),
                "GTSAM smoother": load_config(TESTBED_CONFIG)}
+    # The compiled kernels are built on the first run after an install (and loaded from numba's cache after):
+    # warm them on throwaway trackers, so that the rates below are the tracker's, not the compiler's.
+    start = time.perf_counter()
+    for config in configs.values():
+        warm = Tracker(rig, scenario.bodies, config)
+        for frame in frames[:3]:
+            warm.process(frame.left, frame.right, frame.t)
+    lines.append(f"  compiled kernels ready in {time.perf_counter() - start:.1f} s (built once per install)")
     for label, config in configs.items():
         tracker = Tracker(rig, scenario.bodies, config)
         tracker.keep_smoothed()
