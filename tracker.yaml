@@ -77,3 +77,21 @@ markers:                        # `mmtrack markers`
   persistent_ids: false         # Kalman-filtered marker identities across frames instead of per-frame indices
   process_noise: 5.0            # m/s^2
   gate_m: 0.05                  # metres
+
+camera:                         # live capture: --left /dev/video0 --right /dev/video2, or --stereo /dev/video0
+  width: 0                      # pixels; 0: the rig's image_size (twice its width for a side-by-side --stereo device)
+  height: 0
+  fps: 30.0
+  exposure_us: 500.0            # manual exposure: the paper's minimal exposure (V4L2 counts in 100 us steps)
+  gain: 0.0                     # the device's own units
+  auto_exposure: false
+  fourcc: ""                    # pixel format to ask for (GREY, YUYV, MJPG); "": the device's default
+  queue: 2                      # frames buffered per camera; when full the oldest is dropped (and counted)
+  pair_window: 0.5              # left and right pair within this many frame periods of each other
+
+publish:                        # --publish ros2 | foxglove, and the frames of --out FILE.bag
+  namespace: mmtrack            # topics /<namespace>/<body>/pose
+  frame_id: left_camera_optical_frame   # the left camera (ROS optical-frame convention: z forward, x right, y down)
+  child_frame: "{body}"         # each body's tf frame; {body} is the body's name
+  foxglove_host: 127.0.0.1      # 0.0.0.0 to serve other machines
+  foxglove_port: 8765

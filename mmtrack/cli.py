@@ -7,6 +7,8 @@ and exit with status 2; no traceback.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import dataclasses
 import sys
 import time
 from collections.abc import Sequence
@@ -31,11 +33,16 @@ def _stereo_input_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rig", required=True, help="rig.yaml, an OpenCV FileStorage stereo file, or a ROS camera_info folder"
     )
-    parser.add_argument("--left", required=True, help="left video, image folder, quoted glob, or ROS 2 BAG:/topic")
-    parser.add_argument("--right", required=True, help="right video, image folder, quoted glob, or ROS 2 BAG:/topic")
+    parser.add_argument("--left", help="left video, image folder, quoted glob, ROS 2 BAG:/topic, or a camera: "
+                                       "/dev/video0, an index, or play:FOLDER (a recording played live)")
+    parser.add_argument("--right", help="right input, as --left")
+    parser.add_argument("--stereo", metavar="DEVICE",
+                        help="one camera delivering both views side by side (instead of --left/--right)")
     parser.add_argument("--stamps", help="CSV with columns frame,t (mid-exposure seconds)")
     parser.add_argument("--fps", type=float, help="frame rate when there are no stamps and the input has none")
     parser.add_argument("--config", help="tracker.yaml with settings (see tracker.yaml in the repository)")
+    parser.add_argument("--record", metavar="DIR",
+                        help="also write the frames and their stamps as a recording folder, as they arrive")
 
 
 # --------------------------------------------------------------------------
@@ -144,22 +151,74 @@ class _Progress:
 def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool):
     from mmtrack.bodies import load_bodies
     from mmtrack.config import load_config
+    from mmtrack.io.capture import is_live, open_live
     from mmtrack.io.sources import StereoSource
     from mmtrack.rig import load_rig
 
     config = load_config(args.config)
     rig = load_rig(args.rig)
     bodies = load_bodies(args.bodies, config.identification.distance_tolerance) if with_bodies else []
-    source = StereoSource(args.left, args.right, stamps=args.stamps, fps=args.fps)
+    if args.stereo is not None or is_live(args.left) or is_live(args.right):
+        if args.stereo is not None and (args.left or args.right):
+            raise MmtrackError("give --stereo DEVICE or --left and --right, not both")
+        if args.stamps:
+            raise MmtrackError("--stamps is for recordings; live frames are stamped when they are captured")
+        camera = config.camera if args.fps is None else dataclasses.replace(config.camera, fps=_positive_fps(args))
+        source = open_live(args.left, args.right, args.stereo, camera, rig.image_size)
+    else:
+        if not args.left or not args.right:
+            raise MmtrackError("give --left and --right (recordings or cameras), or --stereo DEVICE")
+        source = StereoSource(args.left, args.right, stamps=args.stamps, fps=args.fps,
+                              pair_window=config.camera.pair_window)
     return config, rig, bodies, source
 
 
-def cmd_track(args: argparse.Namespace) -> int:
-    import dataclasses
+def _positive_fps(args: argparse.Namespace) -> float:
+    if not (np.isfinite(args.fps) and args.fps > 0):
+        raise MmtrackError(f"--fps must be a positive finite frame rate, got {args.fps}")
+    return float(args.fps)
 
-    from mmtrack.io.poses import PoseSink
+
+@contextlib.contextmanager
+def _frames_of(source, args: argparse.Namespace, rig):
+    """The source's frames, recorded as they pass when --record is given; live cameras stopped at the end."""
+    from mmtrack.io.recording import RecordingWriter
+
+    recorder = RecordingWriter(args.record, rig) if args.record else None
+
+    def frames():
+        for frame in source:
+            if recorder is not None:
+                recorder.write(frame)
+            yield frame
+
+    try:
+        yield frames()
+    finally:
+        if hasattr(source, "close"):
+            source.close()
+        if recorder is not None:
+            recorder.close()
+
+
+def _report_source(source, args: argparse.Namespace) -> None:
+    """What the input lost on the way: capture drops and frames without a partner (live), pairing (bags)."""
+    stats = getattr(source, "stats", None)
+    if stats is not None:
+        line = stats.summary()
+        (hint(args.left or args.stereo, line) if stats.lost or any(c.stopped for c in stats.cameras)
+         else print(line, file=sys.stderr))
+    pairing = getattr(source, "pairing", None)
+    if pairing is not None and (pairing.unpaired_left or pairing.unpaired_right or pairing.out_of_order):
+        hint(args.left, f"paired by stamp: {pairing.summary()}")
+
+
+def cmd_track(args: argparse.Namespace) -> int:
+    from mmtrack.io.poses import STDOUT, PoseSink
     from mmtrack.tracker import Tracker
 
+    if args.out is None and not args.publish:
+        raise MmtrackError("give --out FILE (or --out - for standard output), --publish, or both")
     config, rig, bodies, source = _load_tracking_inputs(args, with_bodies=True)
     if args.estimate is not None:
         config = dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, estimate=args.estimate))
@@ -168,17 +227,28 @@ def cmd_track(args: argparse.Namespace) -> int:
     progress = _Progress(source.count)
     start = time.perf_counter()
     names = [b.name for b in bodies]
-    if args.format == "rosbag" or (args.format is None and args.out.endswith(".bag")):
-        from mmtrack.io.rosbag import BagPoseSink
+    with contextlib.ExitStack() as outputs:
+        sinks = []
+        if args.out is not None:
+            if args.format == "rosbag" or (args.format is None and args.out.endswith(".bag")):
+                from mmtrack.io.ros import RosNames
+                from mmtrack.io.rosbag import BagPoseSink
 
-        sink_context = BagPoseSink(args.out, names)
-    else:
-        sink_context = PoseSink(args.out, names, fmt=args.format)
-    warned_clutter = False
-    with sink_context as sink:
+                sinks.append(outputs.enter_context(BagPoseSink(args.out, names, RosNames.from_config(config.publish))))
+            else:
+                sinks.append(outputs.enter_context(PoseSink(args.out, names, fmt=args.format)))
+        for kind in dict.fromkeys(args.publish or []):
+            from mmtrack.io.publish import open_publisher
+
+            publisher = open_publisher(kind, names, config.publish)
+            outputs.callback(publisher.close)
+            sinks.append(publisher)
+        warned_clutter = False
+        frame_stream = outputs.enter_context(_frames_of(source, args, rig))
         try:
-            for index, estimates in tracker.track(source):
-                sink.write(estimates)
+            for index, estimates in tracker.track(frame_stream):
+                for sink in sinks:
+                    sink.write(estimates)
                 measurement = tracker.last_measurement
                 clutter = max(measurement.blobs_left.cluttered, measurement.blobs_right.cluttered) if measurement else 0
                 if clutter and not warned_clutter:
@@ -192,13 +262,17 @@ def cmd_track(args: argparse.Namespace) -> int:
         finally:
             progress.close()
     elapsed = time.perf_counter() - start
+    _report_source(source, args)
     fraction = tracked / max(frames * len(bodies), 1)
     if frames and tracked == 0:
-        hint(args.out, f"no body was tracked in any of the {frames} frames: check the rig, the bodies and the "
-                       "exposure (mmtrack markers shows what is detected)")
-    outputs = ", ".join(str(p) for p in sink.paths)
-    print(f"{frames} frames, {len(bodies)} bodies, tracked {100 * fraction:.1f}% of body-frames, "
-          f"{frames / max(elapsed, 1e-9):.0f} frames/s -> {outputs}")
+        hint(args.out or args.left, f"no body was tracked in any of the {frames} frames: check the rig, the bodies "
+                                    "and the exposure (mmtrack markers shows what is detected)")
+    written = [str(p) for sink in sinks for p in getattr(sink, "paths", [])]
+    written += [f"--publish {kind}" for kind in dict.fromkeys(args.publish or [])]
+    written += [f"--record {args.record}"] if args.record else []
+    summary = (f"{frames} frames, {len(bodies)} bodies, tracked {100 * fraction:.1f}% of body-frames, "
+               f"{frames / max(elapsed, 1e-9):.0f} frames/s -> {', '.join(written) or 'standard output'}")
+    print(summary, file=sys.stderr if args.out == STDOUT else sys.stdout)
     return 0
 
 
@@ -219,11 +293,11 @@ def cmd_markers(args: argparse.Namespace) -> int:
         handle = open(args.out, "w", newline="", encoding="utf-8")  # noqa: SIM115 - flushed per frame below
     except OSError as exc:
         raise MmtrackError(f"{args.out}: cannot write: {exc.strerror}") from None
-    with handle:
+    with handle, _frames_of(source, args, rig) as frame_stream:
         writer = csv.writer(handle)
         writer.writerow(["t", "frame", "marker", "x", "y", "z", "u_left", "v_left", "u_right", "v_right"])
         try:
-            for frame in source:
+            for frame in frame_stream:
                 _, _, _, points = pipeline.markers(frame.left, frame.right)
                 ids = identities.update(points.points, frame.t) if identities else np.arange(len(points))
                 for k in range(len(points)):
@@ -236,6 +310,7 @@ def cmd_markers(args: argparse.Namespace) -> int:
         finally:
             progress.close()
     elapsed = time.perf_counter() - start
+    _report_source(source, args)
     print(f"{frames} frames, {rows} markers ({rows / max(frames, 1):.2f} per frame), "
           f"{frames / max(elapsed, 1e-9):.0f} frames/s -> {args.out}")
     return 0
@@ -337,7 +412,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("track", help="track rigid bodies in a recorded stereo sequence")
     _stereo_input_args(p)
     p.add_argument("--bodies", required=True, help="bodies.yaml")
-    p.add_argument("--out", required=True, help="poses: FILE.csv (default), FILE.tum, or FILE.bag (a ROS 2 bag)")
+    p.add_argument("--out", help="poses: FILE.csv (default), FILE.tum, FILE.bag (a ROS 2 bag), or - (CSV on "
+                                  "standard output)")
+    p.add_argument("--publish", action="append", choices=["ros2", "foxglove"],
+                   help="also send the poses live: ros2 (DDS, no ROS install needed) or foxglove (a WebSocket); "
+                        "may be given twice")
     p.add_argument("--format", choices=["csv", "tum", "rosbag"], help="output format (default: by the ending of --out)")
     p.add_argument("--estimate", choices=["filtered", "smoothed"],
                    help="the latest (filtered) or lag-delayed smoothed estimate (default: from the config)")

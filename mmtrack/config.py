@@ -90,6 +90,32 @@ class MarkersConfig:
 
 
 @dataclass(frozen=True)
+class CameraConfig:
+    """Live capture (``--left /dev/video0``, ``mmtrack/io/capture.py``): applied to each device, then read back."""
+
+    width: int = 0  # pixels; 0: the rig's image_size (twice its width for a side-by-side --stereo device)
+    height: int = 0
+    fps: float = 30.0
+    exposure_us: float = 500.0  # manual exposure, microseconds: the paper's minimal exposure
+    gain: float = 0.0  # in the device's own units (V4L2 has no common scale)
+    auto_exposure: bool = False
+    fourcc: str = ""  # pixel format to ask for, e.g. GREY, YUYV, MJPG; "": the device's default
+    queue: int = 2  # frames buffered per camera; when full the oldest is dropped (newest wins)
+    pair_window: float = 0.5  # left and right pair when their stamps differ by at most this many frame periods
+
+
+@dataclass(frozen=True)
+class PublishConfig:
+    """Live outputs (``--publish ros2|foxglove``) and the frames of ROS 2 bags (``mmtrack/io/ros.py``)."""
+
+    namespace: str = "mmtrack"  # topics /<namespace>/<body>/pose
+    frame_id: str = "left_camera_optical_frame"  # the left camera, in ROS's optical-frame convention (z forward)
+    child_frame: str = "{body}"  # each body's tf frame; {body} is replaced by the body's name
+    foxglove_host: str = "127.0.0.1"  # 0.0.0.0 to serve other machines
+    foxglove_port: int = 8765
+
+
+@dataclass(frozen=True)
 class TrackerConfig:
     detection: DetectorConfig = field(default_factory=DetectorConfig)
     matching: MatcherConfig = field(default_factory=MatcherConfig)
@@ -99,6 +125,8 @@ class TrackerConfig:
     smoother: SmootherConfig = field(default_factory=SmootherConfig)
     tracking: TrackingConfig = field(default_factory=TrackingConfig)
     markers: MarkersConfig = field(default_factory=MarkersConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    publish: PublishConfig = field(default_factory=PublishConfig)
 
 
 #: allowed values and ranges: key -> (check, description)
@@ -115,9 +143,11 @@ _NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "detection.sa
                  "matching.radius_weight",
                  "matching.tie_tolerance_px",
                  "smoother.pixel_sigma_floor", "tracking.coast_time", "detection.min_contrast",
-                 "smoother.landmark_sigma", "tracking.check_every", "identification.ambiguity_chi2"}
+                 "smoother.landmark_sigma", "tracking.check_every", "identification.ambiguity_chi2",
+                 "camera.width", "camera.height", "camera.gain"}
 _AT_LEAST_ONE = {"detection.max_blobs", "detection.cluttered_blobs", "detection.min_area", "detection.fit_margin_px",
-                 "identification.max_hypotheses"}
+                 "identification.max_hypotheses",
+                 "camera.queue", "publish.foxglove_port"}
 
 
 def _check_range(key: str, value: Any) -> None:
@@ -131,6 +161,10 @@ def _check_range(key: str, value: Any) -> None:
         return
     if key == "identification.min_markers" and value < 3:
         raise ValueError(f"must be at least 3 (a pose needs three markers), got {value}")
+    if key == "camera.fourcc" and value and len(value) != 4:
+        raise ValueError(f"must be a four-character code such as GREY, YUYV or MJPG (or empty), got {value!r}")
+    if key in ("publish.namespace", "publish.frame_id", "publish.child_frame") and not value.strip("/ "):
+        raise ValueError("must not be empty")
     if key in _PROBABILITIES and not 0 < value < 1:
         raise ValueError(f"must be between 0 and 1, got {value}")
     if isinstance(value, bool) or isinstance(value, str):

@@ -126,10 +126,11 @@ def to_grey(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
             image = image[:, :, :3]
         grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         if config.reject_green:
+            # in uint8 throughout (float planes cost 7x): the limit ratio*max(b, r) + 8 saturates at 255, which
+            # no green exceeds; beta 7.501 makes the rounding a floor, so green > limit holds as in real numbers
             blue, green, red = cv2.split(image)
-            limit = cv2.max(blue, red).astype(np.float32) * config.green_ratio + 8.0
-            grey = grey.copy()
-            grey[green.astype(np.float32) > limit] = 0
+            limit = cv2.convertScaleAbs(cv2.max(blue, red), alpha=config.green_ratio, beta=7.501)
+            grey = cv2.bitwise_and(grey, cv2.compare(green, limit, cv2.CMP_LE))
     if grey.dtype != np.uint8:
         # 16-bit sensors: keep the top 8 bits of the used range
         grey = cv2.convertScaleAbs(grey, alpha=255.0 / max(float(grey.max()), 1.0))

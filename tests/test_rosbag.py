@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from rosbags.rosbag2 import Reader
 from rosbags.typesys import Stores, get_typestore
 
@@ -27,25 +28,97 @@ def bag_and_recording(tmp_path_factory):
     return folder / "stereo_bag", recording
 
 
+def _messages(bag: Path) -> dict[str, list]:
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    with Reader(bag) as reader:
+        out: dict[str, list] = {c.topic: [] for c in reader.connections}
+        for connection, _, raw in reader.messages():
+            out[connection.topic].append(store.deserialize_cdr(raw, connection.msgtype))
+    return out
+
+
+def _xyz(point) -> list[float]:
+    return [point.x, point.y, point.z]
+
+
 def test_track_reads_a_bag_and_writes_one(bag_and_recording, tmp_path: Path) -> None:
     bag, recording = bag_and_recording
     out = tmp_path / "poses.bag"
     args = ["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"),
             "--left", f"{bag}:/left/image_raw", "--right", f"{bag}:/right/image_raw", "--out", str(out)]
     assert main(args) == 0
-    store = get_typestore(Stores.ROS2_HUMBLE)
     truth = read_pose_csv(recording / "truth.csv")["plate4"]
-    with Reader(out) as reader:
-        assert [c.topic for c in reader.connections] == ["/mmtrack/plate4/pose"]
-        messages = [store.deserialize_cdr(raw, c.msgtype) for c, _, raw in reader.messages()]
-    assert len(messages) == 20
-    first = messages[0]
-    assert first.header.frame_id == "left_camera"
+    messages = _messages(out)
+    assert list(messages) == ["/mmtrack/plate4/pose", "/tf"]
+    poses, tfs = messages["/mmtrack/plate4/pose"], messages["/tf"]
+    assert len(poses) == len(tfs) == 20
+    first = poses[0]
+    assert first.header.frame_id == "left_camera_optical_frame"  # REP 103's optical frame: z forward, as ours
     assert first.header.stamp.sec == 1_700_000_000  # the images' own stamps
-    position = np.array([[m.pose.pose.position.x, m.pose.pose.position.y, m.pose.pose.position.z] for m in messages])
+    position = np.array([_xyz(m.pose.pose.position) for m in poses])
     assert np.abs(position - truth.position).max() < 0.005
     covariance = np.asarray(first.pose.covariance).reshape(6, 6)
     assert np.all(np.linalg.eigvalsh(covariance) > 0)
+    # /tf carries the same pose, from the camera frame to the body's frame, with the same stamp
+    for pose, tf in zip(poses, tfs, strict=True):
+        (transform,) = tf.transforms
+        assert (transform.header.frame_id, transform.child_frame_id) == ("left_camera_optical_frame", "plate4")
+        assert (transform.header.stamp.sec, transform.header.stamp.nanosec) == \
+            (pose.header.stamp.sec, pose.header.stamp.nanosec)
+        assert _xyz(transform.transform.translation) == _xyz(pose.pose.pose.position)
+        assert [transform.transform.rotation.w, transform.transform.rotation.x] == \
+            [pose.pose.pose.orientation.w, pose.pose.pose.orientation.x]
+
+
+def test_bag_metadata_is_what_humble_reads(bag_and_recording, tmp_path: Path) -> None:
+    """ROS 2 Humble's rosbag2 (0.15) reads metadata versions up to 8 with offered_qos_profiles a YAML string;
+    Jazzy's version 9 makes it a list, which Humble's yaml-cpp decode cannot take as a string."""
+    bag, recording = bag_and_recording
+    out = tmp_path / "poses.bag"
+    config = tmp_path / "tracker.yaml"
+    config.write_text("publish:\n  namespace: robot1/mocap\n  frame_id: cam_left\n  child_frame: mocap_{body}\n")
+    assert main(["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"),
+                 "--left", f"{bag}:/left/image_raw", "--right", f"{bag}:/right/image_raw", "--out", str(out),
+                 "--config", str(config)]) == 0
+    info = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert info["version"] == 8
+    assert info["storage_identifier"] == "mcap"
+    assert info["message_count"] == 40
+    assert info["duration"]["nanoseconds"] > 0 and info["starting_time"]["nanoseconds_since_epoch"] >= 1_700_000_000 * 10**9
+    assert info["relative_file_paths"] and info["files"]
+    topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
+    assert set(topics) == {"/robot1/mocap/plate4/pose", "/tf"}
+    for entry in topics.values():
+        meta = entry["topic_metadata"]
+        assert meta["serialization_format"] == "cdr" and entry["message_count"] == 20
+        assert isinstance(meta["offered_qos_profiles"], str)
+        (profile,) = yaml.safe_load(meta["offered_qos_profiles"])
+        assert profile["reliability"] in (1, "reliable") and profile["durability"] in (2, "volatile")
+    assert topics["/tf"]["topic_metadata"]["type"] == "tf2_msgs/msg/TFMessage"
+    messages = _messages(out)
+    assert messages["/robot1/mocap/plate4/pose"][0].header.frame_id == "cam_left"
+    assert messages["/tf"][0].transforms[0].child_frame_id == "mocap_plate4"
+
+
+def test_bag_topics_that_each_dropped_a_frame_are_paired_by_stamp(tmp_path: Path, capsys) -> None:
+    """Pairing by order shifts every pair after a drop; by stamp, only the dropped frames are lost."""
+    scenario = get_scenario("occlusion")
+    recording = write_recording(scenario, tmp_path / "rec", seed=3, frames=24, rgb=False)
+    frames = [(1.7e9 + f.t, None if f.index == 5 else f.left, None if f.index in (11, 12) else f.right)
+              for f in render_frames(scenario, seed=3, frames=24)]
+    write_image_bag(tmp_path / "dropped", frames)
+    out = tmp_path / "poses.csv"
+    assert main(["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"),
+                 "--left", f"{tmp_path / 'dropped'}:/left/image_raw",
+                 "--right", f"{tmp_path / 'dropped'}:/right/image_raw", "--out", str(out)]) == 0
+    err = capsys.readouterr().err
+    assert "21 pairs; dropped 2 left and 1 right frames without a partner" in err
+    poses = read_pose_csv(out)["plate4"]
+    truth = read_pose_csv(recording / "truth.csv")["plate4"]
+    kept = [k for k in range(24) if k not in (5, 11, 12)]
+    assert len(poses) == 21 and poses.valid.all()
+    np.testing.assert_allclose(poses.t, truth.t[kept] + 1.7e9, atol=1e-6)
+    assert np.abs(poses.position - truth.position[kept]).max() < 0.005
 
 
 def test_bag_errors(bag_and_recording, tmp_path: Path, capsys) -> None:

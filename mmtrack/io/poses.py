@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +31,8 @@ from mmtrack.io.files import read_csv_rows, read_text
 POSE_COLUMNS = ["t", "body", "x", "y", "z", "qx", "qy", "qz", "qw"]
 COVARIANCE_COLUMNS = [f"c{i}{j}" for i in range(6) for j in range(6)]
 CSV_COLUMNS = [*POSE_COLUMNS, "valid", *COVARIANCE_COLUMNS]
+#: ``--out -``: CSV on standard output
+STDOUT = "-"
 
 
 class PoseLike(Protocol):
@@ -78,15 +81,21 @@ class PoseSink:
 
     def __init__(self, path: str | Path, bodies: Sequence[str], fmt: str | None = None) -> None:
         self.path = Path(path)
+        self.to_stdout = str(path) == STDOUT
         self.format = fmt or ("tum" if self.path.suffix.lower() == ".tum" else "csv")
         if self.format not in ("csv", "tum"):
             raise MmtrackError(f"unknown pose format {self.format!r}; use csv or tum")
+        if self.to_stdout and self.format != "csv":
+            raise MmtrackError("--out - writes CSV to standard output; TUM needs a file per body")
         self.bodies = list(bodies)
         self._handles: dict[str, IO[str]] = {}
         self._whole: dict[str, int] = {}  # per file, its length after the last whole frame written
         self.frames = 0
         try:
-            if self.format == "csv":
+            if self.to_stdout:
+                self._handles[""] = _Unclosed(sys.stdout)
+                self._put({"": _csv_text([CSV_COLUMNS])})
+            elif self.format == "csv":
                 self._handles[""] = self.path.open("w", newline="", encoding="utf-8")
                 self._put({"": _csv_text([CSV_COLUMNS])})
             else:
@@ -105,6 +114,8 @@ class PoseSink:
 
     @property
     def paths(self) -> list[Path]:
+        if self.to_stdout:
+            return []
         return [self.path] if self.format == "csv" else [self.tum_path(b) for b in self.bodies]
 
     def write(self, estimates: Iterable[PoseLike]) -> None:
@@ -129,13 +140,17 @@ class PoseSink:
                 handle = self._handles[key]
                 handle.write(text)
                 handle.flush()
-                self._whole[key] = handle.tell()
+                if not self.to_stdout:
+                    self._whole[key] = handle.tell()
         except OSError as exc:
             self._cut_back()
             raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}; the {self.frames} frames before "
                                "are kept whole") from None
 
     def _cut_back(self) -> None:
+        if self.to_stdout:
+            self._handles = {}
+            return
         for key, handle in self._handles.items():
             name = handle.name
             try:
@@ -162,6 +177,23 @@ class PoseSink:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class _Unclosed:
+    """Standard output as a sink's file: written and flushed, never closed (it is not ours)."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.stream = stream
+        self.name = "<stdout>"
+
+    def write(self, text: str) -> int:
+        return self.stream.write(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.flush()
 
 
 def _csv_text(rows: Iterable[Sequence[object]]) -> str:

@@ -4,9 +4,7 @@ In: ``--left BAG:TOPIC --right BAG:TOPIC`` reads ``sensor_msgs/Image`` or
 ``sensor_msgs/CompressedImage`` messages; each frame's time is its header stamp.
 Out: ``--out FILE.bag`` writes a rosbag2 (MCAP) with one
 ``geometry_msgs/PoseWithCovarianceStamped`` topic per body, ``/mmtrack/<body>/pose``,
-in the frame ``left_camera``. The contract's covariance order is ROS's, so it is
-copied as it is. Only valid estimates are written (a ROS message has no
-``valid`` flag to carry a coasting prediction).
+and ``/tf``, as the live publishers send them (:mod:`mmtrack.io.ros`).
 """
 
 from __future__ import annotations
@@ -18,14 +16,8 @@ import cv2
 import numpy as np
 
 from mmtrack.errors import InputFileError, MmtrackError
-
-FRAME_ID = "left_camera"
-
-
-def _typestore():
-    from rosbags.typesys import Stores, get_typestore
-
-    return get_typestore(Stores.ROS2_HUMBLE)
+from mmtrack.io.ros import POSE_QOS_DEPTH, POSE_TYPE, TF_QOS_DEPTH, TF_TYPE, RosMessages, RosNames, stamp
+from mmtrack.io.ros import typestore as _typestore
 
 
 def is_bag(path: str | Path) -> bool:
@@ -110,72 +102,82 @@ class BagImageSource:
         yield from self.messages()
 
 
-def write_image_bag(path: str | Path, frames: Iterable[tuple[float, np.ndarray, np.ndarray]],
+def write_image_bag(path: str | Path, frames: Iterable[tuple[float, np.ndarray | None, np.ndarray | None]],
                     left_topic: str = "/left/image_raw", right_topic: str = "/right/image_raw") -> None:
-    """Write (t, left, right) frames as a rosbag2 of sensor_msgs/Image (mono8 or bgr8), as a camera driver would."""
+    """Write (t, left, right) frames as a rosbag2 of sensor_msgs/Image (mono8 or bgr8), as a camera driver would.
+
+    An image given as None is not written: a frame that camera dropped.
+    """
     from rosbags.rosbag2 import StoragePlugin, Writer
 
     store = _typestore()
     Image = store.types["sensor_msgs/msg/Image"]
     Header = store.types["std_msgs/msg/Header"]
     Time = store.types["builtin_interfaces/msg/Time"]
-    with Writer(Path(path), version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+    with Writer(Path(path), version=8, storage_plugin=StoragePlugin.MCAP) as writer:
         connections = {topic: writer.add_connection(topic, Image.__msgtype__, typestore=store)
                        for topic in (left_topic, right_topic)}
         for t, left, right in frames:
-            stamp = Time(sec=int(np.floor(t)), nanosec=int(round((t - np.floor(t)) * 1e9)))
-            for topic, image, frame_id in ((left_topic, left, "left_camera"), (right_topic, right, "right_camera")):
+            sec, nanosec = stamp(t)
+            for topic, image, frame_id in ((left_topic, left, "left_camera_optical_frame"),
+                                           (right_topic, right, "right_camera_optical_frame")):
+                if image is None:
+                    continue
                 image = np.ascontiguousarray(image)
                 channels = 1 if image.ndim == 2 else image.shape[2]
-                message = Image(header=Header(stamp=stamp, frame_id=frame_id), height=image.shape[0],
-                                width=image.shape[1], encoding="mono8" if channels == 1 else "bgr8", is_bigendian=0,
+                message = Image(header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id),
+                                height=image.shape[0], width=image.shape[1],
+                                encoding="mono8" if channels == 1 else "bgr8", is_bigendian=0,
                                 step=image.shape[1] * channels, data=image.reshape(-1))
                 writer.write(connections[topic], int(round(t * 1e9)),
                              store.serialize_cdr(message, Image.__msgtype__))
 
 
-class BagPoseSink:
-    """Writes estimates as geometry_msgs/PoseWithCovarianceStamped, one topic per body."""
+def _qos(depth: int):
+    """A reliable, volatile, keep-last QoS profile, as the publisher of the topic would offer it."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
 
-    def __init__(self, path: str | Path, bodies: list[str], frame_id: str = FRAME_ID) -> None:
+    forever = QosTime(sec=2147483647, nsec=4294967295)  # rmw's "infinite" duration, as ros2 bag writes it
+    return Qos(history=QosHistory.KEEP_LAST, depth=depth, reliability=QosReliability.RELIABLE,
+               durability=QosDurability.VOLATILE, deadline=forever, lifespan=forever,
+               liveliness=QosLiveliness.AUTOMATIC, liveliness_lease_duration=forever,
+               avoid_ros_namespace_conventions=False)
+
+
+class BagPoseSink:
+    """Writes estimates as a rosbag2 (MCAP): a PoseWithCovarianceStamped topic per body, and /tf.
+
+    Topics, frames and messages are those of the live publishers (:mod:`mmtrack.io.ros`).
+    The bag is written as metadata version 8, whose ``offered_qos_profiles`` is
+    a YAML string: ROS 2 Humble's ``ros2 bag info`` and ``play`` read it (version 9,
+    Jazzy's, makes it a list, which Humble cannot parse).
+    """
+
+    def __init__(self, path: str | Path, bodies: list[str], names: RosNames | None = None) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         self.path = Path(path)
         if self.path.exists():
             raise MmtrackError(f"{self.path}: already exists (a ROS 2 bag is a new folder)")
-        self.store = _typestore()
-        self.frame_id = frame_id
-        types = self.store.types
-        self.Message = types["geometry_msgs/msg/PoseWithCovarianceStamped"]
-        self.PoseWithCovariance = types["geometry_msgs/msg/PoseWithCovariance"]
-        self.Pose = types["geometry_msgs/msg/Pose"]
-        self.Point = types["geometry_msgs/msg/Point"]
-        self.Quaternion = types["geometry_msgs/msg/Quaternion"]
-        self.Header = types["std_msgs/msg/Header"]
-        self.Time = types["builtin_interfaces/msg/Time"]
+        self.messages = RosMessages(names or RosNames())
+        self.bodies = list(bodies)
         try:
-            self.writer = Writer(self.path, version=9, storage_plugin=StoragePlugin.MCAP)
+            self.writer = Writer(self.path, version=8, storage_plugin=StoragePlugin.MCAP)
             self.writer.open()
         except Exception as exc:
             raise MmtrackError(f"{self.path}: cannot write a ROS 2 bag: {exc}") from None
-        self.connections = {body: self.writer.add_connection(f"/mmtrack/{body}/pose", self.Message.__msgtype__,
-                                                             typestore=self.store) for body in bodies}
+        store = self.messages.store
+        names = self.messages.names
+        self.connections = {
+            names.pose_topic(body): self.writer.add_connection(names.pose_topic(body), POSE_TYPE, typestore=store,
+                                                                offered_qos_profiles=[_qos(POSE_QOS_DEPTH)])
+            for body in self.bodies}
+        self.connections[names.tf_topic] = self.writer.add_connection(names.tf_topic, TF_TYPE, typestore=store,
+                                                                      offered_qos_profiles=[_qos(TF_QOS_DEPTH)])
 
     def write(self, estimates: Iterable) -> None:
-        for e in estimates:
-            if not e.valid or e.body not in self.connections:
-                continue
-            seconds = int(np.floor(e.t))
-            stamp = self.Time(sec=seconds, nanosec=int(round((e.t - seconds) * 1e9)))
-            x, y, z = (float(v) for v in e.position)
-            qx, qy, qz, qw = (float(v) for v in e.quaternion)
-            pose = self.Pose(position=self.Point(x=x, y=y, z=z), orientation=self.Quaternion(x=qx, y=qy, z=qz, w=qw))
-            message = self.Message(
-                header=self.Header(stamp=stamp, frame_id=self.frame_id),
-                pose=self.PoseWithCovariance(pose=pose, covariance=np.asarray(e.covariance, dtype=np.float64).ravel()),
-            )
-            self.writer.write(self.connections[e.body], int(round(e.t * 1e9)),
-                              self.store.serialize_cdr(message, self.Message.__msgtype__))
+        for topic, t, data in self.messages.frame(estimates, self.bodies):
+            self.writer.write(self.connections[topic], int(round(t * 1e9)), data)
 
     def close(self) -> None:
         self.writer.close()

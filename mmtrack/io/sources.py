@@ -10,6 +10,7 @@ from __future__ import annotations
 import glob
 from collections.abc import Iterator
 from dataclasses import dataclass
+from itertools import chain, islice
 from pathlib import Path
 
 import cv2
@@ -17,6 +18,7 @@ import numpy as np
 
 from mmtrack.errors import InputFileError, SourceError, hint
 from mmtrack.io.files import read_csv_rows
+from mmtrack.io.pairing import PairingStats, frame_period, pair_by_stamp
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
 
@@ -152,18 +154,25 @@ class StereoFrame:
 class StereoSource:
     """Left and right frames in lock step, with their mid-exposure times.
 
+    Sources whose frames carry their own stamps (ROS bags) are paired by
+    stamp, within ``pair_window`` frame periods (:mod:`mmtrack.io.pairing`),
+    and ``pairing`` counts what had no partner; the others by order.
+
     Mismatches are user errors: for image folders they are found before any
     frame is yielded; for videos as soon as one ends before the other.
     """
 
     def __init__(
-        self, left: str | Path, right: str | Path, stamps: str | Path | None = None, fps: float | None = None
+        self, left: str | Path, right: str | Path, stamps: str | Path | None = None, fps: float | None = None,
+        pair_window: float = 0.5,
     ) -> None:
         if str(left) == str(right) or (Path(str(left).split(":")[0]).exists()
                                        and Path(str(left)).resolve() == Path(str(right)).resolve()):
             hint(left, "left and right are the same source: every marker will sit at zero disparity")
         self.left = open_source(left)
         self.right = open_source(right)
+        self.pair_window = pair_window
+        self.pairing = PairingStats()  # what pairing by stamp dropped (bags)
         self.stamps = read_stamps(stamps) if stamps is not None else None
         self.stamps_name = str(stamps) if stamps is not None else ""
         both_known = self.left.count is not None and self.right.count is not None
@@ -184,6 +193,24 @@ class StereoSource:
     def count(self) -> int | None:
         return self.left.count
 
+    #: left frames read ahead to learn the frame period when no --fps is given
+    PERIOD_LOOKAHEAD = 16
+
+    def _paired_by_stamp(self) -> Iterator[StereoFrame]:
+        """Frames whose own stamps (ROS bag headers) agree within ``pair_window`` periods; the rest dropped.
+
+        A frame lost on one topic then costs that frame, not every later pair.
+        """
+        lefts = iter(self.left.timed_frames())
+        ahead = list(islice(lefts, self.PERIOD_LOOKAHEAD))
+        period = 1.0 / self.fps if self.fps else frame_period(t for t, _ in ahead)
+        if period is None:
+            period = np.inf  # one frame: anything pairs with it
+        pairs = pair_by_stamp(chain(ahead, lefts), self.right.timed_frames(), self.pair_window * period,
+                              self.pairing)
+        for index, (t, left, right, _, _) in enumerate(pairs):
+            yield StereoFrame(index, t, left, right)
+
     def time_of(self, index: int) -> float:
         if self.stamps is None:
             return index / float(self.fps)  # type: ignore[arg-type]
@@ -192,6 +219,9 @@ class StereoSource:
         return float(self.stamps[index])
 
     def __iter__(self) -> Iterator[StereoFrame]:
+        if self.left.has_stamps and self.right.has_stamps and self.stamps is None:
+            yield from self._paired_by_stamp()
+            return
         right_frames = self.right.frames()
         index = -1
         for index, (stamp, left) in enumerate(self.left.timed_frames()):
