@@ -1,0 +1,227 @@
+"""Live capture without cameras: the capture threads, queues and pairing, fed by a camera double that plays a
+recording at its real rate (drops, jitter, a camera that stops, a desync), checked against the offline run."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from mmtrack.cli import main
+from mmtrack.config import CameraConfig
+from mmtrack.errors import SourceError
+from mmtrack.io.capture import LiveStereoSource, OpenCVCamera, RecordingCamera, apply_settings
+from mmtrack.io.poses import read_pose_csv
+from mmtrack.io.sources import StereoFrame, StereoSource
+from mmtrack.sim.record import write_recording
+from mmtrack.sim.testbed import get_scenario
+from mmtrack.tracker import Tracker
+
+FRAMES = 40
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    return write_recording(get_scenario("occlusion"), tmp_path_factory.mktemp("live") / "rec", seed=5, frames=FRAMES,
+                           rgb=False)
+
+
+@pytest.fixture(scope="module")
+def frames(recording: Path) -> list[StereoFrame]:
+    return list(StereoSource(recording / "left", recording / "right", stamps=recording / "stamps.csv"))
+
+
+def _cameras(frames: list[StereoFrame], **right_faults) -> tuple[RecordingCamera, RecordingCamera]:
+    stamps = [f.t for f in frames]
+    start = time.monotonic() + 0.05
+    left = RecordingCamera([f.left for f in frames], stamps, name="left", start=start, drop=[7], jitter_s=0.001,
+                           seed=1)
+    right = RecordingCamera([f.right for f in frames], stamps, name="right", start=start, jitter_s=0.001, seed=2,
+                            **right_faults)
+    return left, right
+
+
+def test_live_tracking_matches_the_offline_run_on_the_frames_it_kept(recording: Path, frames) -> None:
+    tracker = Tracker.from_files(recording / "rig.yaml", recording / "bodies.yaml")
+    list(tracker.track(frames[:3]))  # compiles the kernels before the cameras run, as a live start-up would
+    left, right = _cameras(frames, skip=1, stop_after=30)  # right: a frame late (desync), then it stops
+    config = CameraConfig(fps=30.0, queue=8)
+    source = LiveStereoSource(left, right, config, (640, 480))
+    live_tracker = Tracker.from_files(recording / "rig.yaml", recording / "bodies.yaml")
+    pairs = []
+
+    def passing():
+        for pair in source:
+            pairs.append(pair)
+            yield pair
+
+    live = list(live_tracker.track(passing()))
+
+    # which recording frame each pair came from: the double hands out its own arrays, so identity tells
+    index_of = {id(f.left): k for k, f in enumerate(frames)}
+    index_of_right = {id(f.right): k for k, f in enumerate(frames)}
+    delivered = [(index_of[id(pair.left)], index_of_right[id(pair.right)], pair.t) for pair in pairs]
+    assert all(k_left == k_right for k_left, k_right, _ in delivered), "a pair mixed two frames"
+    expected = [k for k in range(1, 31) if k != 7]  # right starts at 1 and stops after 30; left lost 7
+    assert [k for k, _, _ in delivered] == expected
+    stats = source.stats
+    assert stats.pairing.pairs == len(expected)
+    assert stats.pairing.unpaired_right == 1  # its frame 7, whose left never came
+    assert "stopped delivering after 30 frames" in stats.cameras[1].stopped
+    # the live stamps are the double's driver stamps: their differences are the recording's, within the jitter
+    times = np.array([t for _, _, t in delivered])
+    recorded = np.array([frames[k].t for k in expected])
+    assert np.abs(np.diff(times) - np.diff(recorded)).max() < 6 * 0.001
+
+    offline_tracker = Tracker.from_files(recording / "rig.yaml", recording / "bodies.yaml")
+    offline = list(offline_tracker.track(
+        StereoFrame(i, t, frames[k].left, frames[k].right) for i, (k, _, t) in enumerate(delivered)))
+    assert len(live) == len(offline) == len(expected)
+    for (_, a), (_, b) in zip(live, offline, strict=True):
+        assert [e.body for e in a] == [e.body for e in b]
+        for x, y in zip(a, b, strict=True):
+            assert x.t == y.t and x.valid == y.valid
+            assert np.array_equal(x.position, y.position) and np.array_equal(x.quaternion, y.quaternion)
+            assert np.array_equal(x.covariance, y.covariance)
+    assert sum(e.valid for _, es in live for e in es) >= len(expected) - 2
+
+
+def test_a_slow_reader_gets_the_newest_frames_and_the_drops_are_counted(frames) -> None:
+    stamps = [f.t for f in frames[:20]]
+    start = time.monotonic() + 0.02
+    left = RecordingCamera([f.left for f in frames[:20]], stamps, name="left", start=start)
+    right = RecordingCamera([f.right for f in frames[:20]], stamps, name="right", start=start)
+    source = LiveStereoSource(left, right, CameraConfig(fps=30.0, queue=1), (640, 480))
+    got = []
+    for pair in source:
+        got.append(pair)
+        time.sleep(0.1)  # three frame periods: the queue of one overflows
+    index_of = {id(f.left): k for k, f in enumerate(frames)}
+    kept = [index_of[id(p.left)] for p in got]
+    assert kept == sorted(kept) and len(kept) < 12
+    dropped = sum(c.dropped for c in source.stats.cameras)
+    assert dropped >= 20 - len(kept) - 2  # every frame not kept was dropped (or had no partner)
+    assert source.stats.lost == 2 * 20 - 2 * len(kept)
+
+
+def test_side_by_side_device_is_split_into_halves(frames) -> None:
+    joined = [np.hstack([f.left, f.right]) for f in frames[:5]]
+    camera = RecordingCamera(joined, [f.t for f in frames[:5]], name="/dev/video0")
+    pairs = list(LiveStereoSource(camera, None, CameraConfig(fps=30.0), (640, 480)))
+    assert len(pairs) == 5
+    for pair, frame in zip(pairs, frames, strict=False):
+        assert np.array_equal(pair.left, frame.left) and np.array_equal(pair.right, frame.right)
+
+
+def test_a_device_of_another_size_is_refused_naming_both(frames) -> None:
+    small = [cv2.resize(f.left, (320, 240)) for f in frames[:3]]
+    left = RecordingCamera(small, [f.t for f in frames[:3]], name="/dev/video0")
+    right = RecordingCamera(small, [f.t for f in frames[:3]], name="/dev/video2")
+    with pytest.raises(SourceError, match=r"/dev/video\d delivers 320x240 frames but the rig was calibrated at "
+                                          r"640x480"):
+        list(LiveStereoSource(left, right, CameraConfig(fps=30.0), (640, 480)))
+
+
+def test_without_driver_stamps_frames_are_stamped_at_arrival_minus_half_the_exposure(frames) -> None:
+    config = CameraConfig(fps=30.0, exposure_us=8000.0)
+    start = time.monotonic() + 0.02
+    left = RecordingCamera([f.left for f in frames[:6]], [f.t for f in frames[:6]], start=start, driver_stamps=False)
+    right = RecordingCamera([f.right for f in frames[:6]], [f.t for f in frames[:6]], start=start,
+                            driver_stamps=False)
+    pairs = list(LiveStereoSource(left, right, config, (640, 480)))
+    assert len(pairs) == 6
+    due = np.array([left.time_of(k) for k in range(6)])
+    lateness = np.array([p.t for p in pairs]) - (due - 0.004)
+    # arrival is after the frame is due (a sleep ends late, never early), by well under a frame period
+    assert np.all(lateness >= 0) and np.all(lateness < 0.015)
+
+
+class FakeCapture:
+    """cv2.VideoCapture's property interface, for a camera that ignores some settings."""
+
+    def __init__(self, ignores: set[int]) -> None:
+        self.ignores = ignores
+        self.values = {cv2.CAP_PROP_FPS: 30.0, cv2.CAP_PROP_EXPOSURE: 3.0, cv2.CAP_PROP_AUTO_EXPOSURE: 3.0,
+                       cv2.CAP_PROP_GAIN: 0.0, cv2.CAP_PROP_FRAME_WIDTH: 640.0, cv2.CAP_PROP_FRAME_HEIGHT: 480.0}
+
+    def isOpened(self) -> bool:  # noqa: N802 - OpenCV's name
+        return True
+
+    def set(self, prop: int, value: float) -> bool:
+        if prop in self.ignores:
+            return False
+        self.values[prop] = value
+        return True
+
+    def get(self, prop: int) -> float:
+        return self.values.get(prop, 0.0)
+
+
+def test_settings_are_read_back_and_every_refused_one_named(caplog) -> None:
+    config = CameraConfig(fps=60.0, exposure_us=500.0, gain=4.0)
+    assert apply_settings(FakeCapture(set()), config, (640, 480)) == []
+    refused = apply_settings(FakeCapture({cv2.CAP_PROP_FPS, cv2.CAP_PROP_EXPOSURE}), config, (640, 480))
+    assert refused == ["fps 60 (reads 30)", "exposure_us 500 (reads 300)"]
+    with caplog.at_level("WARNING", logger="mmtrack"):
+        OpenCVCamera("/dev/video4", config, (640, 480),
+                     open_capture=lambda *_: FakeCapture({cv2.CAP_PROP_FPS, cv2.CAP_PROP_GAIN}))
+    (line,) = [r.getMessage() for r in caplog.records]
+    assert line == "/dev/video4: did not accept fps 60 (reads 30), gain 4 (reads 0)"
+
+
+def test_cli_live_from_a_played_recording_records_what_it_tracked(recording: Path, tmp_path: Path, capsys) -> None:
+    """`mmtrack track --left play:... --record DIR --out -`: CSV on stdout; the recorded folder, tracked offline,
+    gives the same poses."""
+    record = tmp_path / "recorded"
+    base = ["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml")]
+    assert main([*base, "--left", f"play:{recording / 'left'}", "--right", f"play:{recording / 'right'}",
+                 "--record", str(record), "--out", "-"]) == 0
+    captured = capsys.readouterr()
+    live_csv = tmp_path / "live.csv"
+    live_csv.write_text(captured.out)
+    assert "frames/s" in captured.err and "frames/s" not in captured.out
+    assert main([*base, "--left", str(record / "left"), "--right", str(record / "right"), "--stamps",
+                 str(record / "stamps.csv"), "--out", str(tmp_path / "offline.csv")]) == 0
+    live, offline = read_pose_csv(live_csv)["plate4"], read_pose_csv(tmp_path / "offline.csv")["plate4"]
+    assert len(live) == len(offline) >= FRAMES - 3
+    np.testing.assert_array_equal(live.t, offline.t)
+    np.testing.assert_allclose(live.position, offline.position, rtol=0, atol=1e-12)  # repr() round trip
+    assert (record / "rig.yaml").exists()
+
+
+def test_cli_live_errors(recording: Path, tmp_path: Path, capsys) -> None:
+    base = ["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"),
+            "--out", str(tmp_path / "p.csv")]
+    assert main([*base, "--left", "/dev/video97", "--right", "/dev/video98"]) == 2
+    assert "/dev/video97: cannot open the camera" in capsys.readouterr().err
+    assert main([*base, "--left", "/dev/video97", "--right", "/dev/video97"]) == 2
+    assert "--stereo /dev/video97" in capsys.readouterr().err
+    assert main([*base, "--stereo", "/dev/video97", "--left", "x"]) == 2
+    assert "not both" in capsys.readouterr().err
+    assert main([*base, "--left", "/dev/video97", "--right", "/dev/video98", "--stamps", "s.csv"]) == 2
+    assert "stamped when they are captured" in capsys.readouterr().err
+    record = tmp_path / "full"
+    record.mkdir()
+    (record / "x").write_text("")
+    assert main([*base, "--left", f"play:{recording / 'left'}", "--right", f"play:{recording / 'right'}",
+                 "--record", str(record)]) == 2
+    assert "not an empty folder" in capsys.readouterr().err
+
+
+def test_config_camera_section_is_validated(tmp_path: Path) -> None:
+    from mmtrack.config import load_config
+    from mmtrack.errors import ConfigError
+
+    path = tmp_path / "tracker.yaml"
+    path.write_text("camera:\n  fourcc: GREYISH\n")
+    with pytest.raises(ConfigError, match="camera.fourcc must be a four-character code"):
+        load_config(path)
+    path.write_text("camera:\n  queue: 0\n")
+    with pytest.raises(ConfigError, match="camera.queue must be at least 1"):
+        load_config(path)
+    path.write_text("camera:\n  fourcc: GREY\n  exposure_us: 250\n")
+    assert replace(load_config(path).camera, fourcc="GREY").exposure_us == 250.0
