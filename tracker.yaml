@@ -95,3 +95,4 @@ publish:                        # --publish ros2 | foxglove, and the frames of -
   child_frame: "{body}"         # each body's tf frame; {body} is the body's name
   foxglove_host: 127.0.0.1      # 0.0.0.0 to serve other machines
   foxglove_port: 8765
+  wait_for_subscribers: 1.0     # seconds, at start: until every topic has a subscriber (poses sent before reach no one)

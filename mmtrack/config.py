@@ -113,6 +113,9 @@ class PublishConfig:
     child_frame: str = "{body}"  # each body's tf frame; {body} is replaced by the body's name
     foxglove_host: str = "127.0.0.1"  # 0.0.0.0 to serve other machines
     foxglove_port: int = 8765
+    # at start-up, wait up to this long for every topic to have a subscriber (DDS discovery takes ~100 ms, a
+    # Foxglove client must connect): a pose sent before then reaches no one
+    wait_for_subscribers: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -144,7 +147,8 @@ _NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "detection.sa
                  "matching.tie_tolerance_px",
                  "smoother.pixel_sigma_floor", "tracking.coast_time", "detection.min_contrast",
                  "smoother.landmark_sigma", "tracking.check_every", "identification.ambiguity_chi2",
-                 "camera.width", "camera.height", "camera.gain"}
+                 "camera.width", "camera.height", "camera.gain",
+                 "publish.wait_for_subscribers"}
 _AT_LEAST_ONE = {"detection.max_blobs", "detection.cluttered_blobs", "detection.min_area", "detection.fit_margin_px",
                  "identification.max_hypotheses",
                  "camera.queue", "publish.foxglove_port"}

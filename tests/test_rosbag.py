@@ -84,7 +84,8 @@ def test_bag_metadata_is_what_humble_reads(bag_and_recording, tmp_path: Path) ->
     assert info["version"] == 8
     assert info["storage_identifier"] == "mcap"
     assert info["message_count"] == 40
-    assert info["duration"]["nanoseconds"] > 0 and info["starting_time"]["nanoseconds_since_epoch"] >= 1_700_000_000 * 10**9
+    assert info["duration"]["nanoseconds"] > 0
+    assert info["starting_time"]["nanoseconds_since_epoch"] >= 1_700_000_000 * 10**9
     assert info["relative_file_paths"] and info["files"]
     topics = {t["topic_metadata"]["name"]: t for t in info["topics_with_message_count"]}
     assert set(topics) == {"/robot1/mocap/plate4/pose", "/tf"}

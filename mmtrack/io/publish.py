@@ -24,9 +24,6 @@ from mmtrack.errors import MmtrackError
 from mmtrack.io.poses import PoseLike
 from mmtrack.io.ros import POSE_QOS_DEPTH, POSE_TYPE, TF_QOS_DEPTH, TF_TYPE, RosMessages, RosNames, stamp
 
-#: at start-up, how long to wait for subscribers to be discovered, so that the first poses reach them
-DISCOVERY_WAIT_S = 1.0
-
 
 def _need(module: str, extra: str) -> None:
     try:
@@ -35,11 +32,15 @@ def _need(module: str, extra: str) -> None:
         raise MmtrackError(f"--publish needs the '{module}' package: pip install 'mmtrack[{extra}]'") from None
 
 
+#: how long a publisher lets queued messages go out before it closes
+FLUSH_S = 0.25
+
+
 class Ros2Publisher:
     """Publishes estimates to ROS 2 over DDS (see the module's notes)."""
 
     def __init__(self, bodies: Sequence[str], config: PublishConfig | None = None,
-                 domain_id: int | None = None, discovery_wait_s: float = DISCOVERY_WAIT_S) -> None:
+                 domain_id: int | None = None) -> None:
         _need("cyclonedds", "ros")
         from cyclonedds.core import Policy, Qos
         from cyclonedds.domain import DomainParticipant
@@ -50,7 +51,8 @@ class Ros2Publisher:
         from mmtrack.io import ros2_types as msg
 
         self.msg = msg
-        self.names = RosNames.from_config(config or PublishConfig())
+        config = config or PublishConfig()
+        self.names = RosNames.from_config(config)
         self.bodies = list(bodies)
         if domain_id is None:
             text = os.environ.get("ROS_DOMAIN_ID", "0") or "0"
@@ -69,17 +71,9 @@ class Ros2Publisher:
             self.pose_writers[body] = DataWriter(self.participant, topic, qos(POSE_QOS_DEPTH))
         tf_topic = Topic(self.participant, msg.dds_topic(self.names.tf_topic), msg.TFMessage)
         self.tf_writer = DataWriter(self.participant, tf_topic, qos(TF_QOS_DEPTH))
-        self._wait_for_subscribers(discovery_wait_s)
-
-    def _wait_for_subscribers(self, seconds: float) -> None:
-        """Until every writer has found a reader, or ``seconds``: DDS discovery takes some 100 ms, and a
-        volatile writer drops what it writes before then."""
-        deadline = time.monotonic() + seconds
         writers = [*self.pose_writers.values(), self.tf_writer]
-        while time.monotonic() < deadline:
-            if all(w.get_matched_subscriptions() for w in writers):
-                return
-            time.sleep(0.01)
+        # DDS discovery takes some 100 ms, and a volatile writer drops what it writes before it has found a reader
+        _wait_until(lambda: all(w.get_matched_subscriptions() for w in writers), config.wait_for_subscribers)
 
     def _header(self, t: float):
         sec, nanosec = stamp(t)
@@ -110,7 +104,7 @@ class Ros2Publisher:
 
     def close(self) -> None:
         # reliable writers hand what is queued to the readers before the participant goes
-        time.sleep(0.05)
+        time.sleep(FLUSH_S)
         self.participant = None
         self.pose_writers = {}
 
@@ -121,14 +115,21 @@ class FoxglovePublisher:
     def __init__(self, bodies: Sequence[str], config: PublishConfig | None = None) -> None:
         _need("foxglove", "live")
         import foxglove
+        from foxglove.websocket import ServerListener
 
         config = config or PublishConfig()
         self.messages = RosMessages(RosNames.from_config(config))
         self.bodies = list(bodies)
         self.context = foxglove.Context()
+        subscribed: set[str] = set()
+
+        class Subscriptions(ServerListener):
+            def on_subscribe(self, client, channel) -> None:
+                subscribed.add(channel.topic)
+
         try:
             self.server = foxglove.start_server(name="mmtrack", host=config.foxglove_host, port=config.foxglove_port,
-                                                context=self.context)
+                                                context=self.context, server_listener=Subscriptions())
         except Exception as exc:  # the SDK raises its own error for a port in use
             raise MmtrackError(f"--publish foxglove: cannot serve on {config.foxglove_host}:{config.foxglove_port}: "
                                f"{exc}") from None
@@ -141,6 +142,7 @@ class FoxglovePublisher:
 
         self.channels = {names.pose_topic(b): channel(names.pose_topic(b), POSE_TYPE) for b in self.bodies}
         self.channels[names.tf_topic] = channel(names.tf_topic, TF_TYPE)
+        _wait_until(lambda: subscribed >= set(self.channels), config.wait_for_subscribers)
 
     @property
     def port(self) -> int:
@@ -151,7 +153,15 @@ class FoxglovePublisher:
             self.channels[topic].log(data, log_time=int(round(t * 1e9)))
 
     def close(self) -> None:
+        # the server sends from its own thread; stopping at once can cut off the last frame's messages
+        time.sleep(FLUSH_S)
         self.server.stop()
+
+
+def _wait_until(done, seconds: float) -> None:
+    deadline = time.monotonic() + seconds
+    while not done() and time.monotonic() < deadline:
+        time.sleep(0.01)
 
 
 def open_publisher(kind: str, bodies: Sequence[str], config: PublishConfig):

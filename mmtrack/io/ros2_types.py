@@ -3,10 +3,9 @@
 ROS 2 puts ``pkg/msg/Type`` on DDS as the struct ``pkg::msg::dds_::Type_`` and
 the topic ``/a/b`` as ``rt/a/b``; with these definitions a ROS 2 node
 subscribed to the same topic receives our messages with no ROS installed here.
-The fields are those of the message files, in their order (CDR has no names).
+The fields are those of the message files, in their order (CDR has no names). No
+``from __future__ import annotations`` here: cyclonedds resolves the annotations as objects.
 """
-
-from __future__ import annotations
 
 from dataclasses import dataclass
 
