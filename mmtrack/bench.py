@@ -526,3 +526,54 @@ def run_detection(cells: int = 150, seed: int = 5) -> list[str]:
                  f"found in every frame of {sum(1 for r in results if r.found['fit'] > 0.99)} of {len(results)} cells")
     lines += detection_timing()
     return lines
+
+
+def run_live(seconds: float = 20.0, seed: int = 0, publish: bool = True) -> list[str]:
+    """Capture-to-publish latency on the camera double: a stereo pair at 30 fps, one body of 4 markers.
+
+    Two :class:`~mmtrack.io.capture.RecordingCamera` threads play one period of
+    the soak scenario's periodic motion on a loop, at its real rate, into the
+    live source (queues, stamps, pairing); each pair is tracked and its poses
+    published on ROS 2 (DDS, nobody subscribed). Latency is from the pair's
+    capture stamp to the return of the publisher's write. Capture threads,
+    tracker and publisher share the process (and with ``run_speed`` before
+    it, one core): what a small robot computer gives them.
+    """
+    from mmtrack.config import CameraConfig, PublishConfig
+    from mmtrack.io.capture import LiveStereoSource, RecordingCamera
+
+    scenario = soak_scenario()
+    rig = paper_rig()
+    period = list(render_frames(scenario, rig, seed=seed))
+    tracker = Tracker(rig, scenario.bodies, TrackerConfig())
+    for frame in period[:10]:  # the compiled kernels load on their first call
+        tracker.process(frame.left, frame.right, frame.t)
+    tracker = Tracker(rig, scenario.bodies, TrackerConfig())
+    laps = int(np.ceil(seconds * scenario.fps / len(period)))
+    stamps = np.arange(laps * len(period)) / scenario.fps
+    start = time.monotonic() + 0.1
+    left = RecordingCamera([f.left for f in period] * laps, stamps, name="left", start=start)
+    right = RecordingCamera([f.right for f in period] * laps, stamps, name="right", start=start)
+    source = LiveStereoSource(left, right, CameraConfig(fps=scenario.fps), rig.image_size)
+    publisher = None
+    if publish:
+        from mmtrack.io.publish import Ros2Publisher
+
+        publisher = Ros2Publisher([b.name for b in scenario.bodies], PublishConfig(wait_for_subscribers=0.0))
+    latency, valid = [], 0
+    try:
+        for _, estimates in tracker.track(source):
+            if publisher is not None:
+                publisher.write(estimates)
+            latency.append(1e3 * (time.monotonic() - tracker.last_measurement.t))
+            valid += sum(e.valid for e in estimates)
+    finally:
+        if publisher is not None:
+            publisher.close()
+    ms = np.array(latency)
+    return [f"live: {seconds:g} s at {scenario.fps:g} fps from the camera double, one body of 4 markers, "
+            f"{'published on ROS 2 (DDS)' if publish else 'not published'}",
+            f"  capture to publish: p50 {np.median(ms):.2f} ms  p99 {np.percentile(ms, 99):.2f} ms  "
+            f"max {ms.max():.2f} ms (pair {int(np.argmax(ms))}) over {len(ms)} pairs "
+            f"({100 * valid / max(len(ms), 1):.1f}% valid)",
+            f"  {source.stats.summary()}"]

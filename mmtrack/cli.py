@@ -217,8 +217,8 @@ def cmd_track(args: argparse.Namespace) -> int:
     from mmtrack.io.poses import STDOUT, PoseSink
     from mmtrack.tracker import Tracker
 
-    if args.out is None and not args.publish:
-        raise MmtrackError("give --out FILE (or --out - for standard output), --publish, or both")
+    if args.out is None and not args.publish and args.view is None:
+        raise MmtrackError("give --out FILE (or --out - for standard output), --publish, --view, or several")
     config, rig, bodies, source = _load_tracking_inputs(args, with_bodies=True)
     if args.estimate is not None:
         config = dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, estimate=args.estimate))
@@ -243,13 +243,30 @@ def cmd_track(args: argparse.Namespace) -> int:
             publisher = open_publisher(kind, names, config.publish)
             outputs.callback(publisher.close)
             sinks.append(publisher)
+        viewer = None
+        if args.view is not None:
+            from mmtrack.viewer import RerunViewer
+
+            viewer = RerunViewer(bodies, config.detection, save=args.view or None)
+            outputs.callback(viewer.close)
         warned_clutter = False
         frame_stream = outputs.enter_context(_frames_of(source, args, rig))
+        current = {}
+
+        def remembered(frames):
+            for frame in frames:
+                current["frame"] = frame
+                yield frame
+
         try:
-            for index, estimates in tracker.track(frame_stream):
+            # the viewer shows each frame with its estimates, so it needs them in step (not pipelined)
+            for index, estimates in tracker.track(remembered(frame_stream), pipelined=False if viewer else None):
                 for sink in sinks:
                     sink.write(estimates)
                 measurement = tracker.last_measurement
+                if viewer is not None:
+                    frame = current["frame"]
+                    viewer.log(frame.t, frame.left, frame.right, measurement, estimates)
                 clutter = max(measurement.blobs_left.cluttered, measurement.blobs_right.cluttered) if measurement else 0
                 if clutter and not warned_clutter:
                     warned_clutter = True
@@ -270,10 +287,17 @@ def cmd_track(args: argparse.Namespace) -> int:
     written = [str(p) for sink in sinks for p in getattr(sink, "paths", [])]
     written += [f"--publish {kind}" for kind in dict.fromkeys(args.publish or [])]
     written += [f"--record {args.record}"] if args.record else []
+    written += [f"--view {viewer.path or 'rerun viewer'}"] if viewer is not None else []
     summary = (f"{frames} frames, {len(bodies)} bodies, tracked {100 * fraction:.1f}% of body-frames, "
                f"{frames / max(elapsed, 1e-9):.0f} frames/s -> {', '.join(written) or 'standard output'}")
     print(summary, file=sys.stderr if args.out == STDOUT else sys.stdout)
     return 0
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    args.view = args.save or ""
+    args.out, args.publish, args.format, args.estimate = None, None, None, None
+    return cmd_track(args)
 
 
 def cmd_markers(args: argparse.Namespace) -> int:
@@ -379,6 +403,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.detection:
         for line in bench.run_detection(cells=args.cells):
             print(line, flush=True)
+    if args.live:
+        for line in bench.run_live(args.live_seconds):
+            print(line, flush=True)
     if args.soak is not None:
         if not np.isfinite(args.soak) or args.soak <= 0:
             raise MmtrackError(f"--soak must be a positive number of minutes, got {args.soak}")
@@ -417,10 +444,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--publish", action="append", choices=["ros2", "foxglove"],
                    help="also send the poses live: ros2 (DDS, no ROS install needed) or foxglove (a WebSocket); "
                         "may be given twice")
+    p.add_argument("--view", nargs="?", const="", metavar="FILE.rrd",
+                   help="also log every stage and pose to rerun: its viewer on a display, else (or given a "
+                        "name) an .rrd file (default mmtrack.rrd)")
     p.add_argument("--format", choices=["csv", "tum", "rosbag"], help="output format (default: by the ending of --out)")
     p.add_argument("--estimate", choices=["filtered", "smoothed"],
                    help="the latest (filtered) or lag-delayed smoothed estimate (default: from the config)")
     p.set_defaults(run=cmd_track)
+
+    p = sub.add_parser("view", help="track and show every stage and pose in rerun (on a recording or live)")
+    _stereo_input_args(p)
+    p.add_argument("--bodies", required=True, help="bodies.yaml")
+    p.add_argument("--save", metavar="FILE.rrd", help="save the log to this file instead of opening the viewer "
+                                                       "(the default without a display: mmtrack.rrd)")
+    p.set_defaults(run=cmd_view)
 
     p = sub.add_parser("markers", help="triangulate individual retroreflectors, no bodies needed")
     _stereo_input_args(p)
@@ -483,6 +520,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--soak", type=float, nargs="?", const=60.0, default=None, metavar="MINUTES",
                    help="also a simulated stream of MINUTES (default 60) at 30 Hz: ms a frame and memory per "
                         "interval, which must stay flat")
+    p.add_argument("--live", action="store_true",
+                   help="also capture-to-publish latency: two camera threads playing at 30 fps, tracked, published")
+    p.add_argument("--live-seconds", type=float, default=20.0, help="length of the --live run (default 20 s)")
     p.add_argument("--generalization", action="store_true",
                    help="also the generalization suite: generated rigs, bodies, ranges and motion, scored")
     p.add_argument("--scenes", type=int, default=200, help="scenes of the generalization suite (default 200)")

@@ -225,3 +225,13 @@ def test_config_camera_section_is_validated(tmp_path: Path) -> None:
         load_config(path)
     path.write_text("camera:\n  fourcc: GREY\n  exposure_us: 250\n")
     assert replace(load_config(path).camera, fourcc="GREY").exposure_us == 250.0
+
+
+def test_bench_live_tracks_every_pair_the_double_plays() -> None:
+    from mmtrack.bench import run_live
+
+    header, latency, stats = run_live(seconds=1.0, publish=False)
+    assert "30 fps" in header and "not published" in header
+    pairs = int(latency.split(" over ")[1].split()[0])
+    assert pairs >= 28 and "(100.0% valid)" in latency  # a drop or two at the start, while the tracker acquires
+    assert "p50" in latency and "p99" in latency
