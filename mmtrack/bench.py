@@ -544,12 +544,14 @@ def run_live(seconds: float = 20.0, seed: int = 0, publish: bool = True) -> list
 
     scenario = soak_scenario()
     rig = paper_rig()
-    period = list(render_frames(scenario, rig, seed=seed))
+    # a run shorter than the motion's period needs only its own frames (a partial period would not loop)
+    period = list(render_frames(scenario, rig, seed=seed, frames=min(scenario.frames,
+                                                                     int(np.ceil(seconds * scenario.fps)))))
     tracker = Tracker(rig, scenario.bodies, TrackerConfig())
     for frame in period[:10]:  # the compiled kernels load on their first call
         tracker.process(frame.left, frame.right, frame.t)
     tracker = Tracker(rig, scenario.bodies, TrackerConfig())
-    laps = int(np.ceil(seconds * scenario.fps / len(period)))
+    laps = int(np.ceil(seconds * scenario.fps / len(period))) if len(period) == scenario.frames else 1
     stamps = np.arange(laps * len(period)) / scenario.fps
     start = time.monotonic() + 0.1
     left = RecordingCamera([f.left for f in period] * laps, stamps, name="left", start=start)

@@ -201,6 +201,14 @@ def _frames_of(source, args: argparse.Namespace, rig):
             recorder.close()
 
 
+def _stop_live(source) -> None:
+    """Ctrl-C is how a live run ends: outputs are closed and summed up as at the end of a recording.
+    On a recording it interrupts (exit 130)."""
+    if not getattr(source, "live", False):
+        raise KeyboardInterrupt
+    sys.stderr.write("\nstopped (Ctrl-C)\n")
+
+
 def _report_source(source, args: argparse.Namespace) -> None:
     """What the input lost on the way: capture drops and frames without a partner (live), pairing (bags)."""
     stats = getattr(source, "stats", None)
@@ -276,6 +284,8 @@ def cmd_track(args: argparse.Namespace) -> int:
                 frames = max(frames, index + 1)
                 tracked += sum(1 for e in estimates if e.valid)
                 progress.step(frames)
+        except KeyboardInterrupt:
+            _stop_live(source)
         finally:
             progress.close()
     elapsed = time.perf_counter() - start
@@ -331,6 +341,8 @@ def cmd_markers(args: argparse.Namespace) -> int:
                 rows += len(points)
                 frames += 1
                 progress.step(frames)
+        except KeyboardInterrupt:
+            _stop_live(source)
         finally:
             progress.close()
     elapsed = time.perf_counter() - start

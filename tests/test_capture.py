@@ -235,3 +235,31 @@ def test_bench_live_tracks_every_pair_the_double_plays() -> None:
     pairs = int(latency.split(" over ")[1].split()[0])
     assert pairs >= 28 and "(100.0% valid)" in latency  # a drop or two at the start, while the tracker acquires
     assert "p50" in latency and "p99" in latency
+
+
+def test_ctrl_c_ends_a_live_run_with_everything_recorded_kept(recording: Path, tmp_path: Path) -> None:
+    """SIGINT mid-run: exit 0 with the summary; the recording and the poses agree frame for frame."""
+    import signal
+    import subprocess
+    import sys
+
+    record, out = tmp_path / "rec", tmp_path / "poses.csv"
+    command = [sys.executable, "-m", "mmtrack.cli", "track", "--rig", str(recording / "rig.yaml"), "--bodies",
+               str(recording / "bodies.yaml"), "--left", f"play:{recording / 'left'}", "--right",
+               f"play:{recording / 'right'}", "--record", str(record), "--out", str(out)]
+    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline:  # until some frames are tracked (the first run may compile kernels)
+        if out.exists() and len(out.read_text().splitlines()) > 10:
+            break
+        time.sleep(0.05)
+    run.send_signal(signal.SIGINT)
+    stdout, stderr = run.communicate(timeout=30)
+    assert run.returncode == 0, stderr
+    assert "stopped (Ctrl-C)" in stderr and "frames/s" in stdout
+    stamps = (record / "stamps.csv").read_text().splitlines()[1:]
+    poses = read_pose_csv(out)["plate4"]
+    assert 10 <= len(poses) < FRAMES
+    assert len(stamps) - 1 <= len(poses) <= len(stamps)  # at most the frame in flight between the two
+    assert len(list((record / "left").iterdir())) >= len(stamps)
+    np.testing.assert_array_equal(poses.t[: len(stamps)], [float(row.split(",")[1]) for row in stamps][: len(poses)])

@@ -122,7 +122,7 @@ def test_publish_errors(recording: Path, tmp_path: Path, capsys, monkeypatch) ->
             "--left", str(recording / "left"), "--right", str(recording / "right"), "--stamps",
             str(recording / "stamps.csv"), "--config", str(config)]
     assert main(base) == 2
-    assert "give --out FILE (or --out - for standard output), --publish, or both" in capsys.readouterr().err
+    assert "give --out FILE (or --out - for standard output), --publish, --view, or several" in capsys.readouterr().err
     monkeypatch.setenv("ROS_DOMAIN_ID", "robot")
     assert main([*base, "--publish", "ros2"]) == 2
     assert "ROS_DOMAIN_ID must be an integer" in capsys.readouterr().err

@@ -316,6 +316,7 @@ class LiveStereoSource:
 
     count = None
     has_stamps = True
+    live = True
 
     def __init__(self, left: Grabber, right: Grabber | None, config: CameraConfig,
                  image_size: tuple[int, int]) -> None:
