@@ -51,5 +51,6 @@ def main() -> None:
             last = time.monotonic()
         time.sleep(0.005)
 
+
 if __name__ == "__main__":
     main()
