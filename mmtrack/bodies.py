@@ -35,6 +35,9 @@ class BodyModel:
         marker_diameter: metres.
         marker_type: ``"disc"`` (flat retroreflective sheet) or ``"sphere"``.
         normal: (3,) body-frame outward normal of flat discs (towards the cameras).
+        marker_sigma: (M, 3) per-marker standard deviations along the body axes, metres, where the
+            file gives them (``mmtrack bodies define/refine`` write them); None: the smoother's
+            ``landmark_sigma`` for every marker.
     """
 
     name: str
@@ -43,6 +46,7 @@ class BodyModel:
     marker_diameter: float
     marker_type: str = "disc"
     normal: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    marker_sigma: np.ndarray | None = None
 
     @property
     def distances(self) -> np.ndarray:
@@ -107,7 +111,7 @@ def _parse_body(path: Path, index: int, entry: object) -> BodyModel:
     where = f"bodies[{index}]"
     if not isinstance(entry, dict):
         raise InputFileError(path, f"{where} must be a mapping with name, id, marker_diameter, markers")
-    known = {"name", "id", "marker_diameter", "markers", "marker_type", "normal"}
+    known = {"name", "id", "marker_diameter", "markers", "marker_type", "normal", "marker_sigma"}
     unknown = sorted(set(entry) - known)
     if unknown:
         raise InputFileError(path, f"{where}: unknown key '{unknown[0]}' (known: {', '.join(sorted(known))})")
@@ -152,9 +156,18 @@ def _parse_body(path: Path, index: int, entry: object) -> BodyModel:
     if normal.shape != (3,) or not np.isfinite(normal).all() or np.linalg.norm(normal) == 0:
         raise InputFileError(path, f"{where}.normal must be a non-zero [x, y, z]")
     normal = normal / np.linalg.norm(normal)
+    marker_sigma = None
+    if "marker_sigma" in entry:
+        try:
+            marker_sigma = np.asarray(entry["marker_sigma"], dtype=np.float64)
+        except (TypeError, ValueError):
+            marker_sigma = np.zeros(0)
+        if marker_sigma.shape != markers.shape or not np.all(np.isfinite(marker_sigma)) or np.any(marker_sigma <= 0):
+            raise InputFileError(path, f"{where}.marker_sigma must list a positive [sx, sy, sz] in metres for each of "
+                                       f"the {len(markers)} markers")
     return BodyModel(
         name=name, id=body_id, markers=markers, marker_diameter=float(diameter), marker_type=marker_type,
-        normal=tuple(float(v) for v in normal),
+        normal=tuple(float(v) for v in normal), marker_sigma=marker_sigma,
     )
 
 
@@ -193,6 +206,8 @@ def save_bodies(bodies: Sequence[BodyModel], path: str | Path) -> None:
             entry["marker_type"] = body.marker_type
         if tuple(body.normal) != (0.0, 0.0, -1.0):
             entry["normal"] = [float(v) for v in body.normal]
+        if body.marker_sigma is not None:
+            entry["marker_sigma"] = [[float(f"{v:.3g}") for v in m] for m in body.marker_sigma]
         entries.append(entry)
     Path(path).write_text(yaml.safe_dump({"bodies": entries}, default_flow_style=None, sort_keys=False))
 

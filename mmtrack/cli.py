@@ -352,6 +352,116 @@ def cmd_markers(args: argparse.Namespace) -> int:
     return 0
 
 
+def _body_frames(args: argparse.Namespace):
+    """Config, rig and the recording's frames (recorded with --record as they pass, if asked)."""
+    config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
+    return config, rig, source
+
+
+def cmd_bodies_define(args: argparse.Namespace) -> int:
+    from mmtrack.bodies import check_distinguishable, load_bodies, save_bodies
+    from mmtrack.body_calibration import define_body, sight_markers
+
+    frame = None
+    if args.frame is not None:
+        try:
+            frame = tuple(int(v) for v in args.frame.split(","))
+        except ValueError:
+            frame = ()
+        if len(frame) != 3:
+            raise MmtrackError(f"--frame takes three marker numbers A,B,C, got {args.frame!r}")
+    if args.diameter is not None and not (np.isfinite(args.diameter) and 0 < args.diameter < 1):
+        raise MmtrackError(f"--diameter must be a positive number of metres below 1, got {args.diameter}")
+    config, rig, source = _body_frames(args)
+    existing = []
+    if args.append and Path(args.out).exists():
+        existing = load_bodies(args.out, config.identification.distance_tolerance)
+    elif not args.append and Path(args.out).exists():
+        raise MmtrackError(f"{args.out}: exists; give --append to add the body to it, or another --out")
+    for body in existing:
+        if body.name == args.name or body.id == args.id:
+            raise MmtrackError(f"{args.out}: already has a body named '{body.name}' with id {body.id}")
+    with _frames_of(source, args, rig) as frames:
+        sightings = sight_markers(frames, rig, config)
+    defined = define_body(sightings, args.name, args.id, float(rig.left.K[0, 0]), frame=frame,
+                          diameter=args.diameter, marker_type=args.marker_type,
+                          tolerance=config.identification.distance_tolerance)
+    check_distinguishable([*existing, defined.body], config.identification.distance_tolerance, args.out)
+    body = defined.body
+    print(f"{len(sightings)} frames; the {len(body)} markers seen together most often (by identity, markers x "
+          f"frames: {', '.join(f'{m}x{n}' for m, n in defined.set_counts)}) form the body in {defined.frames} frames")
+    for i, (marker, sigma) in enumerate(zip(body.markers, body.marker_sigma, strict=True)):
+        print(f"  marker {i}: [{marker[0]:+.5f}, {marker[1]:+.5f}, {marker[2]:+.5f}] m  "
+              f"sigma [{', '.join(f'{1e3 * v:.3f}' for v in sigma)}] mm")
+    print(f"  marker diameter {1e3 * body.marker_diameter:.1f} mm ({'given' if args.diameter else 'from the blobs'})")
+    save_bodies([*existing, body], args.out)
+    print(f"wrote {args.out}: body '{body.name}' (id {body.id}){' appended' if existing else ''}")
+    return 0
+
+
+def _bodies_to_refine(args: argparse.Namespace, config):
+    from mmtrack.bodies import load_bodies
+
+    bodies = load_bodies(args.bodies, config.identification.distance_tolerance)
+    if args.name is None:
+        return bodies, bodies
+    chosen = [b for b in bodies if b.name == args.name]
+    if not chosen:
+        raise MmtrackError(f"{args.bodies}: no body named '{args.name}' (it has: {', '.join(b.name for b in bodies)})")
+    return bodies, chosen
+
+
+def cmd_bodies_refine(args: argparse.Namespace) -> int:
+    from mmtrack.bodies import check_distinguishable, save_bodies
+    from mmtrack.body_calibration import observe_body, refine_body
+
+    config, rig, source = _body_frames(args)
+    bodies, chosen = _bodies_to_refine(args, config)
+    with _frames_of(source, args, rig) as frames:
+        recording = list(frames)
+    refined = {}
+    for body in chosen:
+        result = refine_body(observe_body(recording, rig, body, config, args.tolerance), rig, body, config)
+        refined[body.name] = result.body
+        print(f"body '{body.name}': {result.frames} of {len(recording)} frames; reprojection RMS "
+              f"{result.rms_before:.4f} px with the file's markers -> {result.rms_after:.4f} px refined")
+        for i, (correction, sigma) in enumerate(zip(result.correction, result.correction_sigma, strict=True)):
+            print(f"  marker {i}: moved [{', '.join(f'{1e3 * v:+.3f}' for v in correction)}] mm "
+                  f"(|{1e3 * np.linalg.norm(correction):.3f}| mm, sigma [{', '.join(f'{1e3 * v:.3f}' for v in sigma)}]"
+                  f" mm), seen in {result.seen[i]} frames")
+    out = [refined.get(b.name, b) for b in bodies]
+    check_distinguishable(out, config.identification.distance_tolerance, args.out)
+    save_bodies(out, args.out)
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_bodies_check(args: argparse.Namespace) -> int:
+    from mmtrack.body_calibration import check_body, observe_body
+
+    config, rig, source = _body_frames(args)
+    _, chosen = _bodies_to_refine(args, config)
+    with _frames_of(source, args, rig) as frames:
+        recording = list(frames)
+    flagged = 0
+    for body in chosen:
+        observations = observe_body(recording, rig, body, config, args.tolerance)
+        checks = check_body(observations, rig, body, config)
+        print(f"body '{body.name}': found in {len(observations)} of {len(recording)} frames")
+        for c in checks:
+            where = ("not found where the file puts it" if c.correction is None else
+                     f"off by [{', '.join(f'{1e3 * v:+.3f}' for v in c.correction)}] mm "
+                     f"(|{1e3 * np.linalg.norm(c.correction):.3f}| mm, sigma {1e3 * np.linalg.norm(c.sigma):.3f} mm)")
+            mark = {"ok": "ok", "moved": "MOVED", "missing": "MISSING (fell off, or moved beyond the tolerance)"}
+            print(f"  marker {c.marker}: {mark[c.verdict]:<8s} seen in {100 * c.seen_fraction:5.1f}% of its "
+                  f"body's frames, {where}")
+            flagged += c.verdict != "ok"
+    if flagged:
+        hint(args.bodies, f"{flagged} marker(s) disagree with the recording: refine the body "
+                          "(mmtrack bodies refine) or repair it")
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from mmtrack.demo import run_demo
 
@@ -415,6 +525,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.detection:
         for line in bench.run_detection(cells=args.cells):
             print(line, flush=True)
+    if args.refinement:
+        from mmtrack.eval.suite import run_refinement_suite
+
+        for line in run_refinement_suite(args.scenes, frames=args.scene_frames, first_seed=args.first_seed):
+            print(line, flush=True)
     if args.live:
         for line in bench.run_live(args.live_seconds):
             print(line, flush=True)
@@ -476,6 +591,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="MARKERS.csv")
     p.set_defaults(run=cmd_markers)
 
+    bodies = sub.add_parser("bodies", help="define a body from a recording, refine its markers, check a body file")
+    body_commands = bodies.add_subparsers(dest="bodies_command", metavar="ACTION", parser_class=_Parser,
+                                          required=True)
+    p = body_commands.add_parser("define", help="a new body from a recording of it, held still or moved slowly")
+    _stereo_input_args(p)
+    p.add_argument("--name", required=True, help="the new body's name")
+    p.add_argument("--id", required=True, type=int, help="the new body's integer id")
+    p.add_argument("--out", required=True, help="bodies.yaml to write")
+    p.add_argument("--append", action="store_true", help="add the body to --out's bodies (it must be told apart)")
+    p.add_argument("--frame", metavar="A,B,C", help="body frame from markers A, B, C (numbers as printed): origin "
+                                                     "at A, x towards B, C in the xy-plane (default: centroid and "
+                                                     "principal axes)")
+    p.add_argument("--diameter", type=float, help="marker diameter, metres (default: from the blobs' size)")
+    p.add_argument("--marker-type", choices=["disc", "sphere"], default="disc", help="default disc")
+    p.set_defaults(run=cmd_bodies_define)
+    for action, run, text in (("refine", cmd_bodies_refine, "refine a body's markers from a recording of it moving"),
+                              ("check", cmd_bodies_check, "check a body file against a recording, marker by marker")):
+        p = body_commands.add_parser(action, help=text)
+        _stereo_input_args(p)
+        p.add_argument("--bodies", required=True, help="bodies.yaml")
+        p.add_argument("--name", help="the body to " + action + " (default: every body in the file)")
+        p.add_argument("--tolerance", type=float, default=0.010,
+                       help="how far off the file's distances may be to find the body, metres (default 0.010)")
+        if action == "refine":
+            p.add_argument("--out", required=True, help="bodies.yaml to write (every body, this one refined)")
+        p.set_defaults(run=run)
+
     p = sub.add_parser("calibrate", help="stereo calibration from chessboard or ChArUco image pairs")
     p.add_argument("--left", required=True, help="left images: folder or quoted glob")
     p.add_argument("--right", required=True, help="right images: folder or quoted glob")
@@ -532,6 +674,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--soak", type=float, nargs="?", const=60.0, default=None, metavar="MINUTES",
                    help="also a simulated stream of MINUTES (default 60) at 30 Hz: ms a frame and memory per "
                         "interval, which must stay flat")
+    p.add_argument("--refinement", action="store_true",
+                   help="also tracking with body files refined from a take (markers 3 mm off) against the exact "
+                        "files, on --scenes generated scenes")
     p.add_argument("--live", action="store_true",
                    help="also capture-to-publish latency: two camera threads playing at 30 fps, tracked, published")
     p.add_argument("--live-seconds", type=float, default=20.0, help="length of the --live run (default 20 s)")

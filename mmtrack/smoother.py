@@ -79,6 +79,13 @@ def contract_to_gtsam(T_left_body: np.ndarray, covariance: np.ndarray) -> tuple[
     return gtsam.Pose3(T_left_body).inverse(), M_inv @ covariance @ M_inv.T
 
 
+def landmark_noise(body: BodyModel, marker: int, settings: SmootherConfig) -> gtsam.noiseModel.Base:
+    """How well the body file knows a marker: its own sigmas where the file gives them, else ``landmark_sigma``."""
+    if body.marker_sigma is None:
+        return gtsam.noiseModel.Isotropic.Sigma(3, settings.landmark_sigma)
+    return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(body.marker_sigma[marker], dtype=np.float64))
+
+
 class BodyWindow:
     """The fixed-lag window of one tracked body.
 
@@ -114,11 +121,10 @@ class BodyWindow:
         values.insert(X(0), pose)
         values.insert(V(0), np.zeros(6))
         graph.add(gtsam.PriorFactorVector(V(0), np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(_FIRST_VELOCITY_SIGMA)))
-        landmark_noise = gtsam.noiseModel.Isotropic.Sigma(3, settings.landmark_sigma)
         stamps = {X(0): t, V(0): t}
         for i, marker in enumerate(body.markers):
             values.insert(L(i), gtsam.Point3(marker))
-            graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker), landmark_noise))
+            graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker), landmark_noise(body, i, settings)))
             stamps[L(i)] = t
         factors.add(graph, observation, X(0), L)
         self.smoother.update(graph, values, stamps)

@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from mmtrack.bodies import BodyModel
 from mmtrack.config import SmootherConfig, TrackerConfig
 from mmtrack.eval.metrics import pose_error
 from mmtrack.sim.cramer_rao import pose_cramer_rao
@@ -84,14 +85,19 @@ def _crb_times(scene: GeneratedScene, every: int) -> list[int]:
 
 
 def score_scene(scene: GeneratedScene, seed: int | None = None, config: TrackerConfig | None = None,
-                crb_every: int = 6) -> list[BodyScore]:
-    """Render, track per frame and with the smoother, and score every body (see the module docstring)."""
+                crb_every: int = 6, tracked_bodies: list[BodyModel] | None = None) -> list[BodyScore]:
+    """Render, track per frame and with the smoother, and score every body (see the module docstring).
+
+    ``tracked_bodies``: the body models the trackers are given, when they are not the scene's own (a body file
+    with errors, or refined from another take), in the scene's body frames.
+    """
     seed = scene.seed if seed is None else seed
     frames = list(render_frames(scene, scene.rig, seed=seed))
     config = config or TrackerConfig()
-    per_frame = Tracker(scene.rig, scene.bodies, TrackerConfig(**{**config.__dict__,
-                                                                  "smoother": SmootherConfig(enabled=False)}))
-    smoother = Tracker(scene.rig, scene.bodies, config)
+    models = tracked_bodies or scene.bodies
+    per_frame = Tracker(scene.rig, models, TrackerConfig(**{**config.__dict__,
+                                                            "smoother": SmootherConfig(enabled=False)}))
+    smoother = Tracker(scene.rig, models, config)
     smoother.keep_smoothed()
     frame_estimates, filtered, smoothed, decisions = [], [], {}, []
     for frame in frames:
@@ -218,3 +224,61 @@ def run_suite(count: int, frames: int = 30, first_seed: int = 0, verbose: bool =
         f"  false rejections          {rejections} of {followed} followed frames (gate p = 1e-6)",
     ]
     return lines
+
+
+def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 90, first_seed: int = 0,
+                         error_m: float = 0.003) -> list[str]:
+    """Tracking with refined body files against the exact ones, on generated scenes.
+
+    Per scene, every body's file gets each marker moved by ``error_m`` in a
+    random direction. It is refined (:func:`mmtrack.body_calibration.refine_body`)
+    on a separate take of ``take_frames`` frames of the same rig and bodies (other
+    noise), expressed in the scene's body frame (the file's frame is the user's
+    choice, and a tracking error against the truth would otherwise measure
+    it), then the scene is scored with the exact, the wrong and the refined
+    files.
+    """
+    from mmtrack.body_calibration import observe_body, refine_body
+    from mmtrack.errors import MmtrackError
+    from mmtrack.io.sources import StereoFrame
+    from mmtrack.pose import kabsch
+    from mmtrack.sim.generalization import generate_scenes
+
+    config = TrackerConfig()
+    totals = {"exact": [], "file": [], "refined": []}
+    marker_errors, skipped = [], 0
+    for scene in generate_scenes(count, frames=frames, first_seed=first_seed):
+        take_scene = generate_scene(scene.seed, frames=take_frames)
+        take = [StereoFrame(f.index, f.t, f.left, f.right)
+                for f in render_frames(take_scene, take_scene.rig, seed=scene.seed + 1_000_003)]
+        rng = np.random.default_rng(scene.seed + 7)
+        wrong, refined = [], []
+        try:
+            for body in scene.bodies:
+                offsets = rng.normal(size=body.markers.shape)
+                file = BodyModel(body.name, body.id, body.markers + error_m * offsets /
+                                 np.linalg.norm(offsets, axis=1)[:, None], body.marker_diameter, body.marker_type,
+                                 body.normal)
+                result = refine_body(observe_body(take, scene.rig, file, config), scene.rig, file, config)
+                R, t = kabsch(result.body.markers, body.markers)
+                markers = result.body.markers @ R.T + t
+                marker_errors.extend(np.linalg.norm(markers - body.markers, axis=1))
+                wrong.append(file)
+                refined.append(BodyModel(body.name, body.id, markers, body.marker_diameter, body.marker_type,
+                                         body.normal, marker_sigma=result.body.marker_sigma))
+        except MmtrackError:
+            skipped += 1  # the take did not show a body often enough to refine it
+            continue
+        for label, models in (("exact", None), ("file", wrong), ("refined", refined)):
+            totals[label] += [s.p_rmse_filtered for s in score_scene(scene, config=config, tracked_bodies=models)]
+    exact, file, refined = (np.array(totals[k]) for k in ("exact", "file", "refined"))
+    ok = np.isfinite(exact) & np.isfinite(refined)
+    lost = int(np.sum(ok & ~np.isfinite(file)))
+    errors = np.array(marker_errors)
+    return [f"refinement: {count} generated scenes ({skipped} skipped: a body found in too few frames of its "
+            f"take), markers moved {1e3 * error_m:g} mm in the file, refined on another take of {take_frames} frames",
+            f"  refined markers: median error {1e3 * np.median(errors):.3f} mm, 90% "
+            f"{1e3 * np.quantile(errors, 0.9):.3f} mm, max {1e3 * errors.max():.3f} mm ({len(errors)} markers)",
+            f"  filtered position RMSE summed over {ok.sum()} bodies: exact markers {1e3 * exact[ok].sum():.2f} mm, "
+            f"refined {1e3 * refined[ok].sum():.2f} mm (refined / exact {refined[ok].sum() / exact[ok].sum():.3f}); "
+            f"the wrong file tracked {ok.sum() - lost} of them at all"]
