@@ -253,18 +253,24 @@ class Refinement:
     covariance: np.ndarray  # (3M, 3M) of the refined markers, rigid-motion directions removed
     rms_before: float  # px, reprojection RMS with the file's markers
     rms_after: float  # px, with the refined ones
+    chi2_per_dof: float  # of the refined fit: 1 when the residuals are what the detections' sigmas say
     frames: int
     seen: np.ndarray  # (M,) frames in which each marker was measured
 
 
-def _reprojection_rms(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, measurement_factors: int) -> float:
-    """RMS of the raw (pixel) residuals of the first ``measurement_factors`` factors of ``graph``."""
-    squares, count = 0.0, 0
+def _residuals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+               measurement_factors: int) -> tuple[float, float, int]:
+    """Of the first ``measurement_factors`` factors: the RMS of the raw (pixel) residuals, the sum of the
+    squared whitened ones (chi-square, before any robust weight) and their number."""
+    squares, chi2, count = 0.0, 0.0, 0
     for i in range(measurement_factors):
-        error = np.asarray(graph.at(i).unwhitenedError(values))
+        factor = graph.at(i)
+        error = np.asarray(factor.unwhitenedError(values))
+        whitened = np.asarray(factor.whitenedError(values))
         squares += float(error @ error)
+        chi2 += float(whitened @ whitened)
         count += len(error)
-    return float(np.sqrt(squares / max(count, 1)))
+    return float(np.sqrt(squares / max(count, 1))), chi2, count
 
 
 def rigid_motion_basis(points: np.ndarray) -> np.ndarray:
@@ -304,16 +310,21 @@ def refine_body(observations: Sequence[tuple[float, BodyObservation]], rig: Ster
     for i, marker in enumerate(body.markers):  # the file's markers, held
         held.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker), gtsam.noiseModel.Isotropic.Sigma(3, 1e-9)))
     before = gtsam.LevenbergMarquardtOptimizer(held, values, parameters).optimize()
-    rms_before = _reprojection_rms(held, before, measured)
+    rms_before = _residuals(held, before, measured)[0]
 
     free = gtsam.NonlinearFactorGraph(graph)
     free.add(gtsam.PriorFactorPose3(X(0), before.atPose3(X(0)), gtsam.noiseModel.Isotropic.Sigma(6, 1e-9)))
     after = gtsam.LevenbergMarquardtOptimizer(free, before, parameters).optimize()
-    rms_after = _reprojection_rms(free, after, measured)
+    rms_after, chi2, residuals = _residuals(free, after, measured)
+    # residuals larger than the detections' sigmas say (blur, calibration error, a wrong detection kept) make
+    # the formal covariance too small by their ratio: scale it by the reduced chi-square, as a least-squares fit
+    # of unknown noise level would
+    dof = max(residuals - 6 * len(observations) - 3 * len(body) + 6, 1)
+    scale = max(1.0, chi2 / dof)
 
     refined = np.array([after.atPoint3(L(i)) for i in range(len(body))])
     keys = gtsam.KeyVector([L(i) for i in range(len(body))])
-    covariance = gtsam.Marginals(free, after).jointMarginalCovariance(keys).fullMatrix()
+    covariance = scale * gtsam.Marginals(free, after).jointMarginalCovariance(keys).fullMatrix()
     # onto the file's frame: the rigid motion that best fits the refined markers to the file's
     R, t = kabsch(refined, body.markers)
     refined = refined @ R.T + t
@@ -326,7 +337,7 @@ def refine_body(observations: Sequence[tuple[float, BodyObservation]], rig: Ster
     depth = float(np.median([o.fit.t[2] for _, o in observations]))
     written = np.hypot(sigma, systematic_sigma(depth, float(rig.left.K[0, 0])))
     return Refinement(replace(body, markers=refined, marker_sigma=written), refined - body.markers, written,
-                      covariance, rms_before, rms_after, len(observations), seen)
+                      covariance, rms_before, rms_after, chi2 / dof, len(observations), seen)
 
 
 @dataclass(frozen=True)

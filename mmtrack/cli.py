@@ -424,7 +424,16 @@ def cmd_bodies_refine(args: argparse.Namespace) -> int:
         result = refine_body(observe_body(recording, rig, body, config, args.tolerance), rig, body, config)
         refined[body.name] = result.body
         print(f"body '{body.name}': {result.frames} of {len(recording)} frames; reprojection RMS "
-              f"{result.rms_before:.4f} px with the file's markers -> {result.rms_after:.4f} px refined")
+              f"{result.rms_before:.4f} px with the file's markers -> {result.rms_after:.4f} px refined "
+              f"(chi-square per degree of freedom {result.chi2_per_dof:.2f})")
+        if result.chi2_per_dof > 4.0:
+            hint(args.left, f"body '{body.name}': the refined fit leaves residuals {np.sqrt(result.chi2_per_dof):.1f}x "
+                            "the detections' sigmas (calibration error, blur): the sigmas written are scaled by it; "
+                            f"on a real rig set smoother.pixel_sigma_floor to about {result.rms_after:.2f}")
+        worst = 1e3 * float(np.linalg.norm(result.correction_sigma, axis=1).max())
+        if worst > 0.2:
+            hint(args.left, f"body '{body.name}': a marker is known only to {worst:.2f} mm: the recording did not "
+                            "turn the body enough (record it turning through 30 degrees or more)")
         for i, (correction, sigma) in enumerate(zip(result.correction, result.correction_sigma, strict=True)):
             print(f"  marker {i}: moved [{', '.join(f'{1e3 * v:+.3f}' for v in correction)}] mm "
                   f"(|{1e3 * np.linalg.norm(correction):.3f}| mm, sigma [{', '.join(f'{1e3 * v:.3f}' for v in sigma)}]"

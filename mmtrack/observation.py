@@ -105,11 +105,13 @@ def predicted_row_offset(rig: StereoRig, row_offset: RowOffsetModel | None, poin
 
 @dataclass(frozen=True)
 class MarkerCorrections:
-    """Each of a body's markers at one pose: image-centroid shifts (M, 2) per camera, right-row offsets (M,)."""
+    """Each of a body's markers at one pose: image-centroid shifts (M, 2) per camera, right-row offsets (M,),
+    and, where the body file gives marker sigmas, what they are in pixels there (M,)."""
 
     shift_left: np.ndarray
     shift_right: np.ndarray
     row_offset: np.ndarray
+    model_sigma_px: np.ndarray | None = None
 
 
 def marker_corrections(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray,
@@ -117,7 +119,14 @@ def marker_corrections(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.nda
     """The corrections of every marker of ``body`` at the pose (R, t)."""
     shift_left, shift_right = image_centroid_shift(rig, body.markers, np.asarray(body.normal),
                                                    body.marker_diameter / 2, body.marker_type, R, t)
-    return MarkerCorrections(shift_left, shift_right, predicted_row_offset(rig, row_offset, body.markers @ R.T + t))
+    points = body.markers @ R.T + t
+    model_sigma_px = None
+    if body.marker_sigma is not None:
+        # a marker known to sigma (RMS over the axes) moves its image by about f sigma / Z: for the tests and
+        # fits that hold the markers fixed (identification, association, the per-frame pose) it is noise too
+        model_sigma_px = float(rig.left.K[0, 0]) * np.sqrt(np.mean(body.marker_sigma**2, axis=1)) / np.maximum(
+            points[:, 2], 1e-3)
+    return MarkerCorrections(shift_left, shift_right, predicted_row_offset(rig, row_offset, points), model_sigma_px)
 
 
 def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_left, blobs_right,
@@ -140,6 +149,9 @@ def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_lef
     uv_right[seen_right], sigma_right[seen_right] = blobs_right.uv[blob_right[seen_right]], blobs_right.sigma[
         blob_right[seen_right]]
     sigma_left, sigma_right = pixel_sigma(sigma_left), pixel_sigma(sigma_right)
+    if corrections.model_sigma_px is not None:
+        model_sigma = corrections.model_sigma_px[marker_index]
+        sigma_left, sigma_right = np.hypot(sigma_left, model_sigma), np.hypot(sigma_right, model_sigma)
     model = body.markers[marker_index]
     return BodyObservation(body, marker_index, StereoObservations(model, uv_left, uv_right, sigma_left, sigma_right),
                            np.asarray(blob_left, dtype=int), np.asarray(blob_right, dtype=int),

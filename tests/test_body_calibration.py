@@ -252,3 +252,15 @@ def test_define_on_the_real_ps3_eye_recording(tmp_path: Path, capsys) -> None:
     tracked = np.mean([f in valid for f in three])
     print(f"tracked in {100 * tracked:.2f} % of the {len(three)} frames with three matched markers")
     assert tracked >= 0.99
+
+
+def test_tracking_with_refined_files_matches_the_exact_markers_on_generated_scenes() -> None:
+    """The suite's first generated scenes (random rigs, bodies, ranges): files 3 mm off, refined on another take,
+    track within 10 % of the exact files (the issue's bound; `mmtrack bench --refinement` runs more scenes)."""
+    from mmtrack.eval.suite import run_refinement_suite
+
+    _, markers, totals = run_refinement_suite(3, frames=20, take_frames=150)
+    ratio = float(totals.split("refined / exact ")[1].split(")")[0])
+    print(markers, totals, sep="\n")
+    assert ratio <= 1.10
+    assert float(markers.split("max ")[1].split(" mm")[0]) < 0.3

@@ -226,7 +226,7 @@ def run_suite(count: int, frames: int = 30, first_seed: int = 0, verbose: bool =
     return lines
 
 
-def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 90, first_seed: int = 0,
+def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 300, first_seed: int = 0,
                          error_m: float = 0.003) -> list[str]:
     """Tracking with refined body files against the exact ones, on generated scenes.
 
