@@ -314,6 +314,11 @@ def refine_body(observations: Sequence[tuple[float, BodyObservation]], rig: Ster
 
     free = gtsam.NonlinearFactorGraph(graph)
     free.add(gtsam.PriorFactorPose3(X(0), before.atPose3(X(0)), gtsam.noiseModel.Isotropic.Sigma(6, 1e-9)))
+    # a frame whose detections the robust kernel all but discounts leaves its pose nearly free, and the
+    # marginals then fail; a prior of 10 m / 10 rad on each pose holds it without telling the markers anything
+    weak = gtsam.noiseModel.Isotropic.Sigma(6, 10.0)
+    for k in range(1, len(observations)):
+        free.add(gtsam.PriorFactorPose3(X(k), before.atPose3(X(k)), weak))
     after = gtsam.LevenbergMarquardtOptimizer(free, before, parameters).optimize()
     rms_after, chi2, residuals = _residuals(free, after, measured)
     # residuals larger than the detections' sigmas say (blur, calibration error, a wrong detection kept) make
@@ -324,7 +329,11 @@ def refine_body(observations: Sequence[tuple[float, BodyObservation]], rig: Ster
 
     refined = np.array([after.atPoint3(L(i)) for i in range(len(body))])
     keys = gtsam.KeyVector([L(i) for i in range(len(body))])
-    covariance = scale * gtsam.Marginals(free, after).jointMarginalCovariance(keys).fullMatrix()
+    try:
+        covariance = scale * gtsam.Marginals(free, after).jointMarginalCovariance(keys).fullMatrix()
+    except RuntimeError:  # GTSAM's IndeterminateLinearSystemException
+        raise MmtrackError(f"body '{body.name}': the markers are not determined by this recording (too few "
+                           "frames with three or more markers in both cameras)") from None
     # onto the file's frame: the rigid motion that best fits the refined markers to the file's
     R, t = kabsch(refined, body.markers)
     refined = refined @ R.T + t
