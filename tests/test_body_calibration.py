@@ -259,7 +259,7 @@ def test_tracking_with_refined_files_matches_the_exact_markers_on_generated_scen
     track within 10 % of the exact files (the issue's bound; `mmtrack bench --refinement` runs more scenes)."""
     from mmtrack.eval.suite import run_refinement_suite
 
-    _, markers, totals = run_refinement_suite(3, frames=20, take_frames=150)
+    _, markers, totals, _ = run_refinement_suite(3, frames=20, take_frames=150)
     ratio = float(totals.split("refined / exact ")[1].split(")")[0])
     print(markers, totals, sep="\n")
     assert ratio <= 1.10

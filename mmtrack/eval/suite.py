@@ -246,6 +246,7 @@ def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 3
 
     config = TrackerConfig()
     totals = {"exact": [], "file": [], "refined": []}
+    scenes: list[str] = []  # the scene of each body scored
     marker_errors, skipped = [], 0
     for scene in generate_scenes(count, frames=frames, first_seed=first_seed):
         take_scene = generate_scene(scene.seed, frames=take_frames)
@@ -271,6 +272,7 @@ def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 3
             continue
         for label, models in (("exact", None), ("file", wrong), ("refined", refined)):
             totals[label] += [s.p_rmse_filtered for s in score_scene(scene, config=config, tracked_bodies=models)]
+        scenes += [scene.name] * len(scene.bodies)
     exact, file, refined = (np.array(totals[k]) for k in ("exact", "file", "refined"))
     ok = np.isfinite(exact) & np.isfinite(refined)
     lost = int(np.sum(ok & ~np.isfinite(file)))
@@ -281,4 +283,7 @@ def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 3
             f"{1e3 * np.quantile(errors, 0.9):.3f} mm, max {1e3 * errors.max():.3f} mm ({len(errors)} markers)",
             f"  filtered position RMSE summed over {ok.sum()} bodies: exact markers {1e3 * exact[ok].sum():.2f} mm, "
             f"refined {1e3 * refined[ok].sum():.2f} mm (refined / exact {refined[ok].sum() / exact[ok].sum():.3f}); "
-            f"the wrong file tracked {ok.sum() - lost} of them at all"]
+            f"the wrong file tracked {ok.sum() - lost} of them at all",
+            f"  per body, refined / exact: median {np.median(refined[ok] / exact[ok]):.3f}, within 10 % for "
+            f"{int(np.sum(refined[ok] <= 1.1 * exact[ok]))} of {ok.sum()}, worst {np.max(refined[ok] / exact[ok]):.2f} "
+            f"({scenes[int(np.argmax(np.where(ok, refined / np.where(ok, exact, 1.0), 0.0)))]})"]
