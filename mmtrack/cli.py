@@ -513,7 +513,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         except ValueError:
             raise MmtrackError(f"--offset must be 'auto' or seconds, got {args.offset!r}") from None
     for line in evaluate_files(args.estimate, args.truth, body=args.body, truth_body=args.truth_body, offset=offset,
-                               align=args.align, max_gap=args.max_gap):
+                               align=args.align, max_gap=args.max_gap, camera_body=args.camera_body):
         print(line)
     return 0
 
@@ -670,6 +670,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--align", choices=["none", "rigid"], default="none",
                    help="rigid: align the estimate to the truth first (their frames differ)")
     p.add_argument("--max-gap", type=float, default=0.05, help="no interpolation across truth gaps longer (s)")
+    p.add_argument("--camera-body", metavar="NAME",
+                   help="the mocap rigid body on the camera assembly: the truth is brought into the left camera's "
+                        "frame by solving the hand-eye transforms (for takes where the cameras move)")
     p.set_defaults(run=cmd_eval)
 
     p = sub.add_parser("bench", help="time every stage on one core; optionally accuracy and the Cramer-Rao check")

@@ -223,3 +223,30 @@ def test_experiment_writes_every_row_of_the_papers_tables(tmp_path: Path) -> Non
         assert (out / figure).stat().st_size > 10_000
     # a 52 mm tag 2.23 m away is a few pixels wide: the cell says so instead of inventing a number
     assert "not detected" in markdown
+
+
+def test_eval_camera_body_brings_a_moving_takes_truth_into_the_camera_frame(tmp_path, capsys) -> None:
+    """The simulated demo: cameras on the rail and servo, a mocap tracking both the assembly and the plate, its clock
+    7 ms ahead. Through the CLI the hand-eye transforms are solved from the estimates (the library's figure, with the
+    known transforms, is 0.15 cm); without them a rigid alignment cannot fit a take where the camera moves, and the
+    offset search says it ran into its limit instead of reporting a number."""
+    from mmtrack.cli import main
+    from mmtrack.sim.record import write_recording
+    from mmtrack.sim.testbed import get_scenario
+
+    rec = write_recording(get_scenario("demo"), tmp_path / "rec", seed=1, rgb=False)
+    out = tmp_path / "poses.csv"
+    assert main(["track", "--rig", str(rec / "rig.yaml"), "--bodies", str(rec / "bodies.yaml"), "--left",
+                 str(rec / "left"), "--right", str(rec / "right"), "--stamps", str(rec / "stamps.csv"), "--out",
+                 str(out)]) == 0
+    capsys.readouterr()
+    base = ["eval", str(out), "--truth", str(rec / "mocap.csv"), "--truth-body", "plate4"]
+    for offset in ("0.007", "auto"):
+        assert main([*base, "--camera-body", "assembly", "--offset", offset]) == 0
+        report = capsys.readouterr().out
+        assert "hand-eye" in report
+        assert float(report.split("p_rmse")[1].split("cm")[0]) < 0.25  # sub-millimetre in each axis
+    assert main([*base, "--align", "rigid", "--offset", "auto"]) == 0
+    assert "clock offset search stopped at its limit" in capsys.readouterr().err
+    assert main([*base, "--camera-body", "nobody"]) == 2
+    assert "nobody" in capsys.readouterr().err

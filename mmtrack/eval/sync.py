@@ -143,6 +143,51 @@ def hand_eye(mocap_relative: np.ndarray, tracked: np.ndarray) -> tuple[np.ndarra
     return X, np.linalg.inv(Y_inverse)
 
 
+def _exp(xi: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:]
+    return T
+
+
+def hand_eye_least_squares(mocap_relative: np.ndarray, tracked: np.ndarray,
+                           start: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """X, Y minimising the pose residuals ``log((X A_i Y)^-1 T_i)`` (rotation in rad, translation in mm).
+
+    OpenCV's closed form needs rotations about at least two axes; a testbed
+    whose servo turns the cameras about one axis leaves parts of X and Y
+    undetermined, and the linear solution is then arbitrary (metres off).
+    Here Levenberg-Marquardt starts from both OpenCV's answer and from
+    ``X = T_0 A_0^-1, Y = I`` (the first pair exact), and keeps the better: the
+    undetermined parts stay where they start, and they cancel in ``X A Y``,
+    which is all an evaluation needs. ``start`` (X, Y) replaces both starts
+    (a search over clock offsets warm-starts each solve from the last).
+    Returns X, Y and the mean squared residual.
+    """
+    from scipy.optimize import least_squares
+
+    A, T = np.asarray(mocap_relative), np.asarray(tracked)
+
+    def residuals(params: np.ndarray, X0: np.ndarray, Y0: np.ndarray) -> np.ndarray:
+        X, Y = X0 @ _exp(params[:6]), _exp(params[6:]) @ Y0
+        E = np.linalg.inv(X @ A @ Y) @ T
+        rotation = Rotation.from_matrix(E[:, :3, :3]).as_rotvec()
+        return np.concatenate([rotation.ravel(), 1e3 * E[:, :3, 3].ravel()])
+
+    starts = [(T[0] @ np.linalg.inv(A[0]), np.eye(4))] if start is None else [start]
+    if start is None:
+        try:
+            starts.append(hand_eye(A, T))
+        except cv2.error:
+            pass  # too few poses for OpenCV's solver; the first start serves
+    best = None
+    for X0, Y0 in starts:
+        fit = least_squares(residuals, np.zeros(12), args=(X0, Y0), method="trf", x_scale=np.r_[[1.0] * 3,
+                            [0.1] * 3, [1.0] * 3, [0.1] * 3])
+        if best is None or fit.cost < best[0]:
+            best = (fit.cost, X0 @ _exp(fit.x[:6]), _exp(fit.x[6:]) @ Y0)
+    return best[1], best[2], 2.0 * best[0] / (6 * len(A))
+
+
 def rigid_alignment(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     """4x4 rigid transform minimising ``sum |target - T source|^2`` (Umeyama without scale)."""
     from mmtrack.pose import kabsch
