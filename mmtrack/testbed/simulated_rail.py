@@ -21,19 +21,17 @@ Faults for tests: ``drop_next_reply`` (a line's ``ok`` is lost on the wire) and
 
 from __future__ import annotations
 
-import os
 import re
-import select
-import threading
 import time
-import tty
+
+from mmtrack.testbed.pseudo_terminal import PseudoTerminalDevice
 
 BANNER = "\r\nGrbl 1.1h ['$' for help]\r\n"
 ERROR_UNSUPPORTED, ERROR_LOCKED = 20, 9  # GRBL's "unsupported command", "G-code locked out during alarm"
 ALARM_HARD_LIMIT, ALARM_SOFT_LIMIT = 1, 2
 
 
-class SimulatedGrbl:
+class SimulatedGrbl(PseudoTerminalDevice):
     """A GRBL controller on the slave end of a pty; :attr:`port` is the path to open."""
 
     def __init__(self, max_travel_mm: float = 1500.0, homing_rate_mm_min: float = 3000.0) -> None:
@@ -46,43 +44,25 @@ class SimulatedGrbl:
         self.homed = False
         self.drop_next_reply = False
         self.lines_seen: list[str] = []
-        self._lock = threading.Lock()
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        self.port = os.ttyname(self._slave)
-        self._running = True
-        self._last = time.monotonic()
         self._buffer = b""
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._thread.start()
+        super().__init__()
+        self.start()
         self._send(BANNER)
-
-    def close(self) -> None:
-        self._running = False
-        self._thread.join(timeout=2)
-        os.close(self._master)
-        os.close(self._slave)
-
-    def __enter__(self) -> SimulatedGrbl:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
     # -- the outside world --------------------------------------------------------
     def trigger_alarm(self, code: int = ALARM_HARD_LIMIT) -> None:
         """A limit switch is hit: motion stops, the controller locks."""
         with self._lock:
-            self._advance()
+            self._tick()
             self.target = self.position
             self.state = "Alarm"
             self._send(f"ALARM:{code}\r\n")
 
     # -- the controller -----------------------------------------------------------
-    def _send(self, text: str) -> None:
-        os.write(self._master, text.encode())
+    def _send(self, text: str) -> None:  # type: ignore[override] - GRBL speaks text
+        super()._send(text.encode())
 
-    def _advance(self) -> None:
+    def _tick(self) -> None:
         now = time.monotonic()
         dt, self._last = now - self._last, now
         if self.state in ("Run", "Home"):
@@ -94,32 +74,22 @@ class SimulatedGrbl:
             else:
                 self.position += step if gap > 0 else -step
 
-    def _serve(self) -> None:
-        while self._running:
-            ready, _, _ = select.select([self._master], [], [], 0.01)
-            with self._lock:
-                self._advance()
-            if not ready:
-                continue
-            try:
-                data = os.read(self._master, 1024)
-            except OSError:
-                return
-            for byte in data:
-                if byte == ord("?"):
-                    with self._lock:
-                        self._advance()
-                        self._send(f"<{self.state}|MPos:{self.position:.3f},0.000,0.000|FS:{self.feed:.0f},0>\r\n")
-                elif byte == 0x18:
-                    with self._lock:
-                        self.target, self.state, self._buffer = self.position, "Alarm", b""
-                        self._send(BANNER)
-                elif byte in (ord("\n"), ord("\r")):
-                    line, self._buffer = self._buffer.decode(errors="replace").strip(), b""
-                    if line:
-                        self._command(line)
-                else:
-                    self._buffer += bytes([byte])
+    def _receive(self, data: bytes) -> None:
+        for byte in data:
+            if byte == ord("?"):  # real-time: answered at once, never queued as a line
+                with self._lock:
+                    self._tick()
+                    self._send(f"<{self.state}|MPos:{self.position:.3f},0.000,0.000|FS:{self.feed:.0f},0>\r\n")
+            elif byte == 0x18:
+                with self._lock:
+                    self.target, self.state, self._buffer = self.position, "Alarm", b""
+                    self._send(BANNER)
+            elif byte in (ord("\n"), ord("\r")):
+                line, self._buffer = self._buffer.decode(errors="replace").strip(), b""
+                if line:
+                    self._command(line)
+            else:
+                self._buffer += bytes([byte])
 
     def _reply(self, text: str) -> None:
         if self.drop_next_reply:
@@ -172,7 +142,7 @@ class SimulatedGrbl:
         while True:  # the reply to $H comes once the axis is home
             time.sleep(0.005)
             with self._lock:
-                self._advance()
+                self._tick()
                 if self.state == "Idle":
                     self.homed = True
                     self._reply("ok\r\n")

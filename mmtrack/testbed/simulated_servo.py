@@ -14,11 +14,9 @@ time, so drivers see motion and the MOVING flag.
 
 from __future__ import annotations
 
-import os
-import select
-import threading
 import time
-import tty
+
+from mmtrack.testbed.pseudo_terminal import PseudoTerminalDevice
 
 INSTRUCTION_PING, INSTRUCTION_READ, INSTRUCTION_WRITE = 0x01, 0x02, 0x03
 ERROR_CHECKSUM, ERROR_INSTRUCTION, ERROR_RANGE = 0x10, 0x40, 0x08
@@ -30,7 +28,7 @@ def checksum(body: bytes) -> int:
     return (~sum(body)) & 0xFF
 
 
-class SimulatedAX12:
+class SimulatedAX12(PseudoTerminalDevice):
     """An AX-12A on the slave end of a pty; :attr:`port` is the path to open."""
 
     def __init__(self, servo_id: int = 1, position: int = 512) -> None:
@@ -44,29 +42,12 @@ class SimulatedAX12:
         self._position = float(position)
         self.corrupt_next_reply = False
         self.packets_seen = 0
-        self._master, self._slave = os.openpty()
-        tty.setraw(self._slave)
-        self.port = os.ttyname(self._slave)
-        self._running = True
-        self._lock = threading.Lock()
-        self._thread = threading.Thread(target=self._serve, daemon=True)
-        self._last = time.monotonic()
-        self._thread.start()
-
-    def close(self) -> None:
-        self._running = False
-        self._thread.join(timeout=2)
-        os.close(self._master)
-        os.close(self._slave)
-
-    def __enter__(self) -> SimulatedAX12:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+        self._buffer = bytearray()
+        super().__init__()
+        self.start()
 
     # -- physics -------------------------------------------------------------------
-    def _advance(self) -> None:
+    def _tick(self) -> None:
         now = time.monotonic()
         dt, self._last = now - self._last, now
         goal = int.from_bytes(self.table[30:32], "little")
@@ -79,26 +60,16 @@ class SimulatedAX12:
         self.table[46] = 1 if abs(goal - self._position) >= 1 and self.table[24] else 0
 
     # -- protocol ------------------------------------------------------------------
-    def _serve(self) -> None:
-        buffer = bytearray()
-        while self._running:
-            ready, _, _ = select.select([self._master], [], [], 0.005)
+    def _receive(self, data: bytes) -> None:
+        self._buffer += data
+        while True:
+            packet = self._take_packet(self._buffer)
+            if packet is None:
+                break
             with self._lock:
-                self._advance()
-            if not ready:
-                continue
-            try:
-                buffer += os.read(self._master, 256)
-            except OSError:
-                return
-            while True:
-                packet = self._take_packet(buffer)
-                if packet is None:
-                    break
-                with self._lock:
-                    reply = self._answer(packet)
-                if reply is not None:
-                    os.write(self._master, reply)
+                reply = self._answer(packet)
+            if reply is not None:
+                self._send(reply)
 
     @staticmethod
     def _take_packet(buffer: bytearray) -> bytes | None:
