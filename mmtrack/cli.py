@@ -245,9 +245,10 @@ def cmd_track(args: argparse.Namespace) -> int:
                 sinks.append(outputs.enter_context(BagPoseSink(args.out, names, RosNames.from_config(config.publish))))
             else:
                 sinks.append(outputs.enter_context(PoseSink(args.out, names, fmt=args.format)))
-        for kind in dict.fromkeys(args.publish or []):
+        publish_kinds = list(dict.fromkeys(args.publish or []))  # each once, in the order given
+        if publish_kinds:
             from mmtrack.io.publish import open_publisher
-
+        for kind in publish_kinds:
             publisher = open_publisher(kind, names, config.publish)
             outputs.callback(publisher.close)
             sinks.append(publisher)
@@ -295,7 +296,7 @@ def cmd_track(args: argparse.Namespace) -> int:
         hint(args.out or args.left, f"no body was tracked in any of the {frames} frames: check the rig, the bodies "
                                     "and the exposure (mmtrack markers shows what is detected)")
     written = [str(p) for sink in sinks for p in getattr(sink, "paths", [])]
-    written += [f"--publish {kind}" for kind in dict.fromkeys(args.publish or [])]
+    written += [f"--publish {kind}" for kind in publish_kinds]
     written += [f"--record {args.record}"] if args.record else []
     written += [f"--view {viewer.path or 'rerun viewer'}"] if viewer is not None else []
     summary = (f"{frames} frames, {len(bodies)} bodies, tracked {100 * fraction:.1f}% of body-frames, "
@@ -352,12 +353,6 @@ def cmd_markers(args: argparse.Namespace) -> int:
     return 0
 
 
-def _body_frames(args: argparse.Namespace):
-    """Config, rig and the recording's frames (recorded with --record as they pass, if asked)."""
-    config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
-    return config, rig, source
-
-
 def cmd_bodies_define(args: argparse.Namespace) -> int:
     from mmtrack.bodies import check_distinguishable, load_bodies, save_bodies
     from mmtrack.body_calibration import define_body, sight_markers
@@ -372,7 +367,7 @@ def cmd_bodies_define(args: argparse.Namespace) -> int:
             raise MmtrackError(f"--frame takes three marker numbers A,B,C, got {args.frame!r}")
     if args.diameter is not None and not (np.isfinite(args.diameter) and 0 < args.diameter < 1):
         raise MmtrackError(f"--diameter must be a positive number of metres below 1, got {args.diameter}")
-    config, rig, source = _body_frames(args)
+    config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
     existing = []
     if args.append and Path(args.out).exists():
         existing = load_bodies(args.out, config.identification.distance_tolerance)
@@ -415,7 +410,7 @@ def cmd_bodies_refine(args: argparse.Namespace) -> int:
     from mmtrack.bodies import check_distinguishable, save_bodies
     from mmtrack.body_calibration import observe_body, refine_body
 
-    config, rig, source = _body_frames(args)
+    config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
     bodies, chosen = _bodies_to_refine(args, config)
     with _frames_of(source, args, rig) as frames:
         recording = list(frames)
@@ -448,7 +443,7 @@ def cmd_bodies_refine(args: argparse.Namespace) -> int:
 def cmd_bodies_check(args: argparse.Namespace) -> int:
     from mmtrack.body_calibration import check_body, observe_body
 
-    config, rig, source = _body_frames(args)
+    config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
     _, chosen = _bodies_to_refine(args, config)
     with _frames_of(source, args, rig) as frames:
         recording = list(frames)

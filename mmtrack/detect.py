@@ -165,13 +165,16 @@ def background_and_noise(grey: np.ndarray) -> tuple[float, float]:
     return float(q75) - _Z75 * noise, noise
 
 
+def threshold_for(background: float, noise: float, config: DetectorConfig) -> float:
+    """The grey level above which a pixel is a candidate, for a frame of this background and noise."""
+    if config.threshold == "auto":
+        return background + max(config.threshold_sigmas * noise, config.min_contrast)
+    return float(config.threshold)
+
+
 def threshold_level(grey: np.ndarray, config: DetectorConfig) -> tuple[float, float, float]:
     background, noise = background_and_noise(grey)
-    if config.threshold == "auto":
-        level = background + max(config.threshold_sigmas * noise, config.min_contrast)
-    else:
-        level = float(config.threshold)
-    return level, background, noise
+    return threshold_for(background, noise, config), background, noise
 
 
 class BlobDetector:

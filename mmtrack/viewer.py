@@ -27,7 +27,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mmtrack.bodies import BodyModel
-from mmtrack.detect import DetectorConfig, threshold_level, to_grey
+from mmtrack.detect import DetectorConfig, threshold_for, threshold_level, to_grey
 from mmtrack.errors import MmtrackError
 from mmtrack.estimate import PoseEstimate
 from mmtrack.pipeline import FrameMeasurement
@@ -82,9 +82,12 @@ class RerunViewer:
             estimates: Sequence[PoseEstimate]) -> None:
         rr, stream = self.rr, self.stream
         stream.set_time("capture", duration=float(t))
-        for side, image in (("left", left), ("right", right)):
+        blobs = (measurement.blobs_left, measurement.blobs_right) if measurement is not None else (None, None)
+        for side, image, found in (("left", left, blobs[0]), ("right", right, blobs[1])):
             grey = to_grey(image, self.detection)
-            level = threshold_level(grey, self.detection)[0]
+            # the threshold the detector used on this frame (its background and noise), not measured again
+            level = (threshold_for(found.background, found.noise, self.detection) if found is not None
+                     else threshold_level(grey, self.detection)[0])
             stream.log(f"{side}/image", rr.Image(grey))
             stream.log(f"{side}/threshold", rr.SegmentationImage((grey > level).astype(np.uint8)))
         if measurement is not None:

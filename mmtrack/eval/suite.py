@@ -20,7 +20,7 @@ smoother at its defaults — and scored per body:
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -257,16 +257,14 @@ def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 3
         try:
             for body in scene.bodies:
                 offsets = rng.normal(size=body.markers.shape)
-                file = BodyModel(body.name, body.id, body.markers + error_m * offsets /
-                                 np.linalg.norm(offsets, axis=1)[:, None], body.marker_diameter, body.marker_type,
-                                 body.normal)
+                file = replace(body, markers=body.markers + error_m * offsets /
+                               np.linalg.norm(offsets, axis=1)[:, None])
                 result = refine_body(observe_body(take, scene.rig, file, config), scene.rig, file, config)
                 R, t = kabsch(result.body.markers, body.markers)
                 markers = result.body.markers @ R.T + t
                 marker_errors.extend(np.linalg.norm(markers - body.markers, axis=1))
                 wrong.append(file)
-                refined.append(BodyModel(body.name, body.id, markers, body.marker_diameter, body.marker_type,
-                                         body.normal, marker_sigma=result.body.marker_sigma))
+                refined.append(replace(body, markers=markers, marker_sigma=result.body.marker_sigma))
         except MmtrackError:
             skipped += 1  # the take did not show a body often enough to refine it
             continue

@@ -22,7 +22,7 @@ from collections.abc import Iterable, Sequence
 from mmtrack.config import PublishConfig
 from mmtrack.errors import MmtrackError
 from mmtrack.io.poses import PoseLike
-from mmtrack.io.ros import POSE_QOS_DEPTH, POSE_TYPE, TF_QOS_DEPTH, TF_TYPE, RosMessages, RosNames, stamp
+from mmtrack.io.ros import POSE_QOS_DEPTH, POSE_TYPE, TF_QOS_DEPTH, TF_TYPE, RosMessages, RosNames, published, stamp
 
 
 def _need(module: str, extra: str) -> None:
@@ -87,7 +87,7 @@ class Ros2Publisher:
 
     def write(self, estimates: Iterable[PoseLike]) -> None:
         m = self.msg
-        valid = [e for e in estimates if e.valid and e.body in self.pose_writers]
+        valid = published(estimates, self.bodies)
         for e in valid:
             covariance = [float(v) for v in list(e.covariance.reshape(36))]
             self.pose_writers[e.body].write(m.PoseWithCovarianceStamped(

@@ -48,6 +48,11 @@ def stamp(t: float) -> tuple[int, int]:
     return nanoseconds // 1_000_000_000, nanoseconds % 1_000_000_000
 
 
+def published(estimates: Iterable[PoseLike], bodies: Sequence[str]) -> list[PoseLike]:
+    """The estimates that go out on ROS: valid ones (no message field says "coasting"), of known bodies."""
+    return [e for e in estimates if e.valid and e.body in bodies]
+
+
 def typestore():
     from rosbags.typesys import Stores, get_typestore
 
@@ -125,7 +130,7 @@ class RosMessages:
 
     def frame(self, estimates: Iterable[PoseLike], bodies: Sequence[str]) -> list[tuple[str, float, bytes]]:
         """One frame's messages as (topic, stamp seconds, CDR bytes): a pose per valid body, then one /tf."""
-        valid = [e for e in estimates if e.valid and e.body in bodies]
+        valid = published(estimates, bodies)
         out = [(self.names.pose_topic(e.body), e.t, self.serialize(self.pose(e))) for e in valid]
         if valid:
             out.append((self.names.tf_topic, valid[0].t, self.serialize(self.tf(valid))))
