@@ -311,9 +311,11 @@ def cmd_view(args: argparse.Namespace) -> int:
     return cmd_track(args)
 
 
-def cmd_markers(args: argparse.Namespace) -> int:
-    import csv
+MARKER_COLUMNS = ["t", "frame", "marker", "x", "y", "z", "u_left", "v_left", "u_right", "v_right"]
 
+
+def cmd_markers(args: argparse.Namespace) -> int:
+    from mmtrack.io.files import WholeFrameFiles, csv_text
     from mmtrack.marker_tracks import MarkerTracker
     from mmtrack.pipeline import FramePipeline
 
@@ -324,21 +326,16 @@ def cmd_markers(args: argparse.Namespace) -> int:
     frames = rows = 0
     progress = _Progress(source.count)
     start = time.perf_counter()
-    try:
-        handle = open(args.out, "w", newline="", encoding="utf-8")  # noqa: SIM115 - flushed per frame below
-    except OSError as exc:
-        raise MmtrackError(f"{args.out}: cannot write: {exc.strerror}") from None
-    with handle, _frames_of(source, args, rig) as frame_stream:
-        writer = csv.writer(handle)
-        writer.writerow(["t", "frame", "marker", "x", "y", "z", "u_left", "v_left", "u_right", "v_right"])
+    out = WholeFrameFiles(args.out, {"": Path(args.out)})
+    with contextlib.closing(out), _frames_of(source, args, rig) as frame_stream:
+        out.put({"": csv_text([MARKER_COLUMNS])}, frame=False)
         try:
             for frame in frame_stream:
                 _, _, _, points = pipeline.markers(frame.left, frame.right)
                 ids = identities.update(points.points, frame.t) if identities else np.arange(len(points))
-                for k in range(len(points)):
-                    writer.writerow([repr(frame.t), frame.index, int(ids[k]), *map(repr, points.points[k].tolist()),
-                                     *map(repr, points.uv_left[k].tolist()), *map(repr, points.uv_right[k].tolist())])
-                handle.flush()
+                out.put({"": csv_text([repr(frame.t), frame.index, int(ids[k]), *map(repr, points.points[k].tolist()),
+                                        *map(repr, points.uv_left[k].tolist()), *map(repr, points.uv_right[k].tolist())]
+                                       for k in range(len(points)))})
                 rows += len(points)
                 frames += 1
                 progress.step(frames)

@@ -130,3 +130,70 @@ def test_bag_errors(bag_and_recording, tmp_path: Path, capsys) -> None:
     assert "has no topic /nope" in capsys.readouterr().err
     assert main([*base, "--left", str(bag), "--right", str(bag)]) == 2
     assert "name the image topic too" in capsys.readouterr().err
+    poses_bag = tmp_path / "poses.bag"
+    assert main([*base[:-1], str(poses_bag), "--left", f"{bag}:/left/image_raw",
+                 "--right", f"{bag}:/right/image_raw"]) == 0
+    capsys.readouterr()
+    assert main([*base, "--left", f"{poses_bag}:/tf", "--right", f"{bag}:/right/image_raw"]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "topic /tf holds tf2_msgs/msg/TFMessage, not images" in error[0], error
+
+
+def test_stamps_before_1970_are_refused_for_a_bag_and_what_came_before_is_kept(bag_and_recording, tmp_path: Path,
+                                                                               capsys) -> None:
+    """Zero-based stamps shifted back 0.2 s: the first frames are refused one line, the bag stays readable."""
+    _, recording = bag_and_recording
+    stamps = tmp_path / "stamps.csv"
+    rows = (recording / "stamps.csv").read_text().splitlines()
+    stamps.write_text("\n".join([rows[0], *(f"{f},{float(t) - 0.2!r}" for f, t in
+                                            (row.split(",") for row in rows[1:]))]) + "\n")
+    out = tmp_path / "poses.bag"
+    assert main(["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"),
+                 "--left", str(recording / "left"), "--right", str(recording / "right"), "--stamps", str(stamps),
+                 "--out", str(out)]) == 2
+    error = capsys.readouterr().err.strip().splitlines()
+    assert len(error) == 1 and "cannot go in a ROS 2 bag" in error[0] and str(out) in error[0], error
+    assert all(len(v) == 0 for v in _messages(out).values())  # readable, and empty: the first stamp was refused
+
+
+def _pose_estimate(k: int):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(t=1.7e9 + k / 30, body="plate", valid=True, position=np.array([0.1, 0.2, 1e-3 * k]),
+                           quaternion=np.array([0.0, 0.0, 0.0, 1.0]), covariance=1e-6 * np.eye(6))
+
+
+def test_a_full_disk_leaves_a_readable_bag_of_every_sealed_second(tmp_path: Path) -> None:
+    """A file-size limit stands in for a full disk: the MCAP is cut back to its last sealed chunk and ended,
+    and metadata.yaml agrees with what is in it."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "poses.bag"
+    script = f"""
+import resource, sys
+resource.setrlimit(resource.RLIMIT_FSIZE, (60_000, 60_000))
+from mmtrack.errors import MmtrackError
+from mmtrack.io.rosbag import BagPoseSink
+from tests.test_rosbag import _pose_estimate
+try:
+    with BagPoseSink({str(out)!r}, ["plate"], chunk_seconds=1.0) as sink:
+        for k in range(3000):
+            sink.write([_pose_estimate(k)])
+except MmtrackError as exc:
+    print(exc, file=sys.stderr)
+    sys.exit(2)
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                            cwd=Path(__file__).resolve().parents[1])
+    assert result.returncode == 2, result.stderr
+    error = result.stderr.strip().splitlines()
+    assert len(error) == 1 and "cannot write" in error[0] and "kept in a readable bag" in error[0], error
+    kept = int(error[0].split("the ")[-1].split(" frames")[0])
+    messages = _messages(out)
+    poses = messages["/mmtrack/plate/pose"]
+    assert kept >= 30 and len(poses) == len(messages["/tf"]) == kept  # whole seconds, nothing half-written
+    z = [m.pose.pose.position.z for m in poses]
+    np.testing.assert_allclose(z, 1e-3 * np.arange(kept))
+    metadata = yaml.safe_load((out / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["message_count"] == 2 * kept

@@ -267,6 +267,33 @@ def test_a_full_disk_keeps_every_whole_frame_and_says_so_in_one_line(recording: 
     assert out.stat().st_size <= limit and len(poses["plate"]) == len(poses["wand"]) >= 3
 
 
+def test_markers_on_a_full_disk_keep_every_whole_frame(recording: Path, tmp_path: Path) -> None:
+    import resource
+
+    out = tmp_path / "markers.csv"
+    limit = 4_000  # bytes: a few frames of markers
+
+    def limited() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    result = subprocess.run([sys.executable, "-c", "import sys; from mmtrack.cli import main; sys.exit(main())",
+                             "markers", "--rig", str(recording / "rig.yaml"), "--left", str(recording / "left"),
+                             "--right", str(recording / "right"), "--stamps", str(recording / "stamps.csv"),
+                             "--out", str(out)],
+                            capture_output=True, text=True, preexec_fn=limited, timeout=120)
+    assert result.returncode == 2
+    error = result.stderr.strip().splitlines()
+    assert len(error) == 1 and "cannot write" in error[0] and "frames before are kept whole" in error[0], error
+    clean = tmp_path / "clean.csv"
+    assert main(["markers", "--rig", str(recording / "rig.yaml"), "--left", str(recording / "left"),
+                 "--right", str(recording / "right"), "--stamps", str(recording / "stamps.csv"),
+                 "--out", str(clean)]) == 0
+    kept, whole = out.read_text(), clean.read_text()
+    assert len(kept.splitlines()) > 3 and whole.startswith(kept)
+    last_kept, first_lost = kept.splitlines()[-1].split(","), whole[len(kept):].splitlines()[0].split(",")
+    assert last_kept[1] != first_lost[1]  # cut between frames, not inside one
+
+
 def test_the_same_source_for_both_cameras_gets_a_hint(recording: Path, caplog) -> None:
     from mmtrack.io.sources import StereoSource
 

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
+import os
+from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import IO
 
 import yaml
 
-from mmtrack.errors import InputFileError
+from mmtrack.errors import InputFileError, MmtrackError
 
 
 def read_text(path: str | Path, error: type[InputFileError] = InputFileError, encoding: str = "utf-8") -> str:
@@ -36,3 +41,90 @@ def read_yaml(path: str | Path, error: type[InputFileError] = InputFileError) ->
 def read_csv_rows(path: str | Path, encoding: str = "utf-8") -> list[list[str]]:
     """Every row of a CSV file (``utf-8-sig`` drops a byte-order mark, as Windows tools write)."""
     return list(csv.reader(read_text(path, encoding=encoding).splitlines()))
+
+
+def csv_text(rows: Iterable[Sequence[object]]) -> str:
+    """Rows as CSV text, to be written in one piece."""
+    buffer = io.StringIO()
+    csv.writer(buffer).writerows(rows)
+    return buffer.getvalue()
+
+
+class WholeFrameFiles:
+    """Text files written a frame at a time, each frame whole or not at all.
+
+    Each frame's text is written and flushed (a crash loses nothing already written). On a write error
+    (a full disk) every file is cut back to its length after the last whole frame and closed, and one
+    :class:`MmtrackError` says so: a row cut short would make a CSV unreadable, and what came before
+    it must stay.
+    """
+
+    def __init__(self, label: str | Path, paths: dict[str, Path], stream: IO[str] | None = None) -> None:
+        """``paths``: a file per key, opened for writing; or ``stream`` (standard output) under the key ""."""
+        self.label = label
+        self.frames = 0
+        self._handles: dict[str, IO[str]] = {}
+        self._whole: dict[str, int] = {}
+        self._truncatable = stream is None
+        try:
+            if stream is not None:
+                self._handles[""] = _Unclosed(stream)
+            for key, path in paths.items():
+                self._handles[key] = Path(path).open("w", newline="", encoding="utf-8")
+                self._whole[key] = 0
+        except OSError as exc:
+            self._cut_back()
+            raise MmtrackError(f"{label}: cannot write: {exc.strerror}") from None
+
+    def put(self, texts: dict[str, str], frame: bool = True) -> None:
+        """Write and flush each file's text; ``frame``: it completes a frame (a header does not)."""
+        try:
+            for key, text in texts.items():
+                handle = self._handles[key]
+                handle.write(text)
+                handle.flush()
+                if self._truncatable:
+                    self._whole[key] = handle.tell()
+        except OSError as exc:
+            self._cut_back()
+            raise MmtrackError(f"{self.label}: cannot write: {exc.strerror}; the {self.frames} frames before "
+                               "are kept whole") from None
+        self.frames += int(frame)
+
+    def _cut_back(self) -> None:
+        for key, handle in self._handles.items():
+            try:
+                handle.close()
+            except OSError:
+                pass  # its buffer could not be written either; the file is cut below
+            if self._truncatable:
+                with contextlib.suppress(OSError):
+                    os.truncate(handle.name, self._whole.get(key, 0))
+        self._handles = {}
+
+    def close(self) -> None:
+        try:
+            for handle in self._handles.values():
+                handle.close()
+        except OSError as exc:
+            self._cut_back()
+            raise MmtrackError(f"{self.label}: cannot write: {exc.strerror}; the {self.frames} frames before "
+                               "are kept whole") from None
+        self._handles = {}
+
+
+class _Unclosed:
+    """Standard output as a file to write: written and flushed, never closed (it is not ours)."""
+
+    def __init__(self, stream: IO[str]) -> None:
+        self.stream = stream
+        self.name = "<stdout>"
+
+    def write(self, text: str) -> int:
+        return self.stream.write(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+    def close(self) -> None:
+        self.stream.flush()

@@ -15,18 +15,16 @@ Writers flush every row: a crash loses nothing already tracked.
 from __future__ import annotations
 
 import csv
-import io
-import os
 import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Protocol
+from typing import Protocol
 
 import numpy as np
 
 from mmtrack.errors import InputFileError, MmtrackError
-from mmtrack.io.files import read_csv_rows, read_text
+from mmtrack.io.files import WholeFrameFiles, csv_text, read_csv_rows, read_text
 
 POSE_COLUMNS = ["t", "body", "x", "y", "z", "qx", "qy", "qz", "qw"]
 COVARIANCE_COLUMNS = [f"c{i}{j}" for i in range(6) for j in range(6)]
@@ -88,23 +86,14 @@ class PoseSink:
         if self.to_stdout and self.format != "csv":
             raise MmtrackError("--out - writes CSV to standard output; TUM needs a file per body")
         self.bodies = list(bodies)
-        self._handles: dict[str, IO[str]] = {}
-        self._whole: dict[str, int] = {}  # per file, its length after the last whole frame written
-        self.frames = 0
-        try:
-            if self.to_stdout:
-                self._handles[""] = _Unclosed(sys.stdout)
-                self._put({"": _csv_text([CSV_COLUMNS])})
-            elif self.format == "csv":
-                self._handles[""] = self.path.open("w", newline="", encoding="utf-8")
-                self._put({"": _csv_text([CSV_COLUMNS])})
-            else:
-                for body in self.bodies:
-                    self._handles[body] = self.tum_path(body).open("w", encoding="utf-8")
-                    self._whole[body] = 0
-        except OSError as exc:
-            self.close()
-            raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}") from None
+        if self.to_stdout:
+            self._files = WholeFrameFiles(self.path, {}, stream=sys.stdout)
+        elif self.format == "csv":
+            self._files = WholeFrameFiles(self.path, {"": self.path})
+        else:
+            self._files = WholeFrameFiles(self.path, {body: self.tum_path(body) for body in self.bodies})
+        if self.format == "csv":
+            self._files.put({"": csv_text([CSV_COLUMNS])}, frame=False)
 
     def tum_path(self, body: str) -> Path:
         if len(self.bodies) == 1:
@@ -119,7 +108,7 @@ class PoseSink:
         return [self.path] if self.format == "csv" else [self.tum_path(b) for b in self.bodies]
 
     def write(self, estimates: Iterable[PoseLike]) -> None:
-        """One frame's estimates, written whole or not at all (see :meth:`_put`)."""
+        """One frame's estimates, written whole or not at all (see :class:`WholeFrameFiles`)."""
         texts: dict[str, list[str]] = {}
         rows = []
         for e in estimates:
@@ -127,79 +116,22 @@ class PoseSink:
                 cov = np.asarray(e.covariance, dtype=np.float64).reshape(36)
                 rows.append([_fmt(e.t), e.body, *map(_fmt, e.position), *map(_fmt, e.quaternion),
                              int(bool(e.valid)), *map(_fmt, cov)])
-            elif e.valid and e.body in self._handles:
+            elif e.valid and e.body in self.bodies:
                 texts.setdefault(e.body, []).append(" ".join(map(_fmt, [e.t, *e.position, *e.quaternion])) + "\n")
-        self._put({"": _csv_text(rows)} if self.format == "csv" else {k: "".join(v) for k, v in texts.items()})
-        self.frames += 1
+        self._files.put({"": csv_text(rows)} if self.format == "csv" else {k: "".join(v) for k, v in texts.items()})
 
-    def _put(self, texts: dict[str, str]) -> None:
-        """Write and flush each file's text; on a write error (a full disk) cut every file back to its last
-        whole frame, close them, and say so in one line: a half-written row would make the file unreadable."""
-        try:
-            for key, text in texts.items():
-                handle = self._handles[key]
-                handle.write(text)
-                handle.flush()
-                if not self.to_stdout:
-                    self._whole[key] = handle.tell()
-        except OSError as exc:
-            self._cut_back()
-            raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}; the {self.frames} frames before "
-                               "are kept whole") from None
-
-    def _cut_back(self) -> None:
-        if self.to_stdout:
-            self._handles = {}
-            return
-        for key, handle in self._handles.items():
-            name = handle.name
-            try:
-                handle.close()
-            except OSError:
-                pass  # its buffer could not be written either; the file is cut below
-            try:
-                os.truncate(name, self._whole.get(key, 0))
-            except OSError:
-                pass
-        self._handles = {}
+    @property
+    def frames(self) -> int:
+        return self._files.frames
 
     def close(self) -> None:
-        try:
-            for handle in self._handles.values():
-                handle.close()
-        except OSError as exc:
-            self._cut_back()
-            raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}") from None
-        self._handles = {}
+        self._files.close()
 
     def __enter__(self) -> PoseSink:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-class _Unclosed:
-    """Standard output as a sink's file: written and flushed, never closed (it is not ours)."""
-
-    def __init__(self, stream: IO[str]) -> None:
-        self.stream = stream
-        self.name = "<stdout>"
-
-    def write(self, text: str) -> int:
-        return self.stream.write(text)
-
-    def flush(self) -> None:
-        self.stream.flush()
-
-    def close(self) -> None:
-        self.stream.flush()
-
-
-def _csv_text(rows: Iterable[Sequence[object]]) -> str:
-    buffer = io.StringIO()
-    csv.writer(buffer).writerows(rows)
-    return buffer.getvalue()
 
 
 def write_truth_csv(path: str | Path, rows: Iterable[tuple[float, str, np.ndarray, np.ndarray]]) -> None:

@@ -9,6 +9,10 @@ and ``/tf``, as the live publishers send them (:mod:`mmtrack.io.ros`).
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import math
+import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -18,6 +22,8 @@ import numpy as np
 from mmtrack.errors import InputFileError, MmtrackError
 from mmtrack.io.ros import POSE_QOS_DEPTH, POSE_TYPE, TF_QOS_DEPTH, TF_TYPE, RosMessages, RosNames, stamp
 from mmtrack.io.ros import typestore as _typestore
+
+IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
 
 
 def is_bag(path: str | Path) -> bool:
@@ -77,6 +83,10 @@ class BagImageSource:
                 if not connections:
                     topics = ", ".join(sorted(c.topic for c in reader.connections))
                     raise InputFileError(self.bag, f"has no topic {topic} (it has: {topics})")
+                wrong = sorted({c.msgtype for c in connections} - set(IMAGE_TYPES))
+                if wrong:
+                    raise InputFileError(self.bag, f"topic {topic} holds {', '.join(wrong)}, not images "
+                                                   f"({' or '.join(IMAGE_TYPES)})")
                 self.count = sum(c.msgcount for c in connections)
         except InputFileError:
             raise
@@ -144,6 +154,33 @@ def _qos(depth: int):
                avoid_ros_namespace_conventions=False)
 
 
+# An MCAP footer with no summary section, then the closing magic. Readers (rosbags, ros2 bag) then scan
+# the chunks themselves: it is what ends a bag that could not be closed normally.
+MCAP_FOOTER_WITHOUT_SUMMARY = b"\x02" + (20).to_bytes(8, "little") + bytes(20) + b"\x89MCAP\x30\r\n"
+
+
+@dataclasses.dataclass
+class _SealedBag:
+    """What of a bag is on disk and whole: its MCAP up to ``offset``, and the counts that go with it."""
+
+    offset: int
+    frames: int
+    counts: dict[int, int]
+    min_timestamp: int
+    max_timestamp: int
+
+
+class _AlreadyEnded:
+    """Stands in for the MCAP storage once its file has been ended by hand: rosbags' Writer.close then
+    writes only metadata.yaml."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def close(self, version: int, metadata: str) -> None:
+        pass
+
+
 class BagPoseSink:
     """Writes estimates as a rosbag2 (MCAP): a PoseWithCovarianceStamped topic per body, and /tf.
 
@@ -151,9 +188,15 @@ class BagPoseSink:
     The bag is written as metadata version 8, whose ``offered_qos_profiles`` is
     a YAML string: ROS 2 Humble's ``ros2 bag info`` and ``play`` read it (version 9,
     Jazzy's, makes it a list, which Humble cannot parse).
+
+    rosbags keeps messages in memory until a chunk reaches 1 MB (a minute of poses), so the sink seals a
+    chunk every ``chunk_seconds`` of stream time. On a write error (a full disk) the MCAP is cut back to
+    its last sealed chunk and ended, and metadata.yaml is written for what was kept: the bag stays
+    readable, and at most ``chunk_seconds`` of poses are lost.
     """
 
-    def __init__(self, path: str | Path, bodies: list[str], names: RosNames | None = None) -> None:
+    def __init__(self, path: str | Path, bodies: list[str], names: RosNames | None = None,
+                 chunk_seconds: float = 1.0) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         self.path = Path(path)
@@ -161,26 +204,85 @@ class BagPoseSink:
             raise MmtrackError(f"{self.path}: already exists (a ROS 2 bag is a new folder)")
         self.messages = RosMessages(names or RosNames())
         self.bodies = list(bodies)
+        self.chunk_seconds = float(chunk_seconds)
+        self.frames = 0
+        self._chunk_start: float | None = None
+        self._ended = False
         try:
             self.writer = Writer(self.path, version=8, storage_plugin=StoragePlugin.MCAP)
             self.writer.open()
+            store = self.messages.store
+            names = self.messages.names
+            self.connections = {
+                names.pose_topic(body): self.writer.add_connection(names.pose_topic(body), POSE_TYPE,
+                                                                    typestore=store,
+                                                                    offered_qos_profiles=[_qos(POSE_QOS_DEPTH)])
+                for body in self.bodies}
+            self.connections[names.tf_topic] = self.writer.add_connection(
+                names.tf_topic, TF_TYPE, typestore=store, offered_qos_profiles=[_qos(TF_QOS_DEPTH)])
+            self._sealed = self._seal()  # the schemas and channels, on disk before the first pose
         except Exception as exc:
             raise MmtrackError(f"{self.path}: cannot write a ROS 2 bag: {exc}") from None
-        store = self.messages.store
-        names = self.messages.names
-        self.connections = {
-            names.pose_topic(body): self.writer.add_connection(names.pose_topic(body), POSE_TYPE, typestore=store,
-                                                                offered_qos_profiles=[_qos(POSE_QOS_DEPTH)])
-            for body in self.bodies}
-        self.connections[names.tf_topic] = self.writer.add_connection(names.tf_topic, TF_TYPE, typestore=store,
-                                                                      offered_qos_profiles=[_qos(TF_QOS_DEPTH)])
 
     def write(self, estimates: Iterable) -> None:
-        for topic, t, data in self.messages.frame(estimates, self.bodies):
-            self.writer.write(self.connections[topic], int(round(t * 1e9)), data)
+        """One frame's messages; a stamp a bag cannot hold (before 1970) is refused before anything is written."""
+        messages = self.messages.frame(estimates, self.bodies)
+        for _, t, _ in messages:
+            if not (math.isfinite(t) and t >= 0):
+                raise MmtrackError(f"{self.path}: stamp {t!r} s cannot go in a ROS 2 bag (times there are "
+                                   "nanoseconds since 1970); write CSV or TUM, or give stamps in epoch seconds")
+        try:
+            for topic, t, data in messages:
+                self.writer.write(self.connections[topic], int(round(t * 1e9)), data)
+            self.frames += 1
+            if messages:
+                self._chunk_start = messages[0][1] if self._chunk_start is None else self._chunk_start
+                if messages[-1][1] - self._chunk_start >= self.chunk_seconds:
+                    self._sealed = self._seal()
+                    self._chunk_start = None
+        except OSError as exc:
+            self._salvage()
+            raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}; the {self._sealed.frames} frames "
+                               "before are kept in a readable bag") from None
+
+    def _seal(self) -> _SealedBag:
+        storage = self.writer.storage
+        if storage.chunk.bio.tell():
+            storage.close_chunk()
+        storage.bio.flush()
+        return _SealedBag(storage.bio.tell(), self.frames, dict(self.writer.counts), self.writer.min_timestamp,
+                          self.writer.max_timestamp)
+
+    def _salvage(self) -> None:
+        """Cut the MCAP back to its last sealed chunk, end it, and write metadata.yaml for what is kept."""
+        if self._ended:
+            return
+        self._ended = True
+        storage = self.writer.storage
+        try:
+            storage.bio.close()
+        except OSError:
+            pass  # its buffer could not be written either: the file is cut back below
+        sealed = self._sealed
+        with contextlib.suppress(OSError):
+            os.truncate(storage.path, sealed.offset)
+            with storage.path.open("ab") as handle:
+                handle.write(MCAP_FOOTER_WITHOUT_SUMMARY)
+            self.writer.counts = dict(sealed.counts)
+            self.writer.min_timestamp, self.writer.max_timestamp = sealed.min_timestamp, sealed.max_timestamp
+            self.writer.storage = _AlreadyEnded(storage.path)
+            self.writer.close()
 
     def close(self) -> None:
-        self.writer.close()
+        if self._ended:
+            return
+        try:
+            self.writer.close()
+            self._ended = True
+        except OSError as exc:
+            self._salvage()
+            raise MmtrackError(f"{self.path}: cannot write: {exc.strerror}; the {self._sealed.frames} frames "
+                               "before are kept in a readable bag") from None
 
     @property
     def paths(self) -> list[Path]:
