@@ -4,12 +4,41 @@ Frames → detections → stereo matches → 3-D points → body identification 
 factor graph → pose estimates with covariances.
 """
 
-from mmtrack.bodies import BodyModel, load_bodies
-from mmtrack.config import TrackerConfig, load_config
-from mmtrack.errors import InputFileError, MmtrackError
-from mmtrack.estimate import PoseEstimate
-from mmtrack.rig import Camera, StereoRig, load_rig, save_rig
-from mmtrack.tracker import Tracker
+TYPE_CHECKING = False  # typing's own flag, without importing typing at start-up
+if TYPE_CHECKING:  # what type checkers and editors see; at run time, __getattr__ below
+    from mmtrack.bodies import BodyModel, load_bodies
+    from mmtrack.config import TrackerConfig, load_config
+    from mmtrack.errors import InputFileError, MmtrackError
+    from mmtrack.estimate import PoseEstimate
+    from mmtrack.rig import Camera, StereoRig, load_rig, save_rig
+    from mmtrack.tracker import Tracker
+
+# The public names are imported when first used (PEP 562), not with the package: ``import mmtrack.cli`` then
+# costs milliseconds instead of GTSAM's and OpenCV's second or two, so a Ctrl-C while a command starts up
+# reaches the command line's handler (one line, exit 130) instead of a traceback from the import.
+_PUBLIC = {
+    "BodyModel": "mmtrack.bodies", "load_bodies": "mmtrack.bodies",
+    "TrackerConfig": "mmtrack.config", "load_config": "mmtrack.config",
+    "InputFileError": "mmtrack.errors", "MmtrackError": "mmtrack.errors",
+    "PoseEstimate": "mmtrack.estimate",
+    "Camera": "mmtrack.rig", "StereoRig": "mmtrack.rig", "load_rig": "mmtrack.rig", "save_rig": "mmtrack.rig",
+    "Tracker": "mmtrack.tracker",
+}
+
+
+def __getattr__(name: str) -> object:
+    if name not in _PUBLIC:
+        raise AttributeError(f"module 'mmtrack' has no attribute {name!r}")
+    import importlib
+
+    value = getattr(importlib.import_module(_PUBLIC[name]), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_PUBLIC])
+
 
 __all__ = [
     "BodyModel", "Camera", "InputFileError", "MmtrackError", "PoseEstimate", "StereoRig", "Tracker", "TrackerConfig",

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from mmtrack.errors import InputFileError, MmtrackError
+from mmtrack.io.files import read_image
 from mmtrack.rig import StereoRig, rig_from_arrays
 
 #: ArUco dictionaries by the names OpenCV gives them
@@ -90,10 +91,7 @@ class BoardView:
 
 
 def _read_grey(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-    if image is None:
-        raise InputFileError(path, "cannot read as an image")
-    return image
+    return read_image(path, cv2.IMREAD_GRAYSCALE)
 
 
 class BoardFinder:

@@ -9,12 +9,11 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import math
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-
-import numpy as np
 
 from mmtrack.errors import MmtrackError, hint
 
@@ -78,7 +77,7 @@ def _check_board_numbers(args: argparse.Namespace) -> None:
         if value is None:
             continue
         at_least = "positive" if name in ("square", "dpi") else "non-negative"
-        if not np.isfinite(value) or value < 0 or (at_least == "positive" and value == 0):
+        if not math.isfinite(value) or value < 0 or (at_least == "positive" and value == 0):
             raise MmtrackError(f"--{name} must be a {at_least} finite number, got {value}")
 
 
@@ -174,7 +173,7 @@ def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool):
 
 
 def _positive_fps(args: argparse.Namespace) -> float:
-    if not (np.isfinite(args.fps) and args.fps > 0):
+    if not (math.isfinite(args.fps) and args.fps > 0):
         raise MmtrackError(f"--fps must be a positive finite frame rate, got {args.fps}")
     return float(args.fps)
 
@@ -315,6 +314,8 @@ MARKER_COLUMNS = ["t", "frame", "marker", "x", "y", "z", "u_left", "v_left", "u_
 
 
 def cmd_markers(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from mmtrack.io.files import WholeFrameFiles, csv_text
     from mmtrack.marker_tracks import MarkerTracker
     from mmtrack.pipeline import FramePipeline
@@ -362,7 +363,7 @@ def cmd_bodies_define(args: argparse.Namespace) -> int:
             frame = ()
         if len(frame) != 3:
             raise MmtrackError(f"--frame takes three marker numbers A,B,C, got {args.frame!r}")
-    if args.diameter is not None and not (np.isfinite(args.diameter) and 0 < args.diameter < 1):
+    if args.diameter is not None and not (math.isfinite(args.diameter) and 0 < args.diameter < 1):
         raise MmtrackError(f"--diameter must be a positive number of metres below 1, got {args.diameter}")
     config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
     existing = []
@@ -404,6 +405,8 @@ def _bodies_to_refine(args: argparse.Namespace, config):
 
 
 def cmd_bodies_refine(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from mmtrack.bodies import check_distinguishable, save_bodies
     from mmtrack.body_calibration import observe_body, refine_body
 
@@ -438,6 +441,8 @@ def cmd_bodies_refine(args: argparse.Namespace) -> int:
 
 
 def cmd_bodies_check(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from mmtrack.body_calibration import check_body, observe_body
 
     config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
@@ -535,7 +540,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         for line in bench.run_live(args.live_seconds):
             print(line, flush=True)
     if args.soak is not None:
-        if not np.isfinite(args.soak) or args.soak <= 0:
+        if not math.isfinite(args.soak) or args.soak <= 0:
             raise MmtrackError(f"--soak must be a positive number of minutes, got {args.soak}")
         for line in bench.run_soak(args.soak, interval_minutes=min(10.0, args.soak / 2)):
             print(line, flush=True)

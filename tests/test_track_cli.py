@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import os
 import shutil
 import subprocess
 import sys
@@ -265,6 +266,83 @@ def test_a_full_disk_keeps_every_whole_frame_and_says_so_in_one_line(recording: 
     assert len(error) == 1 and "cannot write" in error[0] and "frames before are kept whole" in error[0]
     poses = read_pose_csv(out)  # readable: no row cut short
     assert out.stat().st_size <= limit and len(poses["plate"]) == len(poses["wand"]) >= 3
+
+
+@pytest.mark.parametrize("delay_s", [0.3, 0.8, 1.5])
+def test_ctrl_c_while_starting_up_is_one_line(recording: Path, tmp_path: Path, delay_s: float) -> None:
+    """SIGINT while the command imports GTSAM and OpenCV or loads its inputs: one line, 130.
+
+    Every delay is before tracking starts (the imports alone take over 1.5 s); the first few tens of
+    milliseconds, Python's own start-up before any of our code runs, are not ours to handle."""
+    import signal
+    import time
+
+    command = Path(sys.executable).parent / "mmtrack"  # the installed console script, as a user runs it
+    process = subprocess.Popen([str(command), *track_args(recording, tmp_path / "poses.csv")],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                               preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    time.sleep(delay_s)
+    process.send_signal(signal.SIGINT)
+    _, stderr = process.communicate(timeout=120)
+    assert process.returncode == 130 and stderr.strip().splitlines() == ["interrupted"], stderr
+
+
+@pytest.mark.parametrize("module", ["argparse", "cv2", "gtsam"])
+def test_ctrl_c_inside_an_import_is_one_line(module: str) -> None:
+    """The interrupt arrives exactly while ``module`` is imported (an import hook raises it there)."""
+    script = f"""
+import sys
+class Interrupting:
+    def find_spec(self, name, path=None, target=None):
+        if name == {module!r}:
+            raise KeyboardInterrupt
+sys.meta_path.insert(0, Interrupting())
+sys.argv = ["mmtrack", "bench", "--frames", "5"]
+from mmtrack.__main__ import main
+sys.exit(main())
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 130 and result.stderr.strip().splitlines() == ["interrupted"], result.stderr
+
+
+def test_a_corrupt_png_is_one_line_with_the_decoders_reason(recording: Path, tmp_path: Path) -> None:
+    """libpng prints its own error to file descriptor 2; it goes into our line instead of beside it."""
+    folder = tmp_path / "left"
+    shutil.copytree(recording / "left", folder)
+    victim = sorted(folder.iterdir())[4]
+    data = bytearray(victim.read_bytes())
+    data[200:260] = bytes(b ^ 0x5A for b in data[200:260])  # inside the compressed image data
+    victim.write_bytes(bytes(data))
+    command = Path(sys.executable).parent / "mmtrack"
+    args = [a if a != str(recording / "left") else str(folder) for a in track_args(recording, tmp_path / "p.csv")]
+    result = subprocess.run([str(command), *args], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2
+    error = result.stderr.strip().splitlines()
+    assert len(error) == 1 and f"{victim}: cannot read as an image (libpng error:" in error[0], error
+
+
+def test_ffmpeg_and_opencv_log_lines_stay_off(recording: Path, tmp_path: Path) -> None:
+    """A video cut short makes FFmpeg's decoder complain, a missing camera makes OpenCV warn: only our line."""
+    for side in ("left", "right"):
+        writer = cv2.VideoWriter(str(tmp_path / f"{side}.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 30, (640, 480))
+        for path in sorted((recording / side).iterdir()):
+            writer.write(cv2.imread(str(path)))
+        writer.release()
+    whole = (tmp_path / "left.avi").read_bytes()
+    (tmp_path / "cut.avi").write_bytes(whole[: int(len(whole) * 0.8)])
+    command = Path(sys.executable).parent / "mmtrack"
+    base = [str(command), "track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"),
+            "--out", str(tmp_path / "p.csv")]
+    cases = {"cut.avi ended after": ["--left", str(tmp_path / "cut.avi"), "--right", str(tmp_path / "right.avi")],
+             "/dev/video63: cannot open the camera": ["--left", "/dev/video63", "--right", "/dev/video62"]}
+    verbose = {**os.environ, "OPENCV_LOG_LEVEL": "INFO", "OPENCV_FFMPEG_LOGLEVEL": "16"}
+    for expected, inputs in cases.items():
+        quiet = subprocess.run([*base, *inputs], capture_output=True, text=True, timeout=120)
+        error = quiet.stderr.strip().splitlines()
+        assert quiet.returncode == 2 and len(error) == 1 and expected in error[0] and quiet.stdout == "", error
+        # the lines are there to keep off (OpenCV writes its INFO level, where FFmpeg's lines go, to stdout)
+        control = subprocess.run([*base, *inputs], capture_output=True, text=True, timeout=120, env=verbose)
+        assert len((control.stdout + control.stderr).strip().splitlines()) > 1, control.stderr
 
 
 def test_markers_on_a_full_disk_keep_every_whole_frame(recording: Path, tmp_path: Path) -> None:

@@ -34,6 +34,7 @@ import numpy as np
 
 from mmtrack.config import CameraConfig
 from mmtrack.errors import InputFileError, SourceError, hint
+from mmtrack.io.files import read_image
 from mmtrack.io.pairing import PairingStats, pair_by_stamp
 from mmtrack.io.sources import StereoFrame, list_images, read_stamps
 
@@ -181,12 +182,7 @@ class RecordingCamera:
         stamps = read_stamps(stamps_file) if stamps_file.exists() else np.arange(len(files)) / fps
         if len(stamps) != len(files):
             raise InputFileError(stamps_file, f"{len(stamps)} rows but {folder} holds {len(files)} images")
-        images = []
-        for path in files:
-            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if image is None:
-                raise InputFileError(path, "cannot read as an image")
-            images.append(image)
+        images = [read_image(path) for path in files]
         return cls(images, stamps, name=f"{PLAY_PREFIX}{folder}", **faults)
 
     def time_of(self, frame: int) -> float:

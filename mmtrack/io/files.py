@@ -6,10 +6,14 @@ import contextlib
 import csv
 import io
 import os
-from collections.abc import Iterable, Sequence
+import sys
+import tempfile
+import threading
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import IO
 
+import numpy as np
 import yaml
 
 from mmtrack.errors import InputFileError, MmtrackError
@@ -25,6 +29,52 @@ def read_text(path: str | Path, error: type[InputFileError] = InputFileError, en
         raise error(path, "is a folder, not a file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise error(path, f"cannot read: {exc}") from None
+
+
+def read_image(path: str | Path, flags: int | None = None) -> np.ndarray:
+    """``cv2.imread``, with the decoder's own stderr lines (libpng's ``libpng error: ...``) folded into the one-line
+    error instead of printed beside it; on success, those lines are dropped."""
+    import cv2
+
+    with _native_stderr_captured() as captured:
+        image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED if flags is None else flags)
+    decoder_lines = [line for line in captured if line.startswith(DECODER_PREFIXES)]
+    sys.stderr.write("".join(line + "\n" for line in captured if not line.startswith(DECODER_PREFIXES)))
+    if image is None:
+        raise InputFileError(path, "cannot read as an image" + (f" ({decoder_lines[-1]})" if decoder_lines else ""))
+    return image
+
+
+#: what image decoders print on their own (C code writing to file descriptor 2, past Python's sys.stderr)
+DECODER_PREFIXES = ("libpng", "Corrupt JPEG", "Premature end of JPEG", "TIFF", "libtiff")
+_capture_lock = threading.Lock()
+_capture_file: IO[bytes] | None = None
+
+
+@contextlib.contextmanager
+def _native_stderr_captured() -> Iterator[list[str]]:
+    """File descriptor 2 sent to a scratch file for the block; the lines written meanwhile are in the list after.
+
+    Other threads' stderr lines written in that moment are captured too: callers print back what is not theirs.
+    """
+    global _capture_file
+    lines: list[str] = []
+    with _capture_lock:
+        if _capture_file is None:
+            _capture_file = tempfile.TemporaryFile()
+        sys.stderr.flush()
+        saved = os.dup(2)
+        _capture_file.seek(0)
+        _capture_file.truncate()
+        os.dup2(_capture_file.fileno(), 2)
+        try:
+            yield lines
+        finally:
+            sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            _capture_file.seek(0)
+            lines.extend(_capture_file.read().decode("utf-8", "replace").splitlines())
 
 
 def read_yaml(path: str | Path, error: type[InputFileError] = InputFileError) -> object:

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from mmtrack.errors import InputFileError, SourceError, hint
-from mmtrack.io.files import read_csv_rows
+from mmtrack.io.files import read_csv_rows, read_image
 from mmtrack.io.pairing import PairingStats, frame_period, pair_by_stamp
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm", ".webp"}
@@ -67,10 +67,7 @@ class ImageFolderSource(FrameSource):
 
     def frames(self) -> Iterator[np.ndarray]:
         for path in self.files:
-            image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-            if image is None:
-                raise InputFileError(path, "cannot read as an image")
-            yield image
+            yield read_image(path)
 
 
 class VideoSource(FrameSource):
