@@ -146,7 +146,7 @@ _NON_NEGATIVE = {"detection.min_peak", "detection.sigma_floor_px", "detection.sa
                  "matching.radius_weight",
                  "matching.tie_tolerance_px",
                  "smoother.pixel_sigma_floor", "tracking.coast_time", "detection.min_contrast",
-                 "smoother.landmark_sigma", "tracking.check_every", "identification.ambiguity_chi2",
+                 "tracking.check_every", "identification.ambiguity_chi2",
                  "camera.width", "camera.height", "camera.gain",
                  "publish.wait_for_subscribers"}
 _AT_LEAST_ONE = {"detection.max_blobs", "detection.cluttered_blobs", "detection.min_area", "detection.fit_margin_px",

@@ -119,6 +119,8 @@ class Blobs:
 
 def to_grey(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
     """Grey uint8 frame; on colour frames green-dominant (visible-light) pixels are zeroed."""
+    if image.ndim == 3 and image.shape[2] == 1:
+        image = image[:, :, 0]
     if image.ndim == 2:
         grey = image
     else:

@@ -346,7 +346,7 @@ def _as_image_size(path: Path, value: object) -> tuple[int, int]:
     try:
         width, height = (int(v) for v in value)  # type: ignore[union-attr]
         exact = all(float(v) == int(v) for v in value)  # type: ignore[union-attr]
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise InputFileError(path, f"image_size must be [width, height], got {value!r}") from None
     if not exact or width <= 0 or height <= 0:
         raise InputFileError(path, f"image_size must be two positive integers, got {value!r}")
