@@ -503,6 +503,8 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from mmtrack.eval.evaluate import evaluate_files
 
+    if args.rpe_delta < 1:
+        raise MmtrackError(f"--rpe-delta must be at least 1, got {args.rpe_delta}")
     offset: float | str = "auto" if args.offset == "auto" else 0.0
     if args.offset != "auto":
         try:
@@ -510,7 +512,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         except ValueError:
             raise MmtrackError(f"--offset must be 'auto' or seconds, got {args.offset!r}") from None
     for line in evaluate_files(args.estimate, args.truth, body=args.body, truth_body=args.truth_body, offset=offset,
-                               align=args.align, max_gap=args.max_gap, camera_body=args.camera_body):
+                               align=args.align, max_gap=args.max_gap, camera_body=args.camera_body,
+                               rpe_delta=args.rpe_delta):
         print(line)
     return 0
 
@@ -670,6 +673,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera-body", metavar="NAME",
                    help="the mocap rigid body on the camera assembly: the truth is brought into the left camera's "
                         "frame by solving the hand-eye transforms (for takes where the cameras move)")
+    p.add_argument("--rpe-delta", type=int, default=1, metavar="N",
+                   help="relative pose error between poses N apart (default 1; evo's --delta N --delta_unit f)")
     p.set_defaults(run=cmd_eval)
 
     p = sub.add_parser("bench", help="time every stage on one core; optionally accuracy and the Cramer-Rao check")

@@ -10,7 +10,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from mmtrack.eval.apriltag import AprilTagBaseline
-from mmtrack.eval.metrics import geodesic_angle, p_rmse, q_err, summarize
+from mmtrack.eval.metrics import geodesic_angle, p_rmse, q_err, relative_pose_errors, summarize
 from mmtrack.eval.sync import (
     as_matrices,
     estimate_clock_offset,
@@ -26,6 +26,69 @@ from tests.conftest import shared_data
 
 
 # --- the paper's metrics on hand-computed cases ---------------------------------
+def test_rpe_of_a_known_motion_error() -> None:
+    """Truth steps 1 cm along x per sample; the estimate steps 1.3 cm and turns 0.1 rad more each step about z:
+    every one-step motion is off by 3 mm and 0.1 rad, whatever the estimate's constant offset."""
+    n = 6
+    truth_positions = np.outer(np.arange(n), [0.01, 0.0, 0.0])
+    truth_quaternions = np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
+    turn = Rotation.from_rotvec(np.outer(0.1 * np.arange(n), [0.0, 0.0, 1.0]))
+    # each step: 1.3 cm along the estimate's own x, then a further 0.1 rad turn
+    positions = np.zeros((n, 3))
+    for k in range(1, n):
+        positions[k] = positions[k - 1] + turn[k - 1].apply([0.013, 0.0, 0.0])
+    offset = Rotation.from_rotvec([0.3, -0.2, 0.1])
+    translation, angle = relative_pose_errors(truth_positions, truth_quaternions, offset.apply(positions) + 5.0,
+                                              (offset * turn).as_quat(), delta=1)
+    np.testing.assert_allclose(translation, 0.003, atol=1e-12)
+    np.testing.assert_allclose(angle, 0.1, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_eval_agrees_with_evo(tmp_path: Path, capsys, seed: int) -> None:
+    """The same TUM files through `mmtrack eval` and evo (test-only): APE and RPE to the printed digits."""
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+
+    from mmtrack.cli import main
+
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(60, 200))
+    t = 1.7e9 + np.arange(n) / rng.choice([30.0, 60.0, 120.0])
+    positions = np.cumsum(rng.normal(0, 0.01, (n, 3)), axis=0) + [0.0, 0.0, rng.uniform(0.5, 4.0)]
+    rotations = Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0))
+    noisy_positions = positions + rng.normal(0, rng.uniform(1e-4, 5e-3), (n, 3))
+    noisy = Rotation.from_rotvec(rng.normal(0, rng.uniform(1e-3, 2e-2), (n, 3))) * rotations
+    kept = np.sort(rng.choice(n, int(0.9 * n), replace=False))  # the estimate lost some frames
+
+    def tum(path: Path, times, p, q) -> Path:
+        rows = (" ".join(repr(float(v)) for v in (a, *b, *c)) + "\n" for a, b, c in zip(times, p, q, strict=True))
+        path.write_text("".join(rows))
+        return path
+
+    truth = tum(tmp_path / "truth.tum", t, positions, rotations.as_quat())
+    estimate = tum(tmp_path / "estimate.tum", t[kept], noisy_positions[kept], noisy.as_quat()[kept])
+    delta = int(rng.integers(1, 6))
+    assert main(["eval", str(estimate), "--truth", str(truth), "--rpe-delta", str(delta)]) == 0
+    report = capsys.readouterr().out
+    ours_ape = float(report.split("p_rmse")[1].split("cm")[0])
+    rpe_text = report.split("  rpe ")[1]
+    ours_rpe_cm = float(rpe_text.split("cm")[0])
+    ours_rpe_deg = float(rpe_text.split("cm,")[1].split("deg")[0])
+
+    reference, estimated = sync.associate_trajectories(file_interface.read_tum_trajectory_file(str(truth)),
+                                                       file_interface.read_tum_trajectory_file(str(estimate)),
+                                                       max_diff=0.001)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((reference, estimated))
+    statistics = {}
+    for relation in (metrics.PoseRelation.translation_part, metrics.PoseRelation.rotation_angle_deg):
+        rpe = metrics.RPE(relation, delta=delta, delta_unit=metrics.Unit.frames, all_pairs=False)
+        rpe.process_data((reference, estimated))
+        statistics[relation] = rpe.get_statistic(metrics.StatisticsType.rmse)
+    assert ours_ape == pytest.approx(100 * ape.get_statistic(metrics.StatisticsType.rmse), abs=6e-4)
+    assert ours_rpe_cm == pytest.approx(100 * statistics[metrics.PoseRelation.translation_part], abs=6e-4)
+    assert ours_rpe_deg == pytest.approx(statistics[metrics.PoseRelation.rotation_angle_deg], abs=6e-4)
 def test_p_rmse_of_known_offsets() -> None:
     truth = np.zeros((4, 3))
     estimate = np.array([[0.03, 0.04, 0.0], [0.0, 0.0, 0.05], [-0.03, 0.0, -0.04], [0.0, 0.05, 0.0]])

@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from mmtrack.errors import InputFileError, MmtrackError, hint
-from mmtrack.eval.metrics import summarize
+from mmtrack.eval.metrics import relative_pose_errors, summarize
 from mmtrack.eval.sync import (
     as_matrices,
     estimate_clock_offset,
@@ -131,8 +131,11 @@ def camera_body_truth(estimate: PoseTrack, camera_body: PoseTrack, target: PoseT
 
 
 def evaluate(estimate: PoseTrack, truth: PoseTrack, offset: float | str = 0.0, align: str = "none",
-             max_gap: float = 0.05, source: str = "truth") -> tuple[list[str], float]:
+             max_gap: float = 0.05, source: str = "truth", rpe_delta: int = 1) -> tuple[list[str], float]:
     """The metrics of one estimated track against its truth; returns report lines and the offset used.
+
+    The RPE pairs matched poses ``rpe_delta`` apart in the list of matched poses, consecutive pairs as evo's
+    ``rpe --delta N --delta_unit f`` forms them: across a gap in the estimate a pair spans the gap, as in evo.
 
     With ``align='rigid'`` and ``offset='auto'`` the offset is searched after the rigid alignment (the frames
     differ, and a search across different frames finds nothing), the two iterated until the offset settles."""
@@ -179,7 +182,17 @@ def evaluate(estimate: PoseTrack, truth: PoseTrack, offset: float | str = 0.0, a
         f"  rotation    {summary.geodesic_mean:.4f} rad = {np.rad2deg(summary.geodesic_mean):.3f} deg"
         "  (mean geodesic angle, 2 arccos|q1.q2|)",
     ]
+    if len(matched) > rpe_delta:
+        translation, angle = relative_pose_errors(reference.position, reference.quaternion, matched.position,
+                                                  matched.quaternion, rpe_delta)
+        lines.append(f"  rpe         {100 * _rms(translation):.3f} cm, {np.rad2deg(_rms(angle)):.3f} deg rmse, poses "
+                     f"{rpe_delta} apart ({len(translation)} pairs; max "
+                     f"{100 * translation.max():.3f} cm, {np.rad2deg(angle.max()):.3f} deg)")
     return lines, offset
+
+
+def _rms(values: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.square(values))))
 
 
 def _moved(track: PoseTrack, T: np.ndarray) -> PoseTrack:
@@ -191,7 +204,7 @@ def _moved(track: PoseTrack, T: np.ndarray) -> PoseTrack:
 
 def evaluate_files(estimate_path: str, truth_path: str, body: str | None = None, truth_body: str | None = None,
                    offset: float | str = 0.0, align: str = "none", max_gap: float = 0.05,
-                   camera_body: str | None = None) -> list[str]:
+                   camera_body: str | None = None, rpe_delta: int = 1) -> list[str]:
     estimates = load_tracks(estimate_path)
     truths = load_tracks(truth_path)
     names = [body] if body is not None else list(estimates)
@@ -209,11 +222,13 @@ def evaluate_files(estimate_path: str, truth_path: str, body: str | None = None,
                 raise MmtrackError("--camera-body aligns the frames itself (hand-eye); leave out --align")
             camera = _pick(truths, camera_body, truth_path, "rigid body")
             truth, found, X, Y = camera_body_truth(estimate, camera, truth, offset, max_gap, truth_path)
-            report, _ = evaluate(estimate, truth, offset=found, max_gap=max_gap, source=truth_path)
+            report, _ = evaluate(estimate, truth, offset=found, max_gap=max_gap, source=truth_path,
+                                 rpe_delta=rpe_delta)
             report.insert(1, f"  hand-eye: left camera {100 * np.linalg.norm(X[:3, 3]):.2f} cm from "
                              f"'{camera_body}''s mocap frame, body frame {100 * np.linalg.norm(Y[:3, 3]):.2f} cm "
                              f"from '{truth.body}''s")
         else:
-            report, _ = evaluate(estimate, truth, offset=offset, align=align, max_gap=max_gap, source=truth_path)
+            report, _ = evaluate(estimate, truth, offset=offset, align=align, max_gap=max_gap, source=truth_path,
+                                 rpe_delta=rpe_delta)
         lines += report
     return lines

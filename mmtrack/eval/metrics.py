@@ -13,6 +13,14 @@ which is *half* the geodesic angle between the rotations (``|q1.q2| =
 cos(theta/2)``); the geodesic angle ``2 arccos(|q1.q2|)`` is reported beside it,
 labelled. Per-axis errors are reported as the paper's tables do: the mean of
 ``estimate - truth`` on each axis plus-minus its standard deviation.
+
+The relative pose error (RPE, Sturm et al. 2012, as evo computes it) compares motions instead of poses,
+so a constant offset between the frames does not count: for pairs of samples ``i`` and ``j = i + delta``
+and poses ``P`` (truth) and ``Q`` (estimate) as 4x4 transforms::
+
+    E_ij = (P_i^-1 P_j)^-1 (Q_i^-1 Q_j)
+
+its translation ``|t(E_ij)|`` and rotation angle ``angle(R(E_ij))`` per pair.
 """
 
 from __future__ import annotations
@@ -51,6 +59,34 @@ def q_err(truth: np.ndarray, estimate: np.ndarray) -> float:
 def geodesic_angle(truth: np.ndarray, estimate: np.ndarray) -> np.ndarray:
     """(n,) rotation angle between truth and estimate, ``2 arccos(|q1 . q2|)``, radians."""
     return 2.0 * quaternion_angles(truth, estimate)
+
+
+def _transforms(positions: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    T = np.tile(np.eye(4), (len(positions), 1, 1))
+    T[:, :3, :3] = Rotation.from_quat(np.asarray(quaternions, dtype=np.float64)).as_matrix()
+    T[:, :3, 3] = positions
+    return T
+
+
+def relative_pose_errors(truth_positions: np.ndarray, truth_quaternions: np.ndarray, positions: np.ndarray,
+                         quaternions: np.ndarray, delta: int = 1,
+                         all_pairs: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """(translation, rotation angle) of ``E_ij`` per pair (see the module's docstring), metres and radians.
+
+    Pairs as evo forms them: consecutive ones ``(0, delta), (delta, 2 delta), ...`` by default, every
+    ``(i, i + delta)`` with ``all_pairs``. Quaternions are (qx, qy, qz, qw).
+    """
+    P = _transforms(truth_positions, truth_quaternions)
+    Q = _transforms(positions, quaternions)
+    first = np.arange(0, len(P) - delta, 1 if all_pairs else delta)
+    truth_motion = np.linalg.inv(P[first]) @ P[first + delta]
+    estimate_motion = np.linalg.inv(Q[first]) @ Q[first + delta]
+    E = np.linalg.inv(truth_motion) @ estimate_motion
+    translation = np.linalg.norm(E[:, :3, 3], axis=1)
+    cos = np.clip((np.trace(E[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return translation, np.arccos(cos)
 
 
 @dataclass(frozen=True)
