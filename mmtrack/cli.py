@@ -468,6 +468,35 @@ def cmd_bodies_check(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_testbed_mocap(args: argparse.Namespace) -> int:
+    from mmtrack.testbed.natnet import NatNetClient, NatNetRecorder
+
+    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise MmtrackError(f"--seconds must be a positive number, got {args.seconds}")
+    client = NatNetClient(args.server, args.command_port, args.multicast, args.data_port, args.local)
+    description = client.connect()
+    recorder = NatNetRecorder(args.out)
+    client.on_frame(recorder.write)
+    names = ", ".join(f"{name} ({body_id})" for body_id, name in sorted(client.names.items())) or "none defined"
+    print(f"{description.application} {'.'.join(map(str, description.server_version))} at {client.address}, "
+          f"NatNet {'.'.join(map(str, description.natnet_version[:2]))}; rigid bodies: {names}", file=sys.stderr)
+    client.start()
+    try:
+        end = None if args.seconds is None else time.monotonic() + args.seconds
+        while (end is None or time.monotonic() < end) and recorder.error is None:
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        sys.stderr.write("\nstopped (Ctrl-C)\n")
+    finally:
+        client.close()
+        recorder.close()
+    if recorder.error is not None:
+        raise recorder.error
+    line = f"{client.stats.summary()} -> {args.out}"
+    (hint(args.server, line) if client.stats.dropped else print(line))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from mmtrack.demo import run_demo
 
@@ -626,6 +655,21 @@ def build_parser() -> argparse.ArgumentParser:
         if action == "refine":
             p.add_argument("--out", required=True, help="bodies.yaml to write (every body, this one refined)")
         p.set_defaults(run=run)
+
+    testbed = sub.add_parser("testbed", help="the paper's testbed: record OptiTrack ground truth (NatNet)")
+    testbed_commands = testbed.add_subparsers(dest="testbed_command", metavar="ACTION", parser_class=_Parser,
+                                              required=True)
+    p = testbed_commands.add_parser("mocap", help="record Motive's rigid bodies over NatNet until Ctrl-C "
+                                                  "(or --seconds) into a CSV that mmtrack eval --truth reads")
+    p.add_argument("--server", default="127.0.0.1", help="the Motive machine's address (default 127.0.0.1)")
+    p.add_argument("--command-port", type=int, default=1510, help="Motive's command port (default 1510)")
+    p.add_argument("--multicast", metavar="GROUP", help="receive Motive's multicast stream on this group "
+                                                        "(Motive's default is 239.255.42.99); default: unicast")
+    p.add_argument("--data-port", type=int, default=1511, help="multicast data port (default 1511)")
+    p.add_argument("--local", default="0.0.0.0", help="this machine's address on Motive's network")
+    p.add_argument("--seconds", type=float, help="stop after this long (default: at Ctrl-C)")
+    p.add_argument("--out", required=True, help="NATNET.csv to write")
+    p.set_defaults(run=cmd_testbed_mocap)
 
     p = sub.add_parser("calibrate", help="stereo calibration from chessboard or ChArUco image pairs")
     p.add_argument("--left", required=True, help="left images: folder or quoted glob")
