@@ -263,6 +263,27 @@ def test_apriltag_pose_on_a_simulated_plate() -> None:
     assert tag.alternative_px >= tag.reprojection_px  # both planar solutions were weighed
 
 
+def test_apriltag_corners_are_moved_into_opencvs_pixel_convention() -> None:
+    """AprilTag's pixel centres are at +0.5 (apriltag#121), OpenCV's at 0: left as they come, the corners put a
+    head-on tag at 0.6 m 0.5 px x 0.6 m / 286 px = 1.05 mm off laterally. Converted, the lateral bias over
+    random sub-pixel placements is at the corners' noise (about 0.1 mm here), well under a third of that."""
+    from mmtrack.sim.render import RgbRenderer, RgbSettings, TagPlate
+    from mmtrack.sim.testbed import make_pose, rgb_camera
+
+    camera, _ = rgb_camera()
+    renderer = RgbRenderer(camera, (640, 480), TagPlate(), RgbSettings(), seed=4)
+    baseline = AprilTagBaseline(camera)
+    rng = np.random.default_rng(4)
+    errors = []
+    for k in range(12):
+        pose = make_pose(np.eye(3), np.array([*rng.uniform(-0.01, 0.01, 2), 0.6]))
+        tags = baseline.detect(renderer.render(lambda t, pose=pose: pose, 0.0, frame=k))
+        assert len(tags) == 1
+        errors.append(tags[0].t - pose[:3, 3])
+    lateral_bias = np.abs(np.mean(errors, axis=0)[:2])
+    assert lateral_bias.max() < 0.35e-3, lateral_bias
+
+
 def test_experiment_writes_every_row_of_the_papers_tables(tmp_path: Path) -> None:
     """A tiny run (one repetition, 3 frames a trial): tables for every row of Tables I-IV, and figures."""
     from mmtrack.cli import main

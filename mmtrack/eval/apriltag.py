@@ -23,6 +23,9 @@ from pupil_apriltags import Detector
 
 from mmtrack.rig import Camera
 
+#: where AprilTag puts the centre of pixel (0, 0); OpenCV puts it at 0
+APRILTAG_PIXEL_CENTRE = 0.5
+
 
 @cache
 def shared_detector(family: str, threads: int, quad_decimate: float, refine_edges: bool) -> Detector:
@@ -41,7 +44,7 @@ class TagPose:
 
     Attributes:
         tag_id: the tag's id.
-        corners: (4, 2) raw pixel corners, in the library's order.
+        corners: (4, 2) pixel corners as the library gives them: its order, its convention (pixel centres at +0.5).
         R, t: the better of the two IPPE solutions.
         reprojection_px: RMS corner reprojection error of that solution.
         alternative_px: the other solution's RMS error (close to ``reprojection_px``: ambiguous).
@@ -85,8 +88,14 @@ class AprilTagBaseline:
         return out
 
     def solve(self, corners: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float] | None:
-        """Both IPPE solutions from undistorted corners; the better one first."""
-        ideal = self.camera.undistort(np.roll(corners, 2, axis=0))
+        """Both IPPE solutions from the library's corners, undistorted; the better one first.
+
+        AprilTag puts a pixel's centre at (0.5, 0.5), OpenCV at (0, 0) (confirmed by AprilTag's maintainers,
+        AprilRobotics/apriltag#121; measured here: +0.48, +0.52 px on simulated tags): the corners are
+        moved into OpenCV's convention before the camera model, which is OpenCV's, sees them.
+        """
+        opencv_corners = np.asarray(corners, dtype=np.float64) - APRILTAG_PIXEL_CENTRE
+        ideal = self.camera.undistort(np.roll(opencv_corners, 2, axis=0))
         count, rvecs, tvecs, errors = cv2.solvePnPGeneric(
             self.object_points, ideal, self.camera.K, None, flags=cv2.SOLVEPNP_IPPE_SQUARE
         )

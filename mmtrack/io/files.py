@@ -6,6 +6,7 @@ import contextlib
 import csv
 import io
 import os
+import re
 import sys
 import tempfile
 import threading
@@ -41,12 +42,16 @@ def read_image(path: str | Path, flags: int | None = None) -> np.ndarray:
     decoder_lines = [line for line in captured if line.startswith(DECODER_PREFIXES)]
     sys.stderr.write("".join(line + "\n" for line in captured if not line.startswith(DECODER_PREFIXES)))
     if image is None:
-        raise InputFileError(path, "cannot read as an image" + (f" ({decoder_lines[-1]})" if decoder_lines else ""))
+        reason = OPENCV_LOG_PREFIX.sub("", decoder_lines[-1]) if decoder_lines else ""
+        raise InputFileError(path, "cannot read as an image" + (f" ({reason})" if reason else ""))
     return image
 
 
-#: what image decoders print on their own (C code writing to file descriptor 2, past Python's sys.stderr)
-DECODER_PREFIXES = ("libpng", "Corrupt JPEG", "Premature end of JPEG", "TIFF", "libtiff")
+#: what image decoders print on their own (C code writing to file descriptor 2, past Python's sys.stderr),
+#: and OpenCV's own log lines from inside imread ("[ERROR:0@1.2] global grfmt_png.cpp:296 readHeader ...")
+DECODER_PREFIXES = ("libpng", "Corrupt JPEG", "Premature end of JPEG", "TIFF", "libtiff", "[ERROR:", "[ WARN:",
+                    "[ INFO:")
+OPENCV_LOG_PREFIX = re.compile(r"^\[\s*[A-Z]+:\d+@[\d.]+\]\s+global\s+\S+\s+\S+\s+")
 _capture_lock = threading.Lock()
 _capture_file: IO[bytes] | None = None
 

@@ -395,7 +395,7 @@ class NirRenderer:
 @dataclass(frozen=True)
 class RgbSettings:
     exposure: float = 15e-3  # an auto-exposed RGB camera indoors: far longer than the IR 500 us
-    supersample: int = 3
+    supersample: int = 6  # 36 rays a pixel: a tag's edges fall within 1/12 px (3 left +-1 % of scale per pose)
     time_samples_max: int = 16
     blur_step_px: float = 0.5
     noise_sigma: float = 2.0
