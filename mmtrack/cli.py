@@ -114,8 +114,13 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if Path(args.out).exists() and not Path(args.out).is_dir():
         raise MmtrackError(f"--out {args.out}: exists and is not a folder (a recording is a folder)")
     scenario = get_scenario(args.scenario)
-    out = write_recording(scenario, args.out, seed=args.seed, frames=args.frames, rgb=not args.no_rgb)
     count = scenario.frames if args.frames is None else min(args.frames, scenario.frames)
+    progress = _Progress(count)
+    try:
+        out = write_recording(scenario, args.out, seed=args.seed, frames=args.frames, rgb=not args.no_rgb,
+                              progress=progress.step)
+    finally:
+        progress.close()
     print(f"wrote {out}: {count} stereo frames of '{scenario.name}' (seed {args.seed})")
     print(f"track it: mmtrack track --rig {out}/rig.yaml --bodies {out}/bodies.yaml --left {out}/left "
           f"--right {out}/right --stamps {out}/stamps.csv --out poses.csv")
@@ -135,9 +140,10 @@ class _Progress:
             return
         rate = done / max(time.perf_counter() - self.start, 1e-9)
         if self.total:
-            filled = int(30 * done / self.total)
+            filled = int(30 * min(done, self.total) / self.total)
             bar = "#" * filled + "-" * (30 - filled)
-            sys.stderr.write(f"\r[{bar}] {done}/{self.total} frames  {rate:.0f} fps")
+            left = max(self.total - done, 0) / max(rate, 1e-9)
+            sys.stderr.write(f"\r[{bar}] {done}/{self.total} frames  {rate:.0f} fps  ~{left:.0f} s left")
         else:
             sys.stderr.write(f"\r{done} frames  {rate:.0f} fps")
         sys.stderr.flush()

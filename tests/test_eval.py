@@ -284,6 +284,39 @@ def test_apriltag_corners_are_moved_into_opencvs_pixel_convention() -> None:
     assert lateral_bias.max() < 0.35e-3, lateral_bias
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_the_experiments_remaining_time_is_within_20_percent(seed: int) -> None:
+    """Kinds whose trials cost ``a + b frames`` (a fixed part and a per-frame part, each its own, with 10 %
+    scatter and a slow first trial), run interleaved as the experiment runs them: from the fourth trial on,
+    the estimate of what is left is within 20 % of it, until the last 5 % of the run."""
+    from mmtrack.eval.experiment import RemainingTime, _interleaved
+
+    rng = np.random.default_rng(seed)
+    # (trials, a seconds, b seconds per frame, frame counts): fitted to this machine's trials of the full run
+    kinds = {"static": (60, 0.3, 0.057, [60]), "angular": (30, 1.3, 0.058, [419, 210, 105, 53]),
+             "linear": (5, 1.0, 0.068, [781, 391, 313, 261])}
+    jobs = _interleaved({kind: [(kind, int(rng.choice(frames))) for _ in range(n)]
+                         for kind, (n, _, _, frames) in kinds.items()})
+    cost = [kinds[kind][1] + kinds[kind][2] * frames for kind, frames in jobs]
+    cost = [c * rng.uniform(0.9, 1.1) for c in cost]
+    cost[0] *= 2.5  # compiling and caching
+    remaining = RemainingTime(jobs)
+    total = sum(cost)
+    spent = 0.0
+    for k, ((kind, frames), seconds) in enumerate(zip(jobs, cost, strict=True), start=1):
+        remaining.done(kind, frames, seconds)
+        spent += seconds
+        actual = total - spent
+        if k >= 4 and actual > 0.05 * total:
+            assert remaining.seconds_left() == pytest.approx(actual, rel=0.2), (k, kind)
+
+
+def test_interleaving_keeps_each_kinds_order() -> None:
+    from mmtrack.eval.experiment import _interleaved
+
+    assert _interleaved({"a": [1, 2, 3], "b": [10], "c": [20, 21]}) == [1, 10, 20, 2, 21, 3]
+
+
 def test_experiment_writes_every_row_of_the_papers_tables(tmp_path: Path) -> None:
     """A tiny run (one repetition, 3 frames a trial): tables for every row of Tables I-IV, and figures."""
     from mmtrack.cli import main

@@ -210,3 +210,19 @@ def test_sim_command_writes_a_recording(tmp_path: Path) -> None:
     listing = subprocess.run([sys.executable, "-m", "mmtrack.cli", "sim", "--list"], capture_output=True, text=True)
     names = [line.split()[0] for line in listing.stdout.splitlines()]
     assert names[0].startswith("static") and "two-bodies" in names
+
+
+def test_sim_shows_progress_on_a_terminal(tmp_path, monkeypatch) -> None:
+    import io
+
+    from mmtrack.cli import main
+
+    class Terminal(io.StringIO):
+        def isatty(self) -> bool:
+            return True
+
+    terminal = Terminal()
+    monkeypatch.setattr("sys.stderr", terminal)
+    assert main(["sim", "demo", "--out", str(tmp_path / "rec"), "--frames", "20", "--no-rgb"]) == 0
+    shown = terminal.getvalue().split("\r")
+    assert any("10/20 frames" in s for s in shown) and any("20/20 frames" in s and "~0 s left" in s for s in shown)

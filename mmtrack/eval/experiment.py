@@ -200,25 +200,98 @@ def conditions(repetitions: dict[str, int]) -> list[Condition]:
     return out
 
 
+class RemainingTime:
+    """Seconds left in a run of trials of several kinds, from what each kind has cost so far.
+
+    One average over all trials misleads (it said 10 s with 56 s to go): a sweep costs five times a static
+    trial, and much of a trial's cost is fixed (its tracker, its mocap stream, its AprilTag pass) whatever
+    its frame count. So each kind gets its own cost, ``seconds = a + b frames``, fitted to that kind's
+    finished trials (in proportion to frames until their frame counts differ); the run's first trial,
+    which pays for compiling and caching, is left out once its kind has another. The run interleaves the
+    kinds, so every kind is costed after a few trials; one not yet run is costed as the mean of the others.
+    """
+
+    def __init__(self, pending: list[tuple[str, int]]) -> None:
+        """``pending``: (kind, frames) of every trial to run."""
+        self.trials_left: dict[str, int] = {}
+        self.frames_left: dict[str, int] = {}
+        for kind, frames in pending:
+            self.trials_left[kind] = self.trials_left.get(kind, 0) + 1
+            self.frames_left[kind] = self.frames_left.get(kind, 0) + frames
+        self.finished: dict[str, list[tuple[int, float]]] = {kind: [] for kind in self.trials_left}
+        self._first: str | None = None
+
+    def done(self, kind: str, frames: int, seconds: float) -> None:
+        self.trials_left[kind] -= 1
+        self.frames_left[kind] -= frames
+        self.finished[kind].append((frames, seconds))
+        if self._first is None:
+            self._first = kind
+
+    def _cost(self, kind: str) -> tuple[float, float] | None:
+        """(a, b) of ``seconds = a + b frames`` for this kind, from its finished trials."""
+        samples = self.finished[kind]
+        if kind == self._first and len(samples) > 1:
+            samples = samples[1:]
+        if not samples:
+            return None
+        frames = np.array([f for f, _ in samples], dtype=np.float64)
+        seconds = np.array([t for _, t in samples])
+        if np.ptp(frames) > 0:
+            b, a = np.polyfit(frames, seconds, 1)
+            if a >= 0 and b >= 0:
+                return float(a), float(b)
+        return 0.0, float(seconds.mean()) / max(float(frames.mean()), 1.0)  # proportional to frames
+
+    def seconds_left(self) -> float:
+        costs = {kind: self._cost(kind) for kind in self.finished}
+        known = {kind: cost for kind, cost in costs.items() if cost is not None}
+        if not known:
+            return float("nan")
+        mean_a = float(np.mean([a for a, _ in known.values()]))
+        mean_b = float(np.mean([b for _, b in known.values()]))
+        return sum(self.trials_left[kind] * known.get(kind, (mean_a, mean_b))[0]
+                   + self.frames_left[kind] * known.get(kind, (mean_a, mean_b))[1] for kind in self.finished)
+
+
+def _interleaved(jobs_by_kind: dict[str, list]) -> list:
+    """One job of each kind in turn until all are taken (each kind keeps its own order)."""
+    queues = [list(jobs) for jobs in jobs_by_kind.values()]
+    out = []
+    while any(queues):
+        for queue in queues:
+            if queue:
+                out.append(queue.pop(0))
+    return out
+
+
 def run_experiment(out: Path, repetitions: dict[str, int], frame_cap: dict[str, int | None],
-                   progress: Callable[[str], None] | None = None) -> list[Condition]:
+                   progress: Callable[[str], None] | None = None,
+                   clock: Callable[[], float] = time.perf_counter) -> list[Condition]:
+    """Every trial of every condition; the kinds are interleaved (the tables do not depend on the order: each
+    trial has its own seed, and each condition keeps its repetitions in order)."""
     out.mkdir(parents=True, exist_ok=True)
     rows = conditions(repetitions)
-    total = sum(c.key["repetitions"] for c in rows)
-    done = 0
-    start = time.perf_counter()
+    jobs_by_kind: dict[str, list] = {}
     for condition in rows:
         scenario = get_scenario(condition.scenario)
+        cap = frame_cap[condition.table]
+        frames = scenario.frames if cap is None else min(scenario.frames, cap)
         for repetition in range(condition.key["repetitions"]):
-            results, offset = run_trial(scenario, seed=1000 * repetition + 17, frames=frame_cap[condition.table])
-            condition.clock_offsets.append(offset)
-            for name, result in results.items():
-                condition.results.setdefault(name, []).append(result)
-            done += 1
-            if progress is not None:
-                elapsed = time.perf_counter() - start
-                progress(f"[{done}/{total}] {condition.scenario} rep {repetition + 1}  "
-                         f"{elapsed:.0f} s elapsed, ~{elapsed / done * (total - done):.0f} s to go")
+            jobs_by_kind.setdefault(condition.table, []).append((condition, scenario, repetition, frames))
+    jobs = _interleaved(jobs_by_kind)
+    remaining = RemainingTime([(condition.table, frames) for condition, _, _, frames in jobs])
+    start = clock()
+    for done, (condition, scenario, repetition, frames) in enumerate(jobs, start=1):
+        began = clock()
+        results, offset = run_trial(scenario, seed=1000 * repetition + 17, frames=frame_cap[condition.table])
+        remaining.done(condition.table, frames, clock() - began)
+        condition.clock_offsets.append(offset)
+        for name, result in results.items():
+            condition.results.setdefault(name, []).append(result)
+        if progress is not None:
+            progress(f"[{done}/{len(jobs)}] {condition.scenario} rep {repetition + 1}  "
+                     f"{clock() - start:.0f} s elapsed, ~{remaining.seconds_left():.0f} s to go")
     write_tables(rows, out)
     write_figures(rows, out)
     return rows
@@ -366,23 +439,68 @@ def write_figures(rows: list[Condition], out: Path) -> None:
     fig.savefig(out / "error_vs_velocity.png", dpi=120)
     plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(14, 4.5))
-    data, labels, colors = [], [], []
-    for c in rows:
-        for system in SYSTEMS:
-            errors = [np.linalg.norm(r.position - r.truth_position, axis=1) * 100 for r in c.results.get(system, [])]
-            errors = np.concatenate(errors) if errors else np.zeros(0)
-            data.append(errors if len(errors) else [np.nan])
-            labels.append(f"{c.scenario} {system}")
-            colors.append(colours[system])
-    boxes = ax.boxplot(data, patch_artist=True, showfliers=False)
-    for patch, colour in zip(boxes["boxes"], colors, strict=True):
-        patch.set_facecolor(colour)
-    ax.set_xticks(range(1, len(labels) + 1), labels, rotation=90, fontsize=5)
-    ax.set(ylabel="position error (cm)", yscale="log", title="per-frame position error per condition")
-    fig.tight_layout()
+    _write_boxplots(rows, out, colours, plt)
+
+
+#: what each trial type's boxes are grouped by, and how a group is labelled
+_GROUPS = {"static": ("d_m", "distance (m)", "{:.2f}"), "angular": ("vel", "angular velocity (rad/s)", "{:.2f}"),
+           "linear": ("vel", "linear velocity (cm/s)", "{:g}")}
+_LABELS = {"apriltag": "AprilTag 3", "paper": "the paper's pipeline", "mmtrack": "mmtrack"}
+
+
+def _write_boxplots(rows: list[Condition], out: Path, colours: dict[str, str], plt) -> None:
+    """The paper's box plots: per-trial RMSE, position (cm) and rotation (rad), one panel per trial type.
+
+    A box is one system at one condition (static trials pooled over the servo angles), over its trials'
+    RMSEs (one per repetition); the systems sit side by side in each group, coloured as the legend says.
+    """
+    from matplotlib.patches import Patch
+
+    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharey="row")
+    width = 0.8 / len(SYSTEMS)
+    for column, (table, (key, xlabel, fmt)) in enumerate(_GROUPS.items()):
+        conditions_here = [c for c in rows if c.table == table]
+        groups = sorted({c.key[key] for c in conditions_here})
+        for row, metric in enumerate(("position", "rotation")):
+            ax = axes[row, column]
+            for k, system in enumerate(SYSTEMS):
+                data, positions = [], []
+                for g, value in enumerate(groups):
+                    trials = [r for c in conditions_here if c.key[key] == value for r in c.results.get(system, [])
+                              if len(r.t)]
+                    rmse = [100 * r.p_rmse if metric == "position" else _rotation_rmse(r) for r in trials]
+                    if rmse:
+                        data.append(rmse)
+                        positions.append(g + (k - (len(SYSTEMS) - 1) / 2) * width)
+                if data:
+                    boxes = ax.boxplot(data, positions=positions, widths=0.9 * width, patch_artist=True,
+                                       showfliers=True, flierprops={"markersize": 3})
+                    for patch in boxes["boxes"]:
+                        patch.set(facecolor=colours[system], alpha=0.85)
+                    for median in boxes["medians"]:
+                        median.set_color("black")
+                    for x, values in zip(positions, data, strict=True):  # the trials themselves (one when --quick)
+                        ax.plot(np.full(len(values), x), values, ".", color=colours[system], markersize=4,
+                                markeredgecolor="black", markeredgewidth=0.3)
+            ax.set_xticks(range(len(groups)), [fmt.format(v) for v in groups], fontsize=9)
+            ax.set_yscale("log")
+            ax.grid(True, axis="y", which="both", alpha=0.3)
+            if row == 0:
+                ax.set_title(f"{table} trials", fontsize=11)
+            if row == 1:
+                ax.set_xlabel(xlabel)
+            if column == 0:
+                ax.set_ylabel("position RMSE (cm)" if metric == "position" else "rotation RMSE (rad)")
+    handles = [Patch(facecolor=colours[s], label=_LABELS[s]) for s in SYSTEMS]
+    fig.legend(handles=handles, loc="upper center", ncol=len(SYSTEMS), frameon=False, fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
     fig.savefig(out / "boxplots.png", dpi=120)
     plt.close(fig)
+
+
+def _rotation_rmse(result: TrialResult) -> float:
+    """RMS geodesic angle of one trial, radians."""
+    return float(np.sqrt(np.mean((2 * quaternion_angles(result.truth_quaternion, result.quaternion)) ** 2)))
 
 
 def stderr_progress(message: str) -> None:

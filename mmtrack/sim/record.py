@@ -12,7 +12,7 @@ A recording folder is what ``mmtrack track`` reads per the contract::
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -103,8 +103,9 @@ def _as_list(T: np.ndarray) -> list:
 
 
 def write_recording(scenario: Scenario, out: str | Path, seed: int = 0, frames: int | None = None,
-                    rgb: bool = True, clock_offset: float = 0.007) -> Path:
-    """Write the scenario as a recording folder; returns the folder."""
+                    rgb: bool = True, clock_offset: float = 0.007,
+                    progress: Callable[[int], None] | None = None) -> Path:
+    """Write the scenario as a recording folder; returns the folder. ``progress`` gets the frames written."""
     out = Path(out)
     for sub in ("left", "right", "rgb") if rgb else ("left", "right"):
         (out / sub).mkdir(parents=True, exist_ok=True)
@@ -122,6 +123,8 @@ def write_recording(scenario: Scenario, out: str | Path, seed: int = 0, frames: 
         stamps.append((frame.index, frame.t))
         for body, T in frame.truth.items():
             truth_rows.append((frame.t, body, *pose_to_xyzw(T)))
+        if progress is not None:
+            progress(len(stamps))
     (out / "stamps.csv").write_text("frame,t\n" + "".join(f"{i},{t!r}\n" for i, t in stamps))
     write_truth_csv(out / "truth.csv", truth_rows)
     mocap_t, streams = mocap_stream(scenario, seed=seed, clock_offset=clock_offset, frames=frames)
