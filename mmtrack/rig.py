@@ -323,20 +323,33 @@ def _as_distortion(path: Path, name: str, value: object) -> np.ndarray:
         raise InputFileError(path, f"{name} must have 4, 5, 8 or 12 values, got {array.size}")
     if not np.all(np.isfinite(array)):
         raise InputFileError(path, f"{name} has non-finite values")
+    if np.abs(array).max(initial=0.0) > MAX_DISTORTION:
+        # no lens is that; the polynomial would overflow instead of undistorting
+        raise InputFileError(path, f"{name} has a coefficient of {np.abs(array).max():g} (at most {MAX_DISTORTION:g})")
     return array
+
+
+#: bounds past which a number in a rig file is no calibration (they keep the arithmetic finite, too)
+MAX_DISTORTION = 1e4
+MAX_PIXELS = 1e7
+MAX_BASELINE_M = 1e3
 
 
 def _as_intrinsics(path: Path, name: str, value: object) -> np.ndarray:
     K = _as_matrix(path, name, value, (3, 3))
     if K[0, 0] <= 0 or K[1, 1] <= 0 or not np.allclose(K[2], [0, 0, 1]) or K[1, 0] != 0:
         raise InputFileError(path, f"{name} is not an intrinsic matrix [[fx,0,cx],[0,fy,cy],[0,0,1]] with fx, fy > 0")
+    if np.abs(K).max() > MAX_PIXELS:
+        raise InputFileError(path, f"{name} has an entry of {np.abs(K).max():g} px (at most {MAX_PIXELS:g})")
+    if abs(K[0, 1]) > 1e-6 * K[0, 0]:
+        hint(path, f"{name}[0][1] (skew) is {K[0, 1]:g}: it is ignored, as OpenCV's camera model ignores it")
     return K
 
 
 def _as_rotation(path: Path, name: str, value: object) -> np.ndarray:
     R = _as_matrix(path, name, value, (3, 3))
     # Files carry ~6 decimals, so allow rounding, then snap to the nearest rotation.
-    if np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
+    if np.abs(R).max() > 1.0 + 1e-4 or np.abs(R.T @ R - np.eye(3)).max() > 1e-4 or np.linalg.det(R) < 0:
         raise InputFileError(path, f"{name} is not a rotation matrix (R^T R != I or det(R) != +1)")
     u, _, vt = np.linalg.svd(R)
     return u @ vt
@@ -359,6 +372,9 @@ def rig_from_arrays(
     """Validate raw arrays (as read from any file format) and build a :class:`StereoRig`."""
     path = Path(path)
     translation = _as_matrix(path, "T", T, (3,))
+    if np.abs(translation).max() > MAX_BASELINE_M:
+        raise InputFileError(path, f"T is {np.abs(translation).max():g} m long: no stereo rig's baseline is "
+                                   f"(at most {MAX_BASELINE_M:g} m)")
     if np.linalg.norm(translation) < 1e-6:
         raise InputFileError(path, "T is zero: the two cameras have no baseline")
     rig = StereoRig(
