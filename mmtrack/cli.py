@@ -503,6 +503,29 @@ def cmd_testbed_mocap(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_testbed_run(args: argparse.Namespace) -> int:
+    from mmtrack.testbed.trials import run_protocol
+
+    def progress(line: str) -> None:
+        print(line, file=sys.stderr, flush=True)
+
+    folders = run_protocol(args.protocol, args.out, dry_run=args.dry_run, seed=args.seed, progress=progress)
+    print(f"{len(folders)} trials -> {args.out} (score them: mmtrack testbed score {args.out})")
+    return 0
+
+
+def cmd_testbed_score(args: argparse.Namespace) -> int:
+    from mmtrack.testbed.trials import score_trial
+
+    root = Path(args.trials)
+    folders = sorted(p for p in root.iterdir() if (p / "trial.yaml").exists()) if root.is_dir() else []
+    if not folders:
+        raise MmtrackError(f"{root}: holds no trial folders (each has a trial.yaml)")
+    for folder in folders:
+        print(score_trial(folder).line(), flush=True)
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from mmtrack.demo import run_demo
 
@@ -676,6 +699,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seconds", type=float, help="stop after this long (default: at Ctrl-C)")
     p.add_argument("--out", required=True, help="NATNET.csv to write")
     p.set_defaults(run=cmd_testbed_mocap)
+    p = testbed_commands.add_parser("run", help="the paper's trials on the testbed, each into a folder of its own "
+                                                "(stereo and RGB frames, device states, NatNet ground truth)")
+    p.add_argument("protocol", help="PROTOCOL.yaml (hardware/testbed/protocol.yaml is the paper's)")
+    p.add_argument("--out", required=True, help="a new folder for the trials")
+    p.add_argument("--dry-run", action="store_true", help="against the simulated servo, rail, Motive and cameras")
+    p.add_argument("--seed", type=int, default=0, help="the dry run's noise (default 0)")
+    p.set_defaults(run=cmd_testbed_run)
+    p = testbed_commands.add_parser("score", help="track every trial folder and score it against its NatNet truth")
+    p.add_argument("trials", help="the folder mmtrack testbed run wrote")
+    p.set_defaults(run=cmd_testbed_score)
 
     p = sub.add_parser("calibrate", help="stereo calibration from chessboard or ChArUco image pairs")
     p.add_argument("--left", required=True, help="left images: folder or quoted glob")

@@ -162,28 +162,43 @@ def run_trial(scenario: Scenario, seed: int, frames: int | None = None) -> tuple
     smoothed += [(e.t, e.position, e.quaternion) for e in trackers["mmtrack"].finish() if e.body == body]
     camera_body, target = _mocap_tracks(scenario, seed, frames)
     T_L_M, T_P_B = invert(T_A_L) @ T_A_M, invert(T_B_P)
-
-    def as_track(rows: list) -> PoseTrack:
-        if not rows:
-            return PoseTrack(body, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, dtype=bool))
-        return PoseTrack(body, np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
-                         np.array([r[2] for r in rows]), np.ones(len(rows), dtype=bool))
-
     offset = CLOCK_OFFSET
-    reference = as_track(sorted(smoothed, key=lambda row: row[0]))
-    if scenario.kind != "static" and len(reference) > 10:
-        # the mocap's clock runs ahead of the cameras': find by how much from the tracker's own poses
-        samples = relative_truth(camera_body, target, T_L_M, T_P_B, camera_body.t, clock_offset=0.0)
-        offset = estimate_clock_offset(reference, samples)
-    results = {}
-    for name in SYSTEMS:
-        track = as_track(estimates[name])
-        truth = relative_truth(camera_body, target, T_L_M, T_P_B, track.t, clock_offset=offset,
-                               max_gap=2.5 / MOCAP_RATE) if len(track) else track
-        keep = truth.valid if len(track) else np.zeros(0, dtype=bool)
-        results[name] = TrialResult(name, count, track.t[keep], track.position[keep], track.quaternion[keep],
-                                    truth.position[keep], truth.quaternion[keep])
+    if scenario.kind != "static":
+        offset = clock_offset_from(smoothed, camera_body, target, T_L_M, T_P_B, default=CLOCK_OFFSET)
+    results = {name: result_against_mocap(name, estimates[name], count, camera_body, target, T_L_M, T_P_B, offset)
+               for name in SYSTEMS}
     return results, offset
+
+
+def _as_track(body: str, rows: list) -> PoseTrack:
+    """(t, position, quaternion) rows as a track, in time order."""
+    rows = sorted(rows, key=lambda row: row[0])
+    if not rows:
+        return PoseTrack(body, np.zeros(0), np.zeros((0, 3)), np.zeros((0, 4)), np.zeros(0, dtype=bool))
+    return PoseTrack(body, np.array([r[0] for r in rows]), np.array([r[1] for r in rows]),
+                     np.array([r[2] for r in rows]), np.ones(len(rows), dtype=bool))
+
+
+def clock_offset_from(smoothed: list, camera_body: PoseTrack, target: PoseTrack, T_L_M: np.ndarray,
+                      T_P_B: np.ndarray, default: float) -> float:
+    """The mocap's clock minus the cameras', found from the tracker's lag-free (smoothed) poses of a moving
+    trial; ``default`` when there are too few of them."""
+    reference = _as_track(target.body, smoothed)
+    if len(reference) <= 10:
+        return default
+    samples = relative_truth(camera_body, target, T_L_M, T_P_B, camera_body.t, clock_offset=0.0)
+    return estimate_clock_offset(reference, samples)
+
+
+def result_against_mocap(system: str, rows: list, frames: int, camera_body: PoseTrack, target: PoseTrack,
+                         T_L_M: np.ndarray, T_P_B: np.ndarray, offset: float) -> TrialResult:
+    """One system's estimates beside the mocap's truth at their times (``T_L_B = T_L_M T_W_M^-1 T_W_P T_P_B``)."""
+    track = _as_track(target.body, rows)
+    truth = relative_truth(camera_body, target, T_L_M, T_P_B, track.t, clock_offset=offset,
+                           max_gap=2.5 / MOCAP_RATE) if len(track) else track
+    keep = truth.valid if len(track) else np.zeros(0, dtype=bool)
+    return TrialResult(system, frames, track.t[keep], track.position[keep], track.quaternion[keep],
+                       truth.position[keep], truth.quaternion[keep])
 
 
 def conditions(repetitions: dict[str, int]) -> list[Condition]:

@@ -68,6 +68,31 @@ def render_frames(scenario: Scenario, rig: StereoRig | None = None, seed: int = 
         yield SimFrame(index, float(t), left, right, truth, image)
 
 
+def write_stamped_recording(scenario: Scenario, out: str | Path, start: float, seed: int = 0) -> Path:
+    """The scenario's frames as a recording whose stamps begin at ``start`` (a live clock, not zero):
+    left/, right/, rgb/ (with rgb_stamps.csv), stamps.csv, truth.csv (the exact truth), rig.yaml and
+    bodies.yaml. The testbed's dry run records its trials with it."""
+    out = Path(out)
+    for sub in ("left", "right", "rgb"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    rig = paper_rig()
+    save_rig(rig, out / "rig.yaml", comment=f"simulated paper rig ({scenario.name})")
+    save_bodies(scenario.bodies, out / "bodies.yaml")
+    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    stamps, truth_rows = [], []
+    for frame in render_frames(scenario, rig, seed=seed, rgb=True):
+        name = f"{frame.index:06d}.png"
+        for sub, image in (("left", frame.left), ("right", frame.right), ("rgb", frame.rgb)):
+            cv2.imwrite(str(out / sub / name), image, png)
+        stamps.append((frame.index, start + frame.t))
+        truth_rows += [(start + frame.t, body, *pose_to_xyzw(T)) for body, T in frame.truth.items()]
+    text = "frame,t\n" + "".join(f"{i},{t!r}\n" for i, t in stamps)
+    (out / "stamps.csv").write_text(text)
+    (out / "rgb_stamps.csv").write_text(text)  # the simulated RGB camera exposes with the pair
+    write_truth_csv(out / "truth.csv", truth_rows)
+    return out
+
+
 MocapStreams = dict[str, tuple[np.ndarray, np.ndarray]]
 
 

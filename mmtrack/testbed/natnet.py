@@ -145,7 +145,10 @@ class NatNetClient:
         return f"{self.server}:{self.command_port}"
 
     def on_frame(self, listener: Callable[[list[RigidBodySample]], None]) -> None:
-        self._listeners.append(listener)
+        self._listeners = [*self._listeners, listener]  # a new list: the receiving thread iterates the old one
+
+    def remove_listener(self, listener: Callable[[list[RigidBodySample]], None]) -> None:
+        self._listeners = [other for other in self._listeners if other != listener]
 
     def connect(self) -> ServerDescription:
         """Ask the server who it is and what it tracks; raises :class:`NatNetError` if it does not answer."""

@@ -14,6 +14,7 @@ import socket
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -169,7 +170,10 @@ class SimulatedMotive:
         self.port = self.socket.getsockname()[1]
         self.client: tuple[str, int] | None = None
         self.connected = threading.Event()
-        self.sent: list[tuple[int, float]] = []  # (frame, Motive time) of each frame sent whole
+        self.sent: deque[tuple[int, float]] = deque(maxlen=100_000)  # (frame, Motive time) of frames sent whole
+        self.frames_sent = 0
+        self.latency_s = 0.004  # exposure to transmit, as its stamps say; each frame is sent that late
+        self.stream_start = time.monotonic()  # the monotonic time of Motive time 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._answer, name="simulated-motive", daemon=True)
 
@@ -213,14 +217,16 @@ class SimulatedMotive:
         if not self.connected.wait(timeout=5.0) or self.client is None:
             raise RuntimeError("no client connected")
         begin = time.monotonic()
+        self.stream_start = begin - start_frame / self.rate
         for k in range(int(round(seconds * self.rate))):
             frame = start_frame + k
             motive_time = frame / self.rate
             if real_time:
-                delay = begin + k / self.rate - time.monotonic()
+                delay = begin + k / self.rate + self.latency_s - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
-            payload = frame_payload(self.version, frame, motive_time, self.bodies)
+            self.frames_sent = frame + 1
+            payload = frame_payload(self.version, frame, motive_time, self.bodies, self.latency_s)
             fault = self.faults.get(frame)
             if fault == "drop":
                 continue

@@ -1,0 +1,106 @@
+"""The trial runner: a reduced protocol dry-run against the simulated testbed, scored against its own NatNet
+truth, agrees with the simulator's direct run of the same trials; the live path records through the camera
+doubles; a protocol file is checked before anything moves."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mmtrack.errors import InputFileError
+from mmtrack.eval.experiment import run_trial
+from mmtrack.sim.testbed import Scenario, get_scenario, linear_motion, plate_body
+from mmtrack.testbed.trials import load_protocol, run_protocol, score_trial
+
+REDUCED = """\
+static: {distances: [0.9], angles: [0.17], repetitions: 1, frames: 30}
+angular: {speeds: [0.4], repetitions: 1}
+linear: {speeds_cm: [30], near: 0.9, far: 1.2, repetitions: 1}
+rail: {positioning_speed: 1.0}
+servo: {positioning_speed: 3.0}
+"""
+
+
+def test_a_dry_run_scores_as_the_direct_simulation_of_its_trials(tmp_path: Path) -> None:
+    protocol = tmp_path / "protocol.yaml"
+    protocol.write_text(REDUCED)
+    folders = run_protocol(protocol, tmp_path / "trials", dry_run=True, seed=3)
+    assert [f.name for f in folders] == ["static-d0.90-a+0.17-r01", "angular-w0.40-r01", "linear-v30-r01"]
+    direct = {"static": (get_scenario("static-d0.90-a+0.17"), 30), "angular": (get_scenario("angular-w0.40"), None),
+              "linear": (Scenario("linear", "0.9 -> 1.2 -> 0.9 m", linear_motion(0.3, 0.9, 1.2), 61, [plate_body()],
+                                  kind="linear"), None)}
+    for folder in folders:
+        for name in ("left", "right", "rgb"):
+            assert len(list((folder / name).iterdir())) >= 29
+        for name in ("stamps.csv", "rgb_stamps.csv", "commanded.csv", "reported.csv", "natnet.csv", "trial.yaml"):
+            assert (folder / name).stat().st_size > 0
+        score = score_trial(folder)
+        assert score.matched >= score.frames - 1 >= 28
+        scenario, frames = direct[score.kind]
+        result = run_trial(scenario, seed=3, frames=frames)[0]["mmtrack"]
+        # two estimates of a p_rmse from n frames of independent noise each scatter by p / sqrt(2 n):
+        # three sigmas of their difference
+        n = min(score.matched, len(result.t))
+        bound = 3 * np.sqrt(2) * (100 * result.p_rmse) / np.sqrt(2 * n)
+        assert abs(score.p_rmse_cm - 100 * result.p_rmse) < bound, (folder.name, score, 100 * result.p_rmse)
+        # the devices' own record: the servo swept, the rail went out and back
+        reported = np.genfromtxt(folder / "reported.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+        servo = reported["value"][reported["device"] == "servo"]
+        rail = reported["value"][reported["device"] == "rail"]
+        if score.kind == "angular":
+            assert servo.min() < np.radians(-15) and servo.max() > np.radians(15)
+        if score.kind == "linear":
+            assert rail.max() - rail.min() > 0.25 and abs(rail[-1] - rail[0]) < 0.01
+
+
+def test_the_live_path_records_a_trial_window_through_the_cameras(tmp_path: Path) -> None:
+    """Real capture threads on camera doubles that play a recording: the frames inside the window are kept."""
+    from mmtrack.config import load_config
+    from mmtrack.rig import load_rig
+    from mmtrack.sim.record import write_recording
+    from mmtrack.testbed.simulated_testbed import SimulatedTestbed
+    from mmtrack.testbed.trials import LiveCameras, TrialRunner
+
+    recording = write_recording(get_scenario("static-d0.90-a+0.00"), tmp_path / "rec", seed=1, frames=60, rgb=True)
+    protocol_file = tmp_path / "protocol.yaml"
+    protocol_file.write_text(
+        "static: {distances: [0.9], angles: [0.0], repetitions: 1, frames: 15}\n"
+        "rail: {positioning_speed: 1.0}\nservo: {positioning_speed: 3.0}\n"
+        f"cameras: {{left: 'play:{recording}/left', right: 'play:{recording}/right', rgb: 'play:{recording}/rgb'}}\n")
+    protocol = load_protocol(protocol_file)
+    testbed = SimulatedTestbed(protocol, seed=1)
+    devices = testbed.devices()
+    rig = load_rig(recording / "rig.yaml")
+    cameras = LiveCameras(protocol, rig, load_config(None))
+    try:
+        runner = TrialRunner(protocol, tmp_path / "trials", devices, cameras)
+        (folder,) = runner.run(protocol.trials()[:1])
+    finally:
+        cameras.close()
+        devices.close()
+        testbed.close()
+    stamps = np.loadtxt(folder / "stamps.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1]
+    import yaml
+
+    record = yaml.safe_load((folder / "trial.yaml").read_text())
+    assert 10 <= len(stamps) <= 17  # 15 frames at 30 Hz, give or take the window's edges
+    assert stamps.min() >= record["start"] - 0.05 and stamps.max() <= record["end_time"] + 0.05
+    assert len(list((folder / "left").iterdir())) == len(stamps) == len(list((folder / "right").iterdir()))
+    rgb = np.loadtxt(folder / "rgb_stamps.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert 10 <= len(rgb) <= 17 and len(list((folder / "rgb").iterdir())) == len(rgb)
+
+
+@pytest.mark.parametrize("text, expected", [
+    ("static: {distance: [1.0]}\n", "unknown key 'static.distance'"),
+    ("static: {distances: [0.1]}\n", "outside rail.travel"),
+    ("angular: {speeds: [0.0]}\n", "angular.speeds must be a positive number"),
+    ("linear: {repetitions: 0}\n", "linear.repetitions must be a whole number >= 1"),
+    ("fps: .nan\n", "fps must be a positive number"),
+])
+def test_a_bad_protocol_is_refused_before_anything_moves(tmp_path: Path, text: str, expected: str) -> None:
+    path = tmp_path / "protocol.yaml"
+    path.write_text(text)
+    with pytest.raises(InputFileError, match=expected):
+        load_protocol(path)
