@@ -66,12 +66,15 @@ def test_sweep_moves_monotonically_at_the_commanded_speed(servo) -> None:
     assert 0.3 < rate < 0.7
 
 
-def test_corrupted_reply_is_reported(servo) -> None:
+def test_a_corrupted_reply_is_tried_again_and_a_broken_link_reported(servo) -> None:
     device, driver = servo
     driver.open()
-    device.corrupt_next_reply = True
+    device.corrupt_replies = 1
+    assert driver.read(PRESENT_POSITION) == 512 and driver.retries == 1  # one bad checksum: read again
+    device.corrupt_replies = AX12Servo.ATTEMPTS
     with pytest.raises(ServoError, match="servo 1 read 36"):
         driver.read(PRESENT_POSITION)
+    assert driver.retries == AX12Servo.ATTEMPTS  # two more retries, then the error
     assert driver.read(PRESENT_POSITION) == 512  # the link recovers
 
 

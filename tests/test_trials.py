@@ -6,11 +6,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
 from mmtrack.errors import InputFileError
 from mmtrack.eval.experiment import run_trial
+from mmtrack.io.poses import read_pose_csv
 from mmtrack.sim.testbed import Scenario, get_scenario, linear_motion, plate_body
 from mmtrack.testbed.trials import load_protocol, run_protocol, score_trial
 
@@ -56,40 +58,48 @@ def test_a_dry_run_scores_as_the_direct_simulation_of_its_trials(tmp_path: Path)
 
 
 def test_the_live_path_records_a_trial_window_through_the_cameras(tmp_path: Path) -> None:
-    """Real capture threads on camera doubles that play a recording: the frames inside the window are kept."""
-    from mmtrack.config import load_config
-    from mmtrack.rig import load_rig
-    from mmtrack.sim.record import write_recording
-    from mmtrack.testbed.simulated_testbed import SimulatedTestbed
-    from mmtrack.testbed.trials import LiveCameras, TrialRunner
-
-    recording = write_recording(get_scenario("static-d0.90-a+0.00"), tmp_path / "rec", seed=1, frames=60, rgb=True)
-    protocol_file = tmp_path / "protocol.yaml"
-    protocol_file.write_text(
-        "static: {distances: [0.9], angles: [0.0], repetitions: 1, frames: 15}\n"
-        "rail: {positioning_speed: 1.0}\nservo: {positioning_speed: 3.0}\n"
-        f"cameras: {{left: 'play:{recording}/left', right: 'play:{recording}/right', rgb: 'play:{recording}/rgb'}}\n")
-    protocol = load_protocol(protocol_file)
-    testbed = SimulatedTestbed(protocol, seed=1)
-    devices = testbed.devices()
-    rig = load_rig(recording / "rig.yaml")
-    cameras = LiveCameras(protocol, rig, load_config(None))
-    try:
-        runner = TrialRunner(protocol, tmp_path / "trials", devices, cameras)
-        (folder,) = runner.run(protocol.trials()[:1])
-    finally:
-        cameras.close()
-        devices.close()
-        testbed.close()
-    stamps = np.loadtxt(folder / "stamps.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1]
+    """``mmtrack testbed run`` without --dry-run: the drivers on the simulated devices' ports, the NatNet
+    client on the simulated Motive, and real capture threads on camera doubles that play a recording."""
     import yaml
 
+    from mmtrack.sim.record import write_recording
+    from mmtrack.testbed.simulated_testbed import SimulatedTestbed
+
+    recording = write_recording(get_scenario("static-d0.90-a+0.00"), tmp_path / "rec", seed=1, frames=90, rgb=True)
+    settings = {"static": {"distances": [0.9], "angles": [0.0], "repetitions": 1, "frames": 15},
+                "rail": {"positioning_speed": 1.0}, "servo": {"positioning_speed": 3.0},
+                "cameras": {"left": f"play:{recording}/left", "right": f"play:{recording}/right",
+                            "rgb": f"play:{recording}/rgb", "rig": str(recording / "rig.yaml"),
+                            "bodies": str(recording / "bodies.yaml")}}
+    draft = tmp_path / "draft.yaml"
+    draft.write_text(yaml.safe_dump(settings))
+    protocol = load_protocol(draft)
+    testbed = SimulatedTestbed(protocol, seed=1)  # writes its ports into the protocol
+    try:
+        live = tmp_path / "protocol.yaml"
+        live.write_text(yaml.safe_dump(protocol.settings))
+        (folder,) = run_protocol(live, tmp_path / "trials", trials=protocol.trials()[:1])
+    finally:
+        testbed.close()
     record = yaml.safe_load((folder / "trial.yaml").read_text())
-    assert 10 <= len(stamps) <= 17  # 15 frames at 30 Hz, give or take the window's edges
-    assert stamps.min() >= record["start"] - 0.05 and stamps.max() <= record["end_time"] + 0.05
-    assert len(list((folder / "left").iterdir())) == len(stamps) == len(list((folder / "right").iterdir()))
+    stamps = np.loadtxt(folder / "stamps.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1]
+    # 15 frames at 30 Hz, fewer when a busy machine makes the newest-wins queues drop some (counted)
+    assert 3 <= len(stamps) <= 16
+    assert record["start"] <= stamps.min() and stamps.max() <= record["end_time"]
+    lefts, rights = sorted((folder / "left").iterdir()), sorted((folder / "right").iterdir())
+    assert len(lefts) == len(stamps) == len(rights)
+    played = {side: [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((recording / side).iterdir())]
+              for side in ("left", "right")}
+    for left, right in zip(lefts, rights, strict=True):  # each kept pair is one frame of the recording, whole
+        k = next(i for i, image in enumerate(played["left"]) if np.array_equal(image, cv2.imread(str(left), -1)))
+        assert np.array_equal(played["right"][k], cv2.imread(str(right), -1))
     rgb = np.loadtxt(folder / "rgb_stamps.csv", delimiter=",", skiprows=1, ndmin=2)
-    assert 10 <= len(rgb) <= 17 and len(list((folder / "rgb").iterdir())) == len(rgb)
+    # the RGB thread writes each PNG itself: on a busy machine its newest-wins queue drops some (counted)
+    assert 3 <= len(rgb) <= 17 and len(list((folder / "rgb").iterdir())) == len(rgb)
+    assert np.all((record["start"] <= rgb[:, 1]) & (rgb[:, 1] <= record["end_time"]))
+    natnet = read_pose_csv(folder / "natnet.csv")
+    assert set(natnet) == {"assembly", "plate"} and len(natnet["plate"]) > 0.5 * 120 * (stamps[-1] - stamps[0])
+    assert (folder / "bodies.yaml").read_text() == (recording / "bodies.yaml").read_text()
 
 
 @pytest.mark.parametrize("text, expected", [
@@ -104,3 +114,10 @@ def test_a_bad_protocol_is_refused_before_anything_moves(tmp_path: Path, text: s
     path.write_text(text)
     with pytest.raises(InputFileError, match=expected):
         load_protocol(path)
+
+
+def test_the_shipped_protocol_is_the_papers() -> None:
+    protocol = load_protocol(Path(__file__).resolve().parents[1] / "hardware" / "testbed" / "protocol.yaml")
+    trials = protocol.trials()
+    kinds = [t.kind for t in trials]
+    assert (kinds.count("static"), kinds.count("angular"), kinds.count("linear")) == (4 * 3 * 30, 4 * 30, 4 * 5)

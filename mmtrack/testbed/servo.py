@@ -56,14 +56,22 @@ class AX12Servo:
     SDK's own words when the exchange fails.
     """
 
-    def __init__(self, port: str, servo_id: int = 1, baudrate: int = 1_000_000) -> None:
+    def __init__(self, port: str, servo_id: int = 1, baudrate: int = 1_000_000, reply_margin_ms: float = 0.0) -> None:
+        """``reply_margin_ms`` is added to the SDK's wait for a status packet (its transfer time plus twice a
+        16 ms USB latency timer): for an adapter with a longer timer, or a host too busy to answer at once."""
         from dynamixel_sdk import PacketHandler, PortHandler
+
+        class _PortHandler(PortHandler):
+            def setPacketTimeout(self, packet_length):  # noqa: N802 - the SDK's name
+                super().setPacketTimeout(packet_length)
+                self.packet_timeout += reply_margin_ms
 
         self.port_name = port
         self.servo_id = int(servo_id)
         self.baudrate = int(baudrate)
-        self.port = PortHandler(port)
+        self.port = _PortHandler(port)
         self.packets = PacketHandler(1.0)
+        self.retries = 0
 
     # -- connection -------------------------------------------------------------
     def open(self) -> int:
@@ -100,18 +108,32 @@ class AX12Servo:
         if error:
             raise ServoError(f"{self.port_name}: servo {self.servo_id} {what}: {self.packets.getRxPacketError(error)}")
 
+    #: exchanges tried before a lost or corrupted status packet is an error. The half-duplex TTL bus loses
+    #: the odd packet to noise, and every register we write is idempotent (a goal, a speed, a torque flag),
+    #: so trying again is safe; the count of retries is kept in :attr:`retries`.
+    ATTEMPTS = 3
+
+    def _exchange(self, call, what: str):
+        from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT
+
+        for attempt in range(self.ATTEMPTS):
+            *value, result, error = call()
+            if result not in (COMM_RX_TIMEOUT, COMM_RX_CORRUPT) or attempt == self.ATTEMPTS - 1:
+                break
+            self.retries += 1
+            self.port.clearPort()
+        self._check(result, error, what)
+        return value[0] if value else None
+
     def write(self, register: tuple[int, int], value: int) -> None:
         address, size = register
         write = self.packets.write1ByteTxRx if size == 1 else self.packets.write2ByteTxRx
-        result, error = write(self.port, self.servo_id, address, int(value))
-        self._check(result, error, f"write {address}")
+        self._exchange(lambda: write(self.port, self.servo_id, address, int(value)), f"write {address}")
 
     def read(self, register: tuple[int, int]) -> int:
         address, size = register
         read = self.packets.read1ByteTxRx if size == 1 else self.packets.read2ByteTxRx
-        value, result, error = read(self.port, self.servo_id, address)
-        self._check(result, error, f"read {address}")
-        return int(value)
+        return int(self._exchange(lambda: read(self.port, self.servo_id, address), f"read {address}"))
 
     # -- motion -------------------------------------------------------------------
     def enable(self, on: bool = True) -> None:

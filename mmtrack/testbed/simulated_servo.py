@@ -40,7 +40,7 @@ class SimulatedAX12(PseudoTerminalDevice):
         self.table[36:38] = position.to_bytes(2, "little")
         self.table[30:32] = position.to_bytes(2, "little")
         self._position = float(position)
-        self.corrupt_next_reply = False
+        self.corrupt_replies = 0  # this many replies from now on have a wrong checksum
         self.packets_seen = 0
         self._buffer = bytearray()
         super().__init__()
@@ -90,8 +90,8 @@ class SimulatedAX12(PseudoTerminalDevice):
     def _status(self, error: int, parameters: bytes = b"") -> bytes:
         body = bytes([self.table[3], len(parameters) + 2, error]) + parameters
         reply = b"\xff\xff" + body + bytes([checksum(body)])
-        if self.corrupt_next_reply:
-            self.corrupt_next_reply = False
+        if self.corrupt_replies > 0:
+            self.corrupt_replies -= 1
             reply = reply[:-1] + bytes([reply[-1] ^ 0x5A])
         return reply
 

@@ -45,9 +45,13 @@ MOCAP_ROTATION_NOISE = np.deg2rad(0.05)
 
 
 class SimulatedTestbed:
-    """Devices on ptys, a Motive on loopback, and the physical history they share."""
+    """Devices on ptys, a Motive on loopback, and the physical history they share.
+
+    It writes its ports into the protocol's servo, rail and mocap sections, so a protocol file written
+    from it drives these doubles through the live path too."""
 
     SAMPLE_S = 0.005
+    REPLY_MARGIN_MS = 200.0
 
     def __init__(self, protocol: Protocol, seed: int = 0, homing_rate_mm_min: float = 60000.0) -> None:
         rail = protocol.section("rail")
@@ -73,18 +77,21 @@ class SimulatedTestbed:
             SimulatedRigidBody(2, self.target_body, lambda t: self._mocap(t, lambda s: T_W_B @ T_B_P), markers),
         ], version=(4, 1, 0, 0), seed=seed).start()
         mocap["server"], mocap["command_port"], mocap["multicast"] = "127.0.0.1", self.motive.port, None
+        protocol.section("servo")["port"] = self.servo_device.port
+        protocol.section("rail")["port"] = self.rail_device.port
         self._streaming = threading.Thread(target=self._stream, name="simulated-motive-stream", daemon=True)
+        self._streaming.start()
 
     # --- what the runner talks to ----------------------------------------------------------------
     def devices(self) -> Devices:
-        servo = AX12Servo(self.servo_device.port)
+        # the doubles answer from threads of this process, which the renderer and the recorder keep busy
+        servo = AX12Servo(self.servo_device.port, reply_margin_ms=self.REPLY_MARGIN_MS)
         servo.open()
         servo.enable(True)
         rail = GrblRail(self.rail_device.port, travel=(0.0, self.rail_device.max_travel / 1e3))
         natnet = NatNetClient("127.0.0.1", self.motive.port, local="127.0.0.1")
         natnet.connect()
         natnet.start()
-        self._streaming.start()
 
         def close() -> None:
             natnet.close()
@@ -132,6 +139,9 @@ class SimulatedTestbed:
                 (noise * Rotation.from_matrix(T[:3, :3])).as_quat())
 
     def _stream(self) -> None:
+        """Motive streams from the moment a client connects until the testbed closes."""
+        while not self._stop.is_set() and not self.motive.connected.wait(timeout=0.1):
+            pass
         while not self._stop.is_set():
             try:
                 self.motive.stream(1.0, start_frame=self.motive.frames_sent)

@@ -45,11 +45,11 @@ PAPER_PROTOCOL = {
     "linear": {"speeds_cm": [10, 20, 25, 30], "near": 0.9, "far": 2.2, "repetitions": 5},
     "rail": {"port": "/dev/mmtrack-rail", "travel": [0.0, 1.5], "distance_at_zero": 0.75,
              "positioning_speed": 0.2},
-    "servo": {"port": "/dev/mmtrack-servo", "id": 1, "positioning_speed": 1.0},
+    "servo": {"port": "/dev/mmtrack-servo", "id": 1, "positioning_speed": 1.0, "reply_margin_ms": 0.0},
     "cameras": {"left": "/dev/video0", "right": "/dev/video2", "rgb": "/dev/video4", "rig": "rig.yaml",
                 "bodies": "bodies.yaml", "config": None},
     "mocap": {"server": "127.0.0.1", "command_port": 1510, "multicast": None, "camera_body": "assembly",
-              "target_body": "plate"},
+              "target_body": "plate", "T_M_left": None, "T_body_P": None},
 }
 
 
@@ -497,7 +497,8 @@ def live_devices(protocol: Protocol) -> Devices:
     from mmtrack.testbed.servo import AX12Servo
 
     servo_settings, rail_settings, mocap = (protocol.section(k) for k in ("servo", "rail", "mocap"))
-    servo = AX12Servo(servo_settings["port"], int(servo_settings["id"]))
+    servo = AX12Servo(servo_settings["port"], int(servo_settings["id"]),
+                      reply_margin_ms=float(servo_settings["reply_margin_ms"]))
     servo.open()
     servo.enable(True)
     rail = GrblRail(rail_settings["port"], travel=tuple(float(v) for v in rail_settings["travel"]))
@@ -513,8 +514,8 @@ def live_devices(protocol: Protocol) -> Devices:
 
 
 def run_protocol(path: str | Path, out: str | Path, dry_run: bool = False, seed: int = 0,
-                 progress: Callable[[str], None] | None = None) -> list[Path]:
-    """Every trial of the protocol file, each into its own folder under ``out``."""
+                 progress: Callable[[str], None] | None = None, trials: list[Trial] | None = None) -> list[Path]:
+    """Every trial of the protocol file (or ``trials`` of it), each into its own folder under ``out``."""
     protocol = load_protocol(path)
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
@@ -540,7 +541,7 @@ def run_protocol(path: str | Path, out: str | Path, dry_run: bool = False, seed:
         cameras = LiveCameras(protocol, rig, load_config(base / settings["config"] if settings["config"] else None))
     try:
         runner = TrialRunner(protocol, out, devices, cameras, progress=progress)
-        folders = runner.run()
+        folders = runner.run(trials)
         if not dry_run:
             for folder in folders:
                 (folder / "bodies.yaml").write_bytes(bodies_file.read_bytes())
