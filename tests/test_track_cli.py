@@ -268,12 +268,13 @@ def test_a_full_disk_keeps_every_whole_frame_and_says_so_in_one_line(recording: 
     assert out.stat().st_size <= limit and len(poses["plate"]) == len(poses["wand"]) >= 3
 
 
-@pytest.mark.parametrize("delay_s", [0.3, 0.8, 1.5])
+@pytest.mark.parametrize("delay_s", [0.2, 0.5, 0.8])
 def test_ctrl_c_while_starting_up_is_one_line(recording: Path, tmp_path: Path, delay_s: float) -> None:
     """SIGINT while the command imports GTSAM and OpenCV or loads its inputs: one line, 130.
 
-    Every delay is before tracking starts (the imports alone take over 1.5 s); the first few tens of
-    milliseconds, Python's own start-up before any of our code runs, are not ours to handle."""
+    Every delay is before tracking starts (importing GTSAM, OpenCV and numba's kernels takes over a
+    second); the first few tens of milliseconds, Python's own start-up before any of our code runs, and
+    its finalization after the run, when it restores the default handler, are not ours to handle."""
     import signal
     import time
 

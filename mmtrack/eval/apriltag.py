@@ -14,6 +14,7 @@ the right, y down, z into the tag, so a tag facing the camera has ``R = I``.
 
 from __future__ import annotations
 
+import atexit
 from dataclasses import dataclass
 from functools import cache
 
@@ -31,11 +32,25 @@ APRILTAG_PIXEL_CENTRE = 0.5
 def shared_detector(family: str, threads: int, quad_decimate: float, refine_edges: bool) -> Detector:
     """One library detector per setting for the whole process.
 
-    pupil-apriltags can crash in ``Detector.__del__`` when detectors are created
-    and destroyed many times in one process (seen in our test suite), so they
-    are built once and kept.
+    pupil-apriltags' ``Detector.__del__`` destroys the tag families before the detector that still holds
+    their decode tables, which corrupts the heap now and then (seen in our test suite, and at the exit of
+    a process holding several detectors: "corrupted size vs. prev_size", status 134). So detectors are
+    built once, kept, and never destroyed: at exit they are disarmed, and the process's memory goes back
+    to the system whole.
     """
-    return Detector(families=family, nthreads=threads, quad_decimate=quad_decimate, refine_edges=int(refine_edges))
+    detector = Detector(families=family, nthreads=threads, quad_decimate=quad_decimate,
+                        refine_edges=int(refine_edges))
+    _built.append(detector)
+    return detector
+
+
+_built: list[Detector] = []
+
+
+@atexit.register
+def _disarm_detectors() -> None:
+    for detector in _built:
+        detector.tag_detector_ptr = None  # its __del__ then frees nothing
 
 
 @dataclass(frozen=True)

@@ -221,6 +221,8 @@ class SimulatedMotive:
         for k in range(int(round(seconds * self.rate))):
             frame = start_frame + k
             motive_time = frame / self.rate
+            if self._stop.is_set():
+                return
             if real_time:
                 delay = begin + k / self.rate + self.latency_s - time.monotonic()
                 if delay > 0:

@@ -103,6 +103,9 @@ class SimulatedTestbed:
     def close(self) -> None:
         self._stop.set()
         self.motive.close()
+        # joined, not left as daemons: a thread still computing poses while the interpreter shuts down
+        # corrupts its heap
+        self._streaming.join(timeout=3.0)
         self._sampler.join(timeout=2.0)
         self.servo_device.close()
         self.rail_device.close()

@@ -384,6 +384,8 @@ class LiveCameras:
         self.stereo.close()
         if self.rgb is not None:
             self.rgb.stop()
+        for thread in self._threads:
+            thread.join(timeout=3.0)
 
 
 def _lift_recording(folder: Path) -> None:
