@@ -162,8 +162,7 @@ class NatNetClient:
                 data = socket.socket(socket.AF_INET, socket.SOCK_DGRAM, socket.IPPROTO_UDP)
                 data.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                 data.bind(("", self.data_port))
-                membership = socket.inet_aton(self.multicast) + socket.inet_aton(
-                    self.local if self.local != "0.0.0.0" else "0.0.0.0")
+                membership = socket.inet_aton(self.multicast) + socket.inet_aton(self.local)
                 data.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
                 self._sockets.append(data)
         except OSError as exc:
@@ -218,7 +217,8 @@ class NatNetClient:
             raise NatNetError(f"NatNet {self.address}: cannot send: {exc.strerror}") from None
 
     def _await(self, wanted: int) -> bytes | None:
-        """The payload of the first ``wanted`` message within the timeout; frames meanwhile are handled."""
+        """The payload of the first ``wanted`` message within the timeout; frames before it are skipped (they
+        cannot be parsed before the server's description fixes the protocol version)."""
         deadline = self.clock() + self.timeout_s
         command = self._sockets[0]
         while (left := deadline - self.clock()) > 0:

@@ -23,6 +23,7 @@ cameras in real time): what the commanded testbed would have seen.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import math
 import threading
 import time
@@ -480,8 +481,7 @@ def score_trial(folder: str | Path, config=None) -> TrialScore:
         if name not in mocap:
             raise InputFileError(folder / "natnet.csv", f"has no rigid body {name!r} (it has: {', '.join(mocap)})")
     camera_body, target_track = mocap[record["camera_body"]], mocap[record["target_body"]]
-    target_track = type(target_track)(target.name, target_track.t, target_track.position, target_track.quaternion,
-                                      target_track.valid)
+    target_track = dataclasses.replace(target_track, body=target.name)  # Motive's name may not be the file's
     T_L_M, T_P_B = invert(transforms["T_M_left"]), invert(transforms["T_body_P"])
     # both clocks are this machine's monotonic one: only a dynamic trial can show what offset is left
     offset = 0.0 if record["kind"] == "static" else clock_offset_from(smoothed, camera_body, target_track, T_L_M,
