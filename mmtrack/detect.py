@@ -126,6 +126,8 @@ def to_grey(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
     else:
         if image.shape[2] == 4:
             image = image[:, :, :3]
+        if image.dtype not in (np.uint8, np.uint16, np.float32):
+            image = image.astype(np.float32)  # the depths cvtColor takes
         grey = cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
         if config.reject_green:
             # in uint8 throughout (float planes cost 7x): the limit ratio*max(b, r) + 8 saturates at 255, which

@@ -67,7 +67,7 @@ class Tracker:
         (``smoother.smoothed``, ``smoother.estimate: smoothed`` or :meth:`keep_smoothed`).
 
         Raises :class:`~mmtrack.errors.FrameError` (a ``ValueError``) for an
-        image that is not a uint8/uint16 grey, BGR or BGRA array, an
+        image that is not a numeric grey, BGR or BGRA array (or has NaN pixels), an
         image whose size is not the rig's — its calibration does not hold for
         it, and the poses would be wrong — or a time that is not finite. Time
         that does not advance restarts every track.
@@ -79,11 +79,11 @@ class Tracker:
         """Refuse images the rig cannot have taken (see :meth:`process`)."""
         width, height = self.rig.image_size
         for side, image in (("left", left_image), ("right", right_image)):
-            # what cameras and cv2.imread give; the noise model counts grey levels, so floats are not guessed at
-            if not isinstance(image, np.ndarray) or image.dtype not in (np.uint8, np.uint16):
+            if not isinstance(image, np.ndarray) or image.dtype.kind not in "uif":
                 kind = f"a {image.dtype} array" if isinstance(image, np.ndarray) else type(image).__name__
-                raise FrameError(f"{side} image must be a uint8 or uint16 numpy array (as cv2.imread gives), "
-                                 f"got {kind}")
+                raise FrameError(f"{side} image must be a numeric numpy array (as cv2.imread gives), got {kind}")
+            if image.dtype.kind == "f" and not np.isfinite(image).all():
+                raise FrameError(f"{side} image has NaN or infinite pixels")
             if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
                 raise FrameError(f"{side} image must be grey (H, W) or BGR/BGRA (H, W, 3|4), got shape {image.shape}")
             shape = np.shape(image)

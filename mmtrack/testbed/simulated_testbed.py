@@ -31,13 +31,11 @@ from mmtrack.sim.testbed import (
     invert,
     plate_body,
 )
-from mmtrack.testbed.natnet import NatNetClient
-from mmtrack.testbed.rail import GrblRail
-from mmtrack.testbed.servo import CENTRE_UNITS, RADIANS_PER_UNIT, AX12Servo
+from mmtrack.testbed.servo import CENTRE_UNITS, RADIANS_PER_UNIT
 from mmtrack.testbed.simulated_natnet import SimulatedMotive, SimulatedRigidBody
 from mmtrack.testbed.simulated_rail import SimulatedGrbl
 from mmtrack.testbed.simulated_servo import SimulatedAX12
-from mmtrack.testbed.trials import Devices, Protocol
+from mmtrack.testbed.trials import Devices, Protocol, live_devices
 
 #: OptiTrack's noise on a rigid body, as the simulator's own mocap stream has it
 MOCAP_POSITION_NOISE = 0.0002
@@ -78,27 +76,17 @@ class SimulatedTestbed:
         ], version=(4, 1, 0, 0), seed=seed).start()
         mocap["server"], mocap["command_port"], mocap["multicast"] = "127.0.0.1", self.motive.port, None
         protocol.section("servo")["port"] = self.servo_device.port
+        # the doubles answer from threads of this process, which the renderer and the recorder keep busy
+        protocol.section("servo")["reply_margin_ms"] = self.REPLY_MARGIN_MS
         protocol.section("rail")["port"] = self.rail_device.port
+        self.protocol = protocol
         self._streaming = threading.Thread(target=self._stream, name="simulated-motive-stream", daemon=True)
         self._streaming.start()
 
     # --- what the runner talks to ----------------------------------------------------------------
     def devices(self) -> Devices:
-        # the doubles answer from threads of this process, which the renderer and the recorder keep busy
-        servo = AX12Servo(self.servo_device.port, reply_margin_ms=self.REPLY_MARGIN_MS)
-        servo.open()
-        servo.enable(True)
-        rail = GrblRail(self.rail_device.port, travel=(0.0, self.rail_device.max_travel / 1e3))
-        natnet = NatNetClient("127.0.0.1", self.motive.port, local="127.0.0.1")
-        natnet.connect()
-        natnet.start()
-
-        def close() -> None:
-            natnet.close()
-            servo.close()
-            rail.close()
-
-        return Devices(servo, rail, natnet, close)
+        """The real drivers and NatNet client, on the doubles' ports (written into the protocol)."""
+        return live_devices(self.protocol)
 
     def close(self) -> None:
         self._stop.set()

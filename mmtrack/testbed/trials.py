@@ -190,7 +190,11 @@ class Devices:
     servo: object  # AX12Servo
     rail: object  # LinearRail
     natnet: object  # NatNetClient, started
-    close: Callable[[], None] = lambda: None
+
+    def close(self) -> None:
+        self.natnet.close()
+        self.servo.close()
+        self.rail.close()
 
 
 # ------------------------------------------------------------------------------
@@ -326,6 +330,7 @@ class LiveCameras:
             self.rgb.start()
         self._writer = None
         self._rgb_folder: Path | None = None
+        self._rgb_stamps = None
         self._window_start = math.inf
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -348,34 +353,39 @@ class LiveCameras:
 
         from mmtrack.io.recording import PNG_FAST
 
-        count = 0
+        count, counted_for = 0, None
         for t, image in self.rgb:
             if self._stop.is_set():
                 return
-            with self._lock:
+            with self._lock:  # held while writing: the window may not close under a half-written frame
                 folder = self._rgb_folder
-            if folder is None or t < self._window_start:
-                continue
-            cv2.imwrite(str(folder / "rgb" / f"{count:06d}.png"), image, PNG_FAST)
-            with (folder / "rgb_stamps.csv").open("a", encoding="utf-8") as stamps:
-                stamps.write(f"{count},{t!r}\n")
-            count += 1
+                if folder is None or t < self._window_start:
+                    continue
+                if folder != counted_for:  # a new trial: its frames count from 0
+                    count, counted_for = 0, folder
+                cv2.imwrite(str(folder / "rgb" / f"{count:06d}.png"), image, PNG_FAST)
+                self._rgb_stamps.write(f"{count},{t!r}\n")
+                self._rgb_stamps.flush()
+                count += 1
 
     def begin(self, folder: Path, start: float) -> None:
         from mmtrack.io.recording import RecordingWriter
 
         (folder / "rgb").mkdir()
-        (folder / "rgb_stamps.csv").write_text("frame,t\n")
+        stamps = (folder / "rgb_stamps.csv").open("w", encoding="utf-8")
+        stamps.write("frame,t\n")
         with self._lock:
             self._writer = RecordingWriter(folder / "frames", self.rig)
-            self._rgb_folder = folder
+            self._rgb_folder, self._rgb_stamps = folder, stamps
             self._window_start = start
 
     def stop(self, folder: Path, end: float) -> None:
         """The window closes: frames from now on are not the trial's."""
         with self._lock:
             writer, self._writer, self._rgb_folder = self._writer, None, None
+            stamps, self._rgb_stamps = self._rgb_stamps, None
         writer.close()
+        stamps.close()
 
     def finish(self, folder: Path, trial: Trial, start: float, end: float) -> None:
         _lift_recording(folder)
@@ -493,7 +503,7 @@ def score_trial(folder: str | Path, config=None) -> TrialScore:
 
 
 def live_devices(protocol: Protocol) -> Devices:
-    """The real servo, rail and Motive the protocol names."""
+    """The servo, rail and Motive the protocol names (the simulated testbed writes its doubles' there)."""
     from mmtrack.testbed.natnet import NatNetClient
     from mmtrack.testbed.rail import GrblRail
     from mmtrack.testbed.servo import AX12Servo
@@ -506,13 +516,7 @@ def live_devices(protocol: Protocol) -> Devices:
     rail = GrblRail(rail_settings["port"], travel=tuple(float(v) for v in rail_settings["travel"]))
     natnet = NatNetClient(mocap["server"], int(mocap["command_port"]), mocap["multicast"])
     natnet.start()
-
-    def close() -> None:
-        natnet.close()
-        servo.close()
-        rail.close()
-
-    return Devices(servo, rail, natnet, close)
+    return Devices(servo, rail, natnet)
 
 
 def run_protocol(path: str | Path, out: str | Path, dry_run: bool = False, seed: int = 0,
