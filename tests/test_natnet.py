@@ -65,13 +65,30 @@ def test_rigid_bodies_are_recorded_and_bad_packets_dropped_and_counted(tmp_path:
         np.testing.assert_allclose(track.position[~lost], [p for p, _ in truth], atol=1e-6)  # float32 on the wire
         np.testing.assert_allclose(np.abs(np.sum(track.quaternion[~lost] * [q for _, q in truth], axis=1)), 1.0,
                                    atol=1e-6)
-    rows = out.read_text().splitlines()
-    header = rows[0].split(",")
-    first = dict(zip(header, rows[1].split(","), strict=True))
-    latency, received = float(first["latency_s"]), float(first["received"])
-    assert latency == pytest.approx(0.004, abs=1e-6)  # Motive's own transmit minus mid-exposure
-    assert float(first["t"]) == pytest.approx(received - latency, abs=1e-9)
-    assert float(first["mean_error_m"]) == pytest.approx(0.0002, rel=1e-5)
+    rows = np.genfromtxt(out, delimiter=",", names=True, dtype=None, encoding="utf-8")
+    np.testing.assert_allclose(rows["latency_s"], 0.004, atol=1e-6)  # Motive's own transmit minus mid-exposure
+    np.testing.assert_allclose(rows["mean_error_m"][rows["valid"] == 1], 0.0002, rtol=1e-5)
+    # on our clock: never later than arrival minus latency, and Motive's own spacing kept (the offset only
+    # falls, as less delayed packets come), never a packet's own delay
+    per_frame = rows["received"] - rows["latency_s"]
+    assert np.all(rows["t"] <= per_frame + 1e-9)
+    offset = rows["t"] - rows["motive_time"]
+    assert np.all(np.diff(offset) <= 1e-6) and per_frame.max() - rows["t"].max() < 0.05  # ticks: 0.1 us
+
+
+def test_the_clock_map_takes_the_least_delayed_recent_packet() -> None:
+    from mmtrack.testbed.natnet import ClockMap
+
+    rng = np.random.default_rng(0)
+    clock = ClockMap(window_s=2.0)
+    true_offset = 1234.5
+    offsets = []
+    for k in range(1200):  # 10 s at 120 Hz, each packet 0.1-20 ms late, a few 50 ms late
+        transmit = k / 120
+        delay = 1e-4 + rng.exponential(0.003) + (0.05 if k % 97 == 0 else 0.0)
+        offsets.append(clock.offset(true_offset + transmit + delay, true_offset + delay))
+    offsets = np.array(offsets[240:]) - true_offset  # once a whole window has been seen
+    assert np.all(offsets >= 1e-4) and np.all(offsets < 1e-4 + 0.001)  # the floor, not a packet's delay
 
 
 def test_no_server_is_one_line(tmp_path: Path) -> None:

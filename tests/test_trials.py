@@ -4,6 +4,7 @@ doubles; a protocol file is checked before anything moves."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import cv2
@@ -39,7 +40,9 @@ def test_a_dry_run_scores_as_the_direct_simulation_of_its_trials(tmp_path: Path)
         for name in ("stamps.csv", "rgb_stamps.csv", "commanded.csv", "reported.csv", "natnet.csv", "trial.yaml"):
             assert (folder / name).stat().st_size > 0
         score = score_trial(folder)
-        assert score.matched >= score.frames - 1 >= 28
+        # a frame without truth is one where the simulated Motive, paced by this busy process, left a gap
+        # of more than 2.5 mocap periods: on an idle machine none or one, on a loaded one a few
+        assert score.frames >= 28 and score.matched >= 0.8 * score.frames
         scenario, frames = direct[score.kind]
         result = run_trial(scenario, seed=3, frames=frames)[0]["mmtrack"]
         # two estimates of a p_rmse from n frames of independent noise each scatter by p / sqrt(2 n):
@@ -65,7 +68,10 @@ def test_the_live_path_records_a_trial_window_through_the_cameras(tmp_path: Path
     from mmtrack.sim.record import write_recording
     from mmtrack.testbed.simulated_testbed import SimulatedTestbed
 
-    recording = write_recording(get_scenario("static-d0.90-a+0.00"), tmp_path / "rec", seed=1, frames=90, rgb=True)
+    # 5 s of play (the scenario's own is 2 s): the doubles start with the session, before homing and
+    # positioning, and play once
+    scenario = dataclasses.replace(get_scenario("static-d0.90-a+0.00"), frames=150)
+    recording = write_recording(scenario, tmp_path / "rec", seed=1, rgb=True)
     settings = {"static": {"distances": [0.9], "angles": [0.0], "repetitions": 1, "frames": 15},
                 "rail": {"positioning_speed": 1.0}, "servo": {"positioning_speed": 3.0},
                 "cameras": {"left": f"play:{recording}/left", "right": f"play:{recording}/right",

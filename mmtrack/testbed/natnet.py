@@ -12,9 +12,10 @@ and a trial must record through a bad packet. Every packet that is cut short or 
 dropped and counted; nothing else stops the recording.
 
 Each rigid body of each frame becomes a :class:`RigidBodySample`. Its ``t`` is mid-exposure on this
-machine's monotonic clock (the clock of the cameras' stamps): the arrival time minus the latency Motive
-reports (transmit minus mid-exposure, on its own high-resolution clock). Network delay is not in that
-latency; on a LAN it is well under a millisecond, and ``mmtrack eval --offset auto`` finds what is left.
+machine's monotonic clock (the clock of the cameras' stamps): Motive's own mid-exposure stamp, mapped
+onto our clock by :class:`ClockMap` (the least delayed recent packet, its transmit stamp against its
+arrival), so a packet held up on the way does not move its frame in time. The bare one-way delay stays
+in; on a LAN it is well under a millisecond, and ``mmtrack eval --offset auto`` finds what is left.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ import socket
 import struct
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,6 +119,29 @@ def _parse_server_info(payload: bytes) -> ServerDescription:
                              tuple(info.nat_net_protocol_version.components), frequency)
 
 
+class ClockMap:
+    """Motive's clock onto this machine's: ``ours = motive + offset``, with the offset the smallest
+    ``arrival - transmit`` of the last ``window_s`` seconds.
+
+    A packet can only be delayed (a busy network, a busy receiving thread), never early, so the least
+    delayed of the recent ones is the closest to the true clock offset plus the bare one-way delay; a
+    window of seconds follows the clocks' drift (parts per million). Each frame's own arrival time would
+    carry its own delay into the ground truth's stamps instead.
+    """
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        self.window_s = window_s
+        self._candidates: deque[tuple[float, float]] = deque()  # (arrival, delay), delays increasing
+
+    def offset(self, arrival: float, delay: float) -> float:
+        while self._candidates and self._candidates[-1][1] >= delay:
+            self._candidates.pop()
+        self._candidates.append((arrival, delay))
+        while self._candidates[0][0] < arrival - self.window_s:
+            self._candidates.popleft()
+        return self._candidates[0][1]
+
+
 class NatNetClient:
     """Receives rigid bodies from a Motive (NatNet) server; ``on_frame`` is called for every frame that parses.
 
@@ -139,6 +164,7 @@ class NatNetClient:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._listeners: list[Callable[[list[RigidBodySample]], None]] = []
+        self._clock = ClockMap()
 
     @property
     def address(self) -> str:
@@ -298,7 +324,12 @@ class NatNetClient:
             ticks = suffix.stamp_transmit - suffix.stamp_camera_mid_exposure
             if 0 <= ticks < frequency:  # under a second; else the stamps are not what they claim
                 latency = ticks / frequency
-        mid_exposure = received - (latency or 0.0)
+        if frequency and suffix.stamp_camera_mid_exposure is not None:
+            exposure = suffix.stamp_camera_mid_exposure / frequency  # Motive's clock, seconds
+        else:
+            exposure = float(suffix.timestamp)
+        transmit = exposure + (latency or 0.0)
+        mid_exposure = exposure + self._clock.offset(received, received - transmit)
         samples = []
         for body in frame.rigid_bodies:
             position = tuple(float(v) for v in body.pos)

@@ -173,7 +173,8 @@ class SimulatedMotive:
         self.sent: deque[tuple[int, float]] = deque(maxlen=100_000)  # (frame, Motive time) of frames sent whole
         self.frames_sent = 0
         self.latency_s = 0.004  # exposure to transmit, as its stamps say; each frame is sent that late
-        self.stream_start = time.monotonic()  # the monotonic time of Motive time 0
+        self.stream_start = time.monotonic()  # the monotonic time of Motive time 0 (fixed when streaming starts)
+        self._epoch: float | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._answer, name="simulated-motive", daemon=True)
 
@@ -216,15 +217,17 @@ class SimulatedMotive:
         """Send ``seconds`` of frames to the connected client (at ``rate``, paced when ``real_time``)."""
         if not self.connected.wait(timeout=5.0) or self.client is None:
             raise RuntimeError("no client connected")
-        begin = time.monotonic()
-        self.stream_start = begin - start_frame / self.rate
+        if self._epoch is None:
+            # Motive's clock: fixed once, so a stream called in pieces, or sent late, keeps one time base
+            self._epoch = time.monotonic() - start_frame / self.rate
+            self.stream_start = self._epoch
         for k in range(int(round(seconds * self.rate))):
             frame = start_frame + k
             motive_time = frame / self.rate
             if self._stop.is_set():
                 return
             if real_time:
-                delay = begin + k / self.rate + self.latency_s - time.monotonic()
+                delay = self._epoch + motive_time + self.latency_s - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
             self.frames_sent = frame + 1

@@ -101,18 +101,26 @@ class SimulatedTestbed:
     # --- the physical world ------------------------------------------------------------------------
     def _sample(self) -> None:
         while not self._stop.is_set():
+            self._take_sample()
+            time.sleep(self.SAMPLE_S)
+
+    def _take_sample(self) -> None:
+        with self._lock:  # held throughout: samples go in in time order, stamped when the devices were read
             with self.rail_device._lock:
                 self.rail_device._tick()
                 carriage = self.rail_device.position / 1e3
             with self.servo_device._lock:
                 self.servo_device._tick()
                 angle = (self.servo_device._position - CENTRE_UNITS) * RADIANS_PER_UNIT
-            with self._lock:
-                self.history.append((time.monotonic(), carriage, angle))
-            time.sleep(self.SAMPLE_S)
+            self.history.append((time.monotonic(), carriage, angle))
 
     def state_at(self, t: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:
-        """(distance m, yaw rad) at monotonic times ``t``, interpolated in the physical history."""
+        """(distance m, yaw rad) at monotonic times ``t``, interpolated in the physical history.
+
+        A time past the last sample (the sampler thread not scheduled yet on a busy machine) takes a
+        sample first, rather than holding the last one."""
+        if np.max(t) > self.history[-1][0]:
+            self._take_sample()
         with self._lock:
             history = np.array(self.history)
         times = np.atleast_1d(np.asarray(t, dtype=np.float64))

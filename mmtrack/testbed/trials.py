@@ -234,8 +234,7 @@ class TrialRunner:
                     start = time.monotonic()
                     self.cameras.begin(folder, start)
                     self._move(trial, log)
-                    end = time.monotonic()
-                    self.cameras.stop(folder, end)
+                    end = self.cameras.stop(folder)
                     time.sleep(self.MOCAP_MARGIN_S)
                 finally:
                     self.devices.natnet.remove_listener(recorder.write)
@@ -379,13 +378,17 @@ class LiveCameras:
             self._rgb_folder, self._rgb_stamps = folder, stamps
             self._window_start = start
 
-    def stop(self, folder: Path, end: float) -> None:
-        """The window closes: frames from now on are not the trial's."""
+    def stop(self, folder: Path) -> float:
+        """The window closes: frames from now on are not the trial's. Returns when it closed, taken under the
+        lock the writers hold, so every frame written has a stamp before it (a stamp is never later than
+        its frame's arrival)."""
         with self._lock:
+            end = time.monotonic()
             writer, self._writer, self._rgb_folder = self._writer, None, None
             stamps, self._rgb_stamps = self._rgb_stamps, None
         writer.close()
         stamps.close()
+        return end
 
     def finish(self, folder: Path, trial: Trial, start: float, end: float) -> None:
         _lift_recording(folder)
@@ -416,8 +419,8 @@ class RenderedCameras:
     def begin(self, folder: Path, start: float) -> None:
         pass
 
-    def stop(self, folder: Path, end: float) -> None:
-        pass
+    def stop(self, folder: Path) -> float:
+        return time.monotonic()
 
     def finish(self, folder: Path, trial: Trial, start: float, end: float) -> None:
         from mmtrack.sim.record import write_stamped_recording
