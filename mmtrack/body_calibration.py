@@ -28,6 +28,10 @@ markers. Its covariance is projected onto the shape, with the six
 rigid-motion directions removed, which is what "in the file's frame" can
 mean. Levenberg–Marquardt is run twice: with the markers held at the file's
 values (the reprojection RMS *before*) and with them free (*after*).
+A flat body far away has two minima of its pose in each frame, and the
+frames' fits land in either: the adjustment is run along each continuous
+path through the minima (:func:`pose_chains`) and the one with the smallest
+chi-square kept.
 
 **Check** (``mmtrack bodies check``): the body refined from the recording,
 fitted to the file's frame by the markers that agree with the file (the worst
@@ -43,6 +47,7 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
+import cv2
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
@@ -55,7 +60,7 @@ from mmtrack.io.sources import StereoFrame
 from mmtrack.marker_tracks import MarkerTracker
 from mmtrack.observation import BodyObservation
 from mmtrack.pipeline import FramePipeline
-from mmtrack.pose import kabsch
+from mmtrack.pose import PoseFit, fit_pose_candidates, kabsch
 from mmtrack.rig import StereoRig
 from mmtrack.smoother import contract_to_gtsam
 
@@ -282,24 +287,67 @@ def rigid_motion_basis(points: np.ndarray) -> np.ndarray:
     return basis
 
 
+def pose_chains(rig: StereoRig, observations: Sequence[tuple[float, BodyObservation]]) -> list[list[PoseFit]]:
+    """Each frame's pose along every continuous path through the frames' pose minima, the fitted one first.
+
+    A flat body far away has two minima of its pose in every frame (its normal
+    reflected about the line of sight), and which one a frame's fit lands in is
+    close to a coin toss: a take whose frames mix them pulls the markers towards
+    a shape that fits neither (0.3-0.4 mm at 3.5 m, against 0.07 mm from the
+    right minimum in every frame). The body moves little between frames of a
+    take and the minima lie tenths of a radian apart, so each path follows the
+    minimum nearest in rotation to its previous frame's: one path per minimum of
+    the first frame. A body that is not flat has one minimum and one path.
+    """
+    candidates = [fit_pose_candidates(rig, o.centres(rig), o.fit.R, o.fit.t) for _, o in observations]
+    chains = []
+    for start in candidates[0]:
+        chain = [start]
+        for options in candidates[1:]:
+            chain.append(min(options, key=lambda f: float(np.linalg.norm(cv2.Rodrigues(f.R @ chain[-1].R.T)[0]))))
+        chains.append(chain)
+    return chains
+
+
 def refine_body(observations: Sequence[tuple[float, BodyObservation]], rig: StereoRig, body: BodyModel,
                 config: TrackerConfig) -> Refinement:
-    """Batch adjustment of the body's markers over the frames that show it (see the module's notes)."""
+    """Batch adjustment of the body's markers over the frames that show it (see the module's notes).
+
+    Run from every path through the frames' pose minima (:func:`pose_chains`);
+    the adjustment with the smallest chi-square is the refinement.
+    """
     if len(observations) < MIN_FRAMES:
         raise MmtrackError(f"body '{body.name}' was found in {len(observations)} frames; at least {MIN_FRAMES} are "
                            "needed (is it in view, and the file within a centimetre of the truth?)")
+    seen = np.zeros(len(body), dtype=int)
+    for _, observation in observations:
+        seen[observation.marker_index] += 1
+    if np.any(seen == 0):
+        missing = ", ".join(str(i) for i in np.flatnonzero(seen == 0))
+        raise MmtrackError(f"body '{body.name}': marker(s) {missing} never measured; a refinement needs every marker")
+    results, failure = [], None
+    for chain in pose_chains(rig, observations):
+        try:
+            results.append(_adjust([(t, replace(o, fit=fit)) for (t, o), fit in zip(observations, chain, strict=True)],
+                                   rig, body, config, seen))
+        except MmtrackError as error:  # a path through wrong minima may leave the system indeterminate
+            failure = error
+    if not results:
+        assert failure is not None
+        raise failure
+    return min(results, key=lambda r: r.chi2_per_dof)
+
+
+def _adjust(observations: Sequence[tuple[float, BodyObservation]], rig: StereoRig, body: BodyModel,
+            config: TrackerConfig, seen: np.ndarray) -> Refinement:
+    """The batch adjustment from the observations' fitted poses."""
     factors = MeasurementFactors(rig, config.smoother)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-    seen = np.zeros(len(body), dtype=int)
     for k, (_, observation) in enumerate(observations):
         T_left_body = np.eye(4)
         T_left_body[:3, :3], T_left_body[:3, 3] = observation.fit.R, observation.fit.t
         values.insert(X(k), contract_to_gtsam(T_left_body, observation.fit.covariance)[0])
         factors.add(graph, observation, X(k), L)
-        seen[observation.marker_index] += 1
-    if np.any(seen == 0):
-        missing = ", ".join(str(i) for i in np.flatnonzero(seen == 0))
-        raise MmtrackError(f"body '{body.name}': marker(s) {missing} never measured; a refinement needs every marker")
     measured = graph.size()
     for i, marker in enumerate(body.markers):
         values.insert(L(i), gtsam.Point3(marker))

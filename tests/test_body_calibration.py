@@ -77,6 +77,47 @@ def test_refine_recovers_markers_perturbed_by_3_mm(seed: int) -> None:
     assert np.all(_aligned_error(perturbed.markers + result.correction, truth.markers) <= 0.0003)
 
 
+@pytest.mark.parametrize("seed", [22, 61])
+def test_refine_follows_one_minimum_of_a_far_flat_body_through_the_take(seed: int) -> None:
+    """Generated scenes with a flat body of 4 discs imaged under 4 px wide (the first two such smooth-motion
+    scenes of the generator): each frame's fit lands in either minimum of the pose, and a refinement through a
+    mix of them pulls the shape off by several times its sigma (0.4-0.55 mm against 0.12 on seed 22)."""
+    import cv2
+
+    from mmtrack.body_calibration import pose_chains
+    from mmtrack.sim.generalization import generate_scene
+
+    scene = generate_scene(seed, frames=300)
+    rendered = list(render_frames(scene, scene.rig, seed=seed + 1_000_003))
+    truth = scene.bodies[0]
+    rng = np.random.default_rng(seed + 7)
+    offsets = rng.normal(size=truth.markers.shape)
+    file = replace(truth, markers=truth.markers + 0.003 * offsets / np.linalg.norm(offsets, axis=1)[:, None])
+    config = TrackerConfig()
+    observations = observe_body([StereoFrame(f.index, f.t, f.left, f.right) for f in rendered], scene.rig, file,
+                                config)
+    poses = {round(f.t, 9): f.truth[truth.name][:3, :3] for f in rendered}
+
+    def angle(R: np.ndarray, t: float) -> float:
+        return float(np.linalg.norm(cv2.Rodrigues(R @ poses[round(t, 9)].T)[0]))
+
+    chains = pose_chains(scene.rig, observations)
+    # a frame is in the wrong minimum when the other one lies nearer the truth (at this range the rotation's own
+    # noise is tenths of a radian, so a fixed angle would not tell a flip from noise)
+    nearest = [min(angle(chain[k].R, t) for chain in chains) for k, (t, _) in enumerate(observations)]
+    mixed = np.mean([angle(o.fit.R, t) > a for (t, o), a in zip(observations, nearest, strict=True)])
+    right = min(np.mean([angle(f.R, t) > a for f, (t, _), a in zip(chain, observations, nearest, strict=True)])
+                for chain in chains)
+    result = refine_body(observations, scene.rig, file, config)
+    error = _aligned_error(result.body.markers, truth.markers)
+    sigma = np.linalg.norm(result.body.marker_sigma, axis=1)
+    print(f"per-frame fits in the other minimum: {mixed:.2f}; best path {right:.2f}; error "
+          f"{np.round(1e3 * error, 3)} mm, sigma {np.round(1e3 * sigma, 3)} mm")
+    assert len(chains) == 2 and mixed > 0.02  # the take does mix the minima
+    assert right <= 0.02
+    assert np.all(error <= 3.0 * sigma) and np.all(error <= 0.0003)
+
+
 @pytest.mark.parametrize("seed", [21, 22, 23])
 def test_define_from_a_still_take_is_within_twice_the_triangulation_bound(seed: int) -> None:
     """The mean of N triangulations: error within 2x sqrt(trace(C)/N), C each point's first-order covariance from
