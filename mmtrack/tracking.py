@@ -36,7 +36,7 @@ from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
 from mmtrack.estimate import PoseEstimate
 from mmtrack.factors import MeasurementFactors
-from mmtrack.identify import Identification
+from mmtrack.identify import POSE_CONFLICT_RADIANS, Identification
 from mmtrack.observation import BodyObservation
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
 from mmtrack.pose import residuals_and_jacobian
@@ -152,7 +152,7 @@ class TrackManager:
         assert followed is not None
         if followed.passed and followed.observation is not None:
             # identification of a followed body is its periodic check
-            if found is not None and _disagree(found, followed.observation):
+            if found is not None and _disagree(found, followed.observation, window.predict(t)[0]):
                 self._count("restart after check", name)
                 lost = self._drop(name)
                 return self._start(body, found, t), found, lost
@@ -254,8 +254,12 @@ class TrackManager:
         return sorted(out, key=lambda e: (e.t, e.body))
 
 
-def _disagree(found: BodyObservation, followed: BodyObservation) -> bool:
-    """Whether identification makes some detection of the followed body another marker (or none of its markers)."""
+def _disagree(found: BodyObservation, followed: BodyObservation, followed_R: np.ndarray) -> bool:
+    """Whether identification makes some detection of the followed body another marker (or none of its markers),
+    or puts the body in the other minimum of a flat body's pose (the same detections, a flip apart)."""
+    assert found.fit is not None
+    if float(np.linalg.norm(cv2.Rodrigues(found.fit.R @ followed_R.T)[0])) > POSE_CONFLICT_RADIANS:
+        return True
     for side in ("left", "right"):
         ours = {int(j): int(m) for m, j in zip(followed.marker_index, getattr(followed, f"blob_{side}"), strict=True)
                 if j >= 0}

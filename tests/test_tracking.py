@@ -93,3 +93,22 @@ def test_a_body_with_fewer_markers_than_identification_needs_is_refused() -> Non
         TrackerConfig().identification, min_markers=5))
     with pytest.raises(MmtrackError, match="'plate4' has 4 markers but identification.min_markers is 5"):
         Tracker(paper_rig(), scenario.bodies, config)
+
+
+def test_a_check_that_finds_the_other_minimum_of_a_flat_body_disagrees() -> None:
+    """A flat body far away has a second minimum of its pose, a flip away, that claims the same detections: a
+    track followed in it is wrong although every detection is the right marker, and the periodic check must say
+    so (it compared only which detection is which marker)."""
+    import cv2
+
+    from mmtrack.tracking import _disagree
+
+    scenario = wander_scenario(1, duration=0.2)
+    frame = next(iter(render_frames(scenario, RIG, seed=1)))
+    tracker = Tracker(RIG, scenario.bodies, TrackerConfig())
+    tracker.process(frame.left, frame.right, frame.t)
+    (found,) = tracker.last_measurement.identification.accepted
+    flipped = cv2.Rodrigues(np.array([0.0, 0.5, 0.0]))[0] @ found.fit.R
+    assert not _disagree(found, found, found.fit.R)
+    assert not _disagree(found, found, cv2.Rodrigues(np.array([0.0, 0.05, 0.0]))[0] @ found.fit.R)  # noise
+    assert _disagree(found, found, flipped)
