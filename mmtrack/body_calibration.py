@@ -30,7 +30,7 @@ mean. Levenberg–Marquardt is run twice: with the markers held at the file's
 values (the reprojection RMS *before*) and with them free (*after*).
 A flat body far away has two minima of its pose in each frame, and the
 frames' fits land in either: the adjustment is run along each continuous
-path through the minima (:func:`pose_chains`) and the one with the smallest
+path through the minima (:func:`pose_paths`) and the one with the smallest
 chi-square kept.
 
 **Check** (``mmtrack bodies check``): the body refined from the recording,
@@ -287,34 +287,75 @@ def rigid_motion_basis(points: np.ndarray) -> np.ndarray:
     return basis
 
 
-def pose_chains(rig: StereoRig, observations: Sequence[tuple[float, BodyObservation]]) -> list[list[PoseFit]]:
-    """Each frame's pose along every continuous path through the frames' pose minima, the fitted one first.
+#: consecutive frames whose pose minima all lie further apart than this (radians), and than JUMP_SIGMAS of the
+#: rotation's noise, are a jump, not motion
+JUMP_RADIANS = 0.1
+JUMP_SIGMAS = 5.0
+
+
+@dataclass(frozen=True)
+class PosePaths:
+    """Each frame's pose minima, and the stretches of frames the body moved through continuously.
+
+    Attributes:
+        candidates: per frame, its minima (the best first: :func:`mmtrack.pose.fit_pose_candidates`).
+        segments: (first, end) frame ranges between jumps.
+    """
+
+    candidates: list[list[PoseFit]]
+    segments: list[tuple[int, int]]
+
+    def path(self, starts: Sequence[int]) -> list[PoseFit]:
+        """A pose per frame: in each segment, from minimum ``starts[s]`` of its first frame, the nearest
+        minimum in rotation to the previous frame's."""
+        out: list[PoseFit] = []
+        for (first, end), start in zip(self.segments, starts, strict=True):
+            out.append(self.candidates[first][min(start, len(self.candidates[first]) - 1)])
+            for options in self.candidates[first + 1:end]:
+                out.append(min(options, key=lambda f: _rotation_between(f, out[-1])))
+        return out
+
+
+def _rotation_variance(fit: PoseFit) -> float:
+    """The fit's rotation variance (trace, rad^2), scaled up by its reduced chi-square where that exceeds 1."""
+    return float(np.trace(fit.covariance[3:, 3:])) * max(1.0, fit.chi2 / max(fit.dof, 1))
+
+
+def _rotation_between(a: PoseFit, b: PoseFit) -> float:
+    return float(np.linalg.norm(cv2.Rodrigues(a.R @ b.R.T)[0]))
+
+
+def pose_paths(rig: StereoRig, observations: Sequence[tuple[float, BodyObservation]]) -> PosePaths:
+    """The frames' pose minima and the take's continuous stretches (see :class:`PosePaths`).
 
     A flat body far away has two minima of its pose in every frame (its normal
     reflected about the line of sight), and which one a frame's fit lands in is
     close to a coin toss: a take whose frames mix them pulls the markers towards
-    a shape that fits neither (0.3-0.4 mm at 3.5 m, against 0.07 mm from the
-    right minimum in every frame). The body moves little between frames of a
-    take and the minima lie tenths of a radian apart, so each path follows the
-    minimum nearest in rotation to its previous frame's: one path per minimum of
-    the first frame. A body that is not flat has one minimum and one path.
+    a shape that fits neither (0.4-0.55 mm at 3.5 m, against 0.06-0.09 mm from
+    the right minimum in every frame). Between jumps the body moves little from
+    frame to frame and the minima lie tenths of a radian apart, so a path that
+    follows the nearest minimum stays in one. A body that is not flat has one
+    minimum, and one path.
     """
     candidates = [fit_pose_candidates(rig, o.centres(rig), o.fit.R, o.fit.t) for _, o in observations]
-    chains = []
-    for start in candidates[0]:
-        chain = [start]
-        for options in candidates[1:]:
-            chain.append(min(options, key=lambda f: float(np.linalg.norm(cv2.Rodrigues(f.R @ chain[-1].R.T)[0]))))
-        chains.append(chain)
-    return chains
+    segments, first = [], 0
+    for k in range(1, len(candidates)):
+        # far away a frame's rotation scatters by tenths of a radian: a jump must stand out of that noise too
+        noise = np.sqrt(sum(_rotation_variance(f) for f in (candidates[k - 1][0], candidates[k][0])))
+        if min(_rotation_between(a, b) for a in candidates[k - 1] for b in candidates[k]) > max(
+                JUMP_RADIANS, JUMP_SIGMAS * noise):
+            segments.append((first, k))
+            first = k
+    segments.append((first, len(candidates)))
+    return PosePaths(candidates, segments)
 
 
 def refine_body(observations: Sequence[tuple[float, BodyObservation]], rig: StereoRig, body: BodyModel,
                 config: TrackerConfig) -> Refinement:
     """Batch adjustment of the body's markers over the frames that show it (see the module's notes).
 
-    Run from every path through the frames' pose minima (:func:`pose_chains`);
-    the adjustment with the smallest chi-square is the refinement.
+    Run along paths through the frames' pose minima (:func:`pose_paths`), and
+    the adjustment with the smallest chi-square kept.
     """
     if len(observations) < MIN_FRAMES:
         raise MmtrackError(f"body '{body.name}' was found in {len(observations)} frames; at least {MIN_FRAMES} are "
@@ -325,17 +366,29 @@ def refine_body(observations: Sequence[tuple[float, BodyObservation]], rig: Ster
     if np.any(seen == 0):
         missing = ", ".join(str(i) for i in np.flatnonzero(seen == 0))
         raise MmtrackError(f"body '{body.name}': marker(s) {missing} never measured; a refinement needs every marker")
-    results, failure = [], None
-    for chain in pose_chains(rig, observations):
+    paths = pose_paths(rig, observations)
+
+    def adjusted(starts: list[int]) -> Refinement | None:
+        path = paths.path(starts)
         try:
-            results.append(_adjust([(t, replace(o, fit=fit)) for (t, o), fit in zip(observations, chain, strict=True)],
-                                   rig, body, config, seen))
-        except MmtrackError as error:  # a path through wrong minima may leave the system indeterminate
-            failure = error
-    if not results:
-        assert failure is not None
-        raise failure
-    return min(results, key=lambda r: r.chi2_per_dof)
+            return _adjust([(t, replace(o, fit=fit)) for (t, o), fit in zip(observations, path, strict=True)], rig,
+                           body, config, seen)
+        except MmtrackError:  # a path through wrong minima may leave the system indeterminate
+            return None
+
+    # every segment from its first frame's best minimum, then each segment's other minimum tried in turn and
+    # kept where the adjustment fits better: one adjustment per segment with two minima, not one per combination
+    starts = [0] * len(paths.segments)
+    best = adjusted(starts)
+    for s, (first, _) in enumerate(paths.segments):
+        if len(paths.candidates[first]) < 2:
+            continue
+        trial = adjusted(starts[:s] + [1] + starts[s + 1:])
+        if trial is not None and (best is None or trial.chi2_per_dof < best.chi2_per_dof):
+            best, starts[s] = trial, 1
+    if best is None:
+        return _adjust(observations, rig, body, config, seen)  # raises the reason, from the frames' own fits
+    return best
 
 
 def _adjust(observations: Sequence[tuple[float, BodyObservation]], rig: StereoRig, body: BodyModel,

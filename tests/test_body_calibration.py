@@ -82,9 +82,11 @@ def test_refine_follows_one_minimum_of_a_far_flat_body_through_the_take(seed: in
     """Generated scenes with a flat body of 4 discs imaged under 4 px wide (the first two such smooth-motion
     scenes of the generator): each frame's fit lands in either minimum of the pose, and a refinement through a
     mix of them pulls the shape off by several times its sigma (0.4-0.55 mm against 0.12 on seed 22)."""
+    import itertools
+
     import cv2
 
-    from mmtrack.body_calibration import pose_chains
+    from mmtrack.body_calibration import pose_paths
     from mmtrack.sim.generalization import generate_scene
 
     scene = generate_scene(seed, frames=300)
@@ -101,21 +103,48 @@ def test_refine_follows_one_minimum_of_a_far_flat_body_through_the_take(seed: in
     def angle(R: np.ndarray, t: float) -> float:
         return float(np.linalg.norm(cv2.Rodrigues(R @ poses[round(t, 9)].T)[0]))
 
-    chains = pose_chains(scene.rig, observations)
+    paths = pose_paths(scene.rig, observations)
     # a frame is in the wrong minimum when the other one lies nearer the truth (at this range the rotation's own
     # noise is tenths of a radian, so a fixed angle would not tell a flip from noise)
-    nearest = [min(angle(chain[k].R, t) for chain in chains) for k, (t, _) in enumerate(observations)]
-    mixed = np.mean([angle(o.fit.R, t) > a for (t, o), a in zip(observations, nearest, strict=True)])
-    right = min(np.mean([angle(f.R, t) > a for f, (t, _), a in zip(chain, observations, nearest, strict=True)])
-                for chain in chains)
+    nearest = [min(angle(f.R, t) for f in options) for options, (t, _) in zip(paths.candidates, observations,
+                                                                                strict=True)]
+
+    def wrong(fits: list) -> float:
+        return float(np.mean([angle(f.R, t) > a for f, (t, _), a in zip(fits, observations, nearest, strict=True)]))
+
+    mixed = wrong([o.fit for _, o in observations])
+    right = min(wrong(paths.path(list(starts))) for starts in itertools.product((0, 1), repeat=len(paths.segments)))
     result = refine_body(observations, scene.rig, file, config)
     error = _aligned_error(result.body.markers, truth.markers)
     sigma = np.linalg.norm(result.body.marker_sigma, axis=1)
     print(f"per-frame fits in the other minimum: {mixed:.2f}; best path {right:.2f}; error "
           f"{np.round(1e3 * error, 3)} mm, sigma {np.round(1e3 * sigma, 3)} mm")
-    assert len(chains) == 2 and mixed > 0.02  # the take does mix the minima
+    assert mixed > 0.02  # the take does mix the minima
     assert right <= 0.02
     assert np.all(error <= 3.0 * sigma) and np.all(error <= 0.0003)
+
+
+def test_refine_takes_each_held_pose_of_a_take_on_its_own() -> None:
+    """A generated take that holds three poses, jumping between them (seed 18: two flat bodies of spheres at
+    1-3 m): a path carried across a jump by continuity lands in an arbitrary minimum of the next pose, and the
+    shape went 1-3.6 mm off; each stretch between jumps now picks its own minimum."""
+    from mmtrack.body_calibration import pose_paths
+    from mmtrack.sim.generalization import generate_scene
+
+    scene = generate_scene(18, frames=300)
+    assert scene.kind == "hold"
+    frames = [StereoFrame(f.index, f.t, f.left, f.right)
+              for f in render_frames(scene, scene.rig, seed=18 + 1_000_003)]
+    rng = np.random.default_rng(18 + 7)
+    config = TrackerConfig()
+    for truth in scene.bodies:
+        offsets = rng.normal(size=truth.markers.shape)
+        file = replace(truth, markers=truth.markers + 0.003 * offsets / np.linalg.norm(offsets, axis=1)[:, None])
+        observations = observe_body(frames, scene.rig, file, config)
+        assert len(pose_paths(scene.rig, observations).segments) == 3  # the holds
+        result = refine_body(observations, scene.rig, file, config)
+        error = _aligned_error(result.body.markers, truth.markers)
+        assert np.all(error <= 3.0 * np.linalg.norm(result.body.marker_sigma, axis=1)) and np.all(error <= 0.0003)
 
 
 @pytest.mark.parametrize("seed", [21, 22, 23])
