@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from mmtrack.config import TrackerConfig
+from mmtrack.geometry import se3, so3_exp
 from mmtrack.pose import StereoObservations, residuals_and_jacobian
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.render import NirRenderer
@@ -128,10 +129,8 @@ def apriltag_ms(frames: int, seed: int = 0) -> tuple[np.ndarray, float]:
     baseline = AprilTagBaseline(camera, tag_size=0.052, quad_decimate=2.0, threads=1)
 
     def pose_at(t: float) -> np.ndarray:  # the tag 1 m ahead, drifting slowly so that frames differ
-        T = np.eye(4)
-        T[:3, :3] = cv2.Rodrigues(np.array([0.2 * np.sin(t), 0.3 * np.cos(0.7 * t), 0.1 * t]))[0]
-        T[:3, 3] = [0.05 * np.sin(t), 0.03 * np.cos(t), 1.0]
-        return T
+        return se3(so3_exp(np.array([0.2 * np.sin(t), 0.3 * np.cos(0.7 * t), 0.1 * t])),
+                   np.array([0.05 * np.sin(t), 0.03 * np.cos(t), 1.0]))
 
     images = [cv2.cvtColor(renderer.render(pose_at, k / 30.0, k), cv2.COLOR_BGR2GRAY) for k in range(min(frames, 60))]
     found = sum(1 for image in images if baseline.detect(image))

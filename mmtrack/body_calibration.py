@@ -47,7 +47,6 @@ from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
-import cv2
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import L, X
@@ -56,6 +55,7 @@ from mmtrack.bodies import BodyModel, candidate_assignments
 from mmtrack.config import TrackerConfig
 from mmtrack.errors import MmtrackError
 from mmtrack.factors import MeasurementFactors
+from mmtrack.geometry import rotation_angle, se3
 from mmtrack.io.sources import StereoFrame
 from mmtrack.marker_tracks import MarkerTracker
 from mmtrack.observation import BodyObservation
@@ -322,7 +322,7 @@ def _rotation_variance(fit: PoseFit) -> float:
 
 
 def _rotation_between(a: PoseFit, b: PoseFit) -> float:
-    return float(np.linalg.norm(cv2.Rodrigues(a.R @ b.R.T)[0]))
+    return rotation_angle(a.R, b.R)
 
 
 def pose_paths(rig: StereoRig, observations: Sequence[tuple[float, BodyObservation]]) -> PosePaths:
@@ -397,9 +397,7 @@ def _adjust(observations: Sequence[tuple[float, BodyObservation]], rig: StereoRi
     factors = MeasurementFactors(rig, config.smoother)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for k, (_, observation) in enumerate(observations):
-        T_left_body = np.eye(4)
-        T_left_body[:3, :3], T_left_body[:3, 3] = observation.fit.R, observation.fit.t
-        values.insert(X(k), contract_to_gtsam(T_left_body, observation.fit.covariance)[0])
+        values.insert(X(k), contract_to_gtsam(se3(observation.fit.R, observation.fit.t), observation.fit.covariance)[0])
         factors.add(graph, observation, X(k), L)
     measured = graph.size()
     for i, marker in enumerate(body.markers):

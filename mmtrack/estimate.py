@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from mmtrack.geometry import quaternion_xyzw, rotations_from_xyzw, se3
 
 
 @dataclass(frozen=True)
@@ -37,14 +37,12 @@ class PoseEstimate:
 
     @property
     def rotation(self) -> np.ndarray:
-        return Rotation.from_quat(self.quaternion).as_matrix()
+        return rotations_from_xyzw(self.quaternion)
 
     @property
     def matrix(self) -> np.ndarray:
         """4x4 T_left_body."""
-        T = np.eye(4)
-        T[:3, :3], T[:3, 3] = self.rotation, self.position
-        return T
+        return se3(self.rotation, self.position)
 
     def covariance_gtsam(self) -> np.ndarray:
         """The same uncertainty in GTSAM's Pose3 convention: order (rot, trans), body frame, right perturbation.
@@ -57,13 +55,6 @@ class PoseEstimate:
         A[:3, 3:] = R.T  # body rotation from left rotation
         A[3:, :3] = R.T  # body translation from left translation
         return A @ self.covariance @ A.T
-
-
-def quaternion_xyzw(R: np.ndarray) -> np.ndarray:
-    """(qx, qy, qz, qw) of a rotation matrix, qw >= 0 (GTSAM's conversion: ~50x faster than scipy's for one)."""
-    q = gtsam.Rot3(np.asarray(R, dtype=np.float64)).toQuaternion()
-    xyzw = np.array([q.x(), q.y(), q.z(), q.w()])
-    return -xyzw if xyzw[3] < 0 else xyzw
 
 
 def estimate_from_pose(body: str, t: float, R: np.ndarray, position: np.ndarray, covariance: np.ndarray,

@@ -23,6 +23,7 @@ import gtsam
 import numpy as np
 
 from mmtrack.config import SmootherConfig
+from mmtrack.geometry import se3, se3_inverse
 from mmtrack.observation import BodyObservation
 from mmtrack.pose import StereoObservations
 from mmtrack.rig import StereoRig
@@ -45,9 +46,7 @@ class MeasurementFactors:
                                               rig.left.K[1, 2])
         self.right_calibration = gtsam.Cal3_S2(rig.right.K[0, 0], rig.right.K[1, 1], 0.0, rig.right.K[0, 2],
                                                rig.right.K[1, 2])
-        T_right_left = np.eye(4)
-        T_right_left[:3, :3], T_right_left[:3, 3] = rig.R, rig.T
-        self.right_in_left = gtsam.Pose3(T_right_left).inverse()
+        self.right_in_left = gtsam.Pose3(se3_inverse(se3(rig.R, rig.T)))
         kernel = settings.robust_kernel
         self.estimator = None if kernel == "none" else _ESTIMATORS[kernel].Create(settings.kernel_width)
 

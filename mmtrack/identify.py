@@ -28,7 +28,6 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 from scipy.stats import chi2
 
@@ -36,6 +35,7 @@ from mmtrack.associate import Association, associate, associated_observation
 from mmtrack.bodies import BodyModel, candidate_assignments, distance_tolerance, identify_bodies
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
+from mmtrack.geometry import rotation_angle, so3_log
 from mmtrack.observation import BodyObservation, RowOffsetModel, fit_observation, marker_corrections, observe
 from mmtrack.pose import PoseFit, fit_pose_candidates, kabsch
 from mmtrack.rig import StereoRig
@@ -102,7 +102,7 @@ class Hypothesis:
 
 def _distinct_poses(a: PoseFit, b: PoseFit) -> bool:
     """Whether two fits are different answers: their rotations differ by more than a flip (0.2 rad)."""
-    return float(np.linalg.norm(cv2.Rodrigues(a.R @ b.R.T)[0])) > POSE_CONFLICT_RADIANS
+    return rotation_angle(a.R, b.R) > POSE_CONFLICT_RADIANS
 
 
 def _with_nearby_minimum(best: Hypothesis, near: Hypothesis) -> BodyObservation:
@@ -116,7 +116,7 @@ def _with_nearby_minimum(best: Hypothesis, near: Hypothesis) -> BodyObservation:
     """
     fit, other = best.fit, near.fit
     weight = float(np.exp(-0.5 * max(near.score - best.score, 0.0)))
-    d = np.concatenate([other.t - fit.t, cv2.Rodrigues(other.R @ fit.R.T)[0].ravel()])
+    d = np.concatenate([other.t - fit.t, so3_log(other.R @ fit.R.T)])
     covariance = fit.covariance + weight / (1 + weight) ** 2 * np.outer(d, d)
     return replace(best.observation, fit=replace(fit, covariance=covariance))
 

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 
 from mmtrack import camera_kernels
+from mmtrack.geometry import rotation_angle, skew, so3_exp
 from mmtrack.rig import StereoRig
 
 MAX_ITERATIONS = 15
@@ -47,15 +48,6 @@ def kabsch(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndar
     d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
     R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
     return R, measured_centre - R @ model_centre
-
-
-def _skew(v: np.ndarray) -> np.ndarray:
-    """(N, 3) vectors → (N, 3, 3) cross-product matrices."""
-    out = np.zeros((len(v), 3, 3))
-    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
-    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
-    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
-    return out
 
 
 def _project_with_jacobian(K: np.ndarray, D: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -129,7 +121,7 @@ def project_body(rig: StereoRig, model: np.ndarray, R: np.ndarray, t: np.ndarray
     points_left = rotated + t
     d_point = np.empty((len(rotated), 3, 6))
     d_point[:, :, :3] = _EYE3
-    d_point[:, :, 3:] = -_skew(rotated)
+    d_point[:, :, 3:] = -skew(rotated)
     for side in sides:
         if side == "left":
             projected, d_uv = _project_with_jacobian(rig.left.K, rig.left.D, points_left)
@@ -165,10 +157,6 @@ def residuals_and_jacobian(rig: StereoRig, obs: StereoObservations, R: np.ndarra
     return np.concatenate(residuals), np.concatenate(jacobians)
 
 
-def _exp(rotvec: np.ndarray) -> np.ndarray:
-    return cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64).reshape(3, 1))[0]
-
-
 def gauss_newton(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.ndarray,
                  iterations: int = MAX_ITERATIONS, cauchy_width: float = 0.0) -> PoseFit:
     """Minimise the weighted stereo reprojection error from (R, t).
@@ -194,7 +182,7 @@ def gauss_newton(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.n
         except np.linalg.LinAlgError:
             step = np.linalg.lstsq(H, J.T @ r, rcond=None)[0]
         t = t + step[:3]
-        R = _exp(step[3:]) @ R
+        R = so3_exp(step[3:]) @ R
         r, J = residuals_and_jacobian(rig, obs, R, t)
         previous, cost = cost, float(r @ r)
         # Gauss-Newton converges linearly on these small-residual problems (~30x per step): stop once
@@ -232,7 +220,7 @@ def mirrored_start(model: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.
     if np.linalg.norm(axis) < 1e-9:
         return R, t  # seen exactly head-on: the two minima coincide
     angle = np.arctan2(np.linalg.norm(axis), normal @ mirrored)
-    flip = _exp(axis / np.linalg.norm(axis) * angle)
+    flip = so3_exp(axis / np.linalg.norm(axis) * angle)
     R_m = flip @ R
     return R_m, centre - R_m @ model.mean(axis=0)
 
@@ -249,10 +237,10 @@ def fit_pose_candidates(rig: StereoRig, obs: StereoObservations, R0: np.ndarray,
     if not is_planar(obs.model):
         return [fit]
     R_m, t_m = mirrored_start(obs.model, fit.R, fit.t)
-    if np.linalg.norm(cv2.Rodrigues(R_m @ fit.R.T)[0]) < 1e-6:
+    if rotation_angle(R_m, fit.R) < 1e-6:
         return [fit]  # seen exactly head-on: the two minima coincide
     mirror = gauss_newton(rig, obs, R_m, t_m)
-    if np.linalg.norm(cv2.Rodrigues(mirror.R @ fit.R.T)[0]) < 1e-3:
+    if rotation_angle(mirror.R, fit.R) < 1e-3:
         return [fit]  # the mirror start fell back into the same minimum
     return sorted([fit, mirror], key=lambda f: f.chi2)
 

@@ -38,6 +38,7 @@ from mmtrack.bodies import BodyModel
 from mmtrack.config import SmootherConfig
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.factors import MeasurementFactors
+from mmtrack.geometry import se3, skew
 from mmtrack.observation import BodyObservation
 from mmtrack.pose import StereoObservations, gauss_newton, residuals_and_jacobian
 
@@ -53,30 +54,28 @@ _START_ITERATIONS = 5
 _VELOCITY_COVARIANCE_EVERY = 5
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+def _tangent_map(t: np.ndarray) -> np.ndarray:
+    """M with ``(dt, dtheta) = M (omega, v)``: GTSAM's right perturbation of X = T_body_left → the contract's
+    left perturbation of T_left_body = X^-1 (translation t), to first order."""
+    M = np.zeros((6, 6))
+    M[:3, :3] = skew(t)
+    M[:3, 3:] = -np.eye(3)
+    M[3:, :3] = -np.eye(3)
+    return M
 
 
 def gtsam_to_contract(T_body_left: gtsam.Pose3, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """X = T_body_left with its GTSAM marginal → (R, t, covariance) of T_left_body in the contract's convention."""
     T = T_body_left.inverse()
     t = T.translation()
-    M = np.zeros((6, 6))  # (dt, dtheta) = M (omega, v)
-    M[:3, :3] = _skew(t)
-    M[:3, 3:] = -np.eye(3)
-    M[3:, :3] = -np.eye(3)
+    M = _tangent_map(t)
     return T.rotation().matrix(), t, M @ covariance @ M.T
 
 
 def contract_to_gtsam(T_left_body: np.ndarray, covariance: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:
     """The inverse of :func:`gtsam_to_contract`."""
-    t = T_left_body[:3, 3]
-    M = np.zeros((6, 6))
-    M[:3, :3] = _skew(t)
-    M[:3, 3:] = -np.eye(3)
-    M[3:, :3] = -np.eye(3)
-    M_inv = np.linalg.inv(M)
-    return gtsam.Pose3(T_left_body).inverse(), M_inv @ covariance @ M_inv.T
+    M_inverse = np.linalg.inv(_tangent_map(T_left_body[:3, 3]))
+    return gtsam.Pose3(T_left_body).inverse(), M_inverse @ covariance @ M_inverse.T
 
 
 def landmark_noise(body: BodyModel, marker: int, settings: SmootherConfig) -> gtsam.noiseModel.Base:
@@ -115,9 +114,7 @@ class BodyWindow:
         self._prediction: tuple[int, float, tuple[gtsam.Pose3, np.ndarray]] | None = None
         self.window: deque[tuple[int, float, np.ndarray]] = deque()  # (k, t, markers) of frames inside the lag
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        T_left_body = np.eye(4)
-        T_left_body[:3, :3], T_left_body[:3, 3] = observation.fit.R, observation.fit.t
-        pose, _ = contract_to_gtsam(T_left_body, observation.fit.covariance)
+        pose, _ = contract_to_gtsam(se3(observation.fit.R, observation.fit.t), observation.fit.covariance)
         values.insert(X(0), pose)
         values.insert(V(0), np.zeros(6))
         graph.add(gtsam.PriorFactorVector(V(0), np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(_FIRST_VELOCITY_SIGMA)))
@@ -209,9 +206,7 @@ class BodyWindow:
         width = 0.0 if self.settings.robust_kernel == "none" else self.settings.kernel_width
         fit = gauss_newton(rig, centres, T.rotation().matrix(), T.translation(), _START_ITERATIONS, width)
         residuals, _ = residuals_and_jacobian(rig, centres, fit.R, fit.t)
-        T_left_body = np.eye(4)
-        T_left_body[:3, :3], T_left_body[:3, 3] = fit.R, fit.t
-        return gtsam.Pose3(T_left_body).inverse(), float(np.abs(residuals).max())
+        return gtsam.Pose3(se3(fit.R, fit.t)).inverse(), float(np.abs(residuals).max())
 
     def _smoothed(self, frames: list) -> list[PoseEstimate]:
         if not self.settings.wants_smoothed:

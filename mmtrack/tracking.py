@@ -26,7 +26,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
-import cv2
 import numpy as np
 from scipy.stats import chi2
 
@@ -36,6 +35,7 @@ from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
 from mmtrack.estimate import PoseEstimate
 from mmtrack.factors import MeasurementFactors
+from mmtrack.geometry import rotation_angle, so3_log
 from mmtrack.identify import POSE_CONFLICT_RADIANS, Identification
 from mmtrack.observation import BodyObservation
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
@@ -208,7 +208,7 @@ class TrackManager:
         """Whether an identified pose lies where the prediction says, within both uncertainties (not a jump)."""
         fit = found.fit
         assert fit is not None
-        difference = np.concatenate([fit.t - position, cv2.Rodrigues(fit.R @ R.T)[0].ravel()])
+        difference = np.concatenate([fit.t - position, so3_log(fit.R @ R.T)])
         return float(difference @ np.linalg.solve(covariance + fit.covariance, difference)) <= self._gate_level(6)
 
     def _start(self, body: BodyModel, observation: BodyObservation, t: float) -> PoseEstimate:
@@ -258,7 +258,7 @@ def _disagree(found: BodyObservation, followed: BodyObservation, followed_R: np.
     """Whether identification makes some detection of the followed body another marker (or none of its markers),
     or puts the body in the other minimum of a flat body's pose (the same detections, a flip apart)."""
     assert found.fit is not None
-    if float(np.linalg.norm(cv2.Rodrigues(found.fit.R @ followed_R.T)[0])) > POSE_CONFLICT_RADIANS:
+    if rotation_angle(found.fit.R, followed_R) > POSE_CONFLICT_RADIANS:
         return True
     for side in ("left", "right"):
         ours = {int(j): int(m) for m, j in zip(followed.marker_index, getattr(followed, f"blob_{side}"), strict=True)

@@ -246,8 +246,9 @@ def test_apriltag_detection_matches_the_reference_corners(stem: str, expected: i
 
 
 def test_apriltag_pose_on_a_simulated_plate() -> None:
+    from mmtrack.geometry import se3_inverse
     from mmtrack.sim.record import render_frames
-    from mmtrack.sim.testbed import get_scenario, invert, rgb_camera
+    from mmtrack.sim.testbed import get_scenario, rgb_camera
     from tests.helpers import rotation_error
 
     camera, T_left_rgb = rgb_camera()
@@ -255,7 +256,7 @@ def test_apriltag_pose_on_a_simulated_plate() -> None:
     frame = next(render_frames(get_scenario("static-d0.90-a+0.17"), rgb=True, frames=1))
     tags = baseline.detect(frame.rgb)
     assert [tag.tag_id for tag in tags] == [0]
-    truth = invert(T_left_rgb) @ frame.truth["plate"]
+    truth = se3_inverse(T_left_rgb) @ frame.truth["plate"]
     tag = tags[0]
     # a 16-pixel tag: centimetres and degrees, not metres and the 180-degree flips of a wrong corner order
     assert np.linalg.norm(tag.t - truth[:3, 3]) < 0.04
@@ -267,8 +268,9 @@ def test_apriltag_corners_are_moved_into_opencvs_pixel_convention() -> None:
     """AprilTag's pixel centres are at +0.5 (apriltag#121), OpenCV's at 0: left as they come, the corners put a
     head-on tag at 0.6 m 0.5 px x 0.6 m / 286 px = 1.05 mm off laterally. Converted, the lateral bias over
     random sub-pixel placements is at the corners' noise (about 0.1 mm here), well under a third of that."""
+    from mmtrack.geometry import se3
     from mmtrack.sim.render import RgbRenderer, RgbSettings, TagPlate
-    from mmtrack.sim.testbed import make_pose, rgb_camera
+    from mmtrack.sim.testbed import rgb_camera
 
     camera, _ = rgb_camera()
     renderer = RgbRenderer(camera, (640, 480), TagPlate(), RgbSettings(), seed=4)
@@ -276,7 +278,7 @@ def test_apriltag_corners_are_moved_into_opencvs_pixel_convention() -> None:
     rng = np.random.default_rng(4)
     errors = []
     for k in range(12):
-        pose = make_pose(np.eye(3), np.array([*rng.uniform(-0.01, 0.01, 2), 0.6]))
+        pose = se3(np.eye(3), np.array([*rng.uniform(-0.01, 0.01, 2), 0.6]))
         tags = baseline.detect(renderer.render(lambda t, pose=pose: pose, 0.0, frame=k))
         assert len(tags) == 1
         errors.append(tags[0].t - pose[:3, 3])

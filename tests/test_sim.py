@@ -10,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from mmtrack.geometry import se3
 from mmtrack.io.motive import read_motive_csv
 from mmtrack.io.poses import read_pose_csv
 from mmtrack.marker_image import disc_image_rays
@@ -23,7 +24,7 @@ from mmtrack.sim.render import (
     SimMarker,
     transform,
 )
-from mmtrack.sim.testbed import get_scenario, make_pose, paper_rig
+from mmtrack.sim.testbed import get_scenario, paper_rig
 
 K = np.array([[286.0, 0.0, 319.5], [0.0, 286.0, 239.5], [0.0, 0.0, 1.0]])
 NOISE_FREE = NirSettings(noise_sigma=0.0, background=0.0, gain=120.0)
@@ -41,7 +42,7 @@ def pinhole_rig(D: np.ndarray | None = None) -> StereoRig:
 
 def yaw_pose(yaw: float, position) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
-    return make_pose(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.asarray(position, float))
+    return se3(np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]), np.asarray(position, float))
 
 
 def blob_centroids(image: np.ndarray) -> np.ndarray:

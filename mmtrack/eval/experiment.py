@@ -33,10 +33,10 @@ import numpy as np
 
 from mmtrack.config import IdentificationConfig, PoseConfig, SmootherConfig, TrackerConfig, load_config
 from mmtrack.detect import DetectorConfig
-from mmtrack.estimate import quaternion_xyzw
 from mmtrack.eval.apriltag import AprilTagBaseline
 from mmtrack.eval.metrics import quaternion_angles
 from mmtrack.eval.sync import estimate_clock_offset, relative_truth
+from mmtrack.geometry import quaternion_xyzw, se3, se3_inverse
 from mmtrack.io.poses import PoseTrack
 from mmtrack.match import MatcherConfig
 from mmtrack.sim.record import MOCAP_RATE, mocap_stream, render_frames
@@ -50,7 +50,6 @@ from mmtrack.sim.testbed import (
     T_B_P,
     Scenario,
     get_scenario,
-    invert,
     paper_rig,
     rgb_camera,
 )
@@ -149,9 +148,7 @@ def run_trial(scenario: Scenario, seed: int, frames: int | None = None) -> tuple
         count += 1
         tags = [tag for tag in apriltag.detect(frame.rgb) if tag.tag_id == scenario.tag_plate().tag_id]
         if tags:
-            T_rgb_tag = np.eye(4)
-            T_rgb_tag[:3, :3], T_rgb_tag[:3, 3] = tags[0].R, tags[0].t
-            T = T_left_rgb @ T_rgb_tag  # the tag frame is the plate's body frame
+            T = T_left_rgb @ se3(tags[0].R, tags[0].t)  # the tag frame is the plate's body frame
             estimates["apriltag"].append((frame.t, T[:3, 3], quaternion_xyzw(T[:3, :3])))
         for name, tracker in trackers.items():
             for e in tracker.process(frame.left, frame.right, frame.t):
@@ -161,7 +158,7 @@ def run_trial(scenario: Scenario, seed: int, frames: int | None = None) -> tuple
                 smoothed += [(e.t, e.position, e.quaternion) for e in tracker.smoothed if e.body == body]
     smoothed += [(e.t, e.position, e.quaternion) for e in trackers["mmtrack"].finish() if e.body == body]
     camera_body, target = _mocap_tracks(scenario, seed, frames)
-    T_L_M, T_P_B = invert(T_A_L) @ T_A_M, invert(T_B_P)
+    T_L_M, T_P_B = se3_inverse(T_A_L) @ T_A_M, se3_inverse(T_B_P)
     offset = CLOCK_OFFSET
     if scenario.kind != "static":
         offset = clock_offset_from(smoothed, camera_body, target, T_L_M, T_P_B, default=CLOCK_OFFSET)

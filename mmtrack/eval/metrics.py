@@ -27,13 +27,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
+
+from mmtrack.geometry import so3_log, transforms_from_xyzw
 
 
 def rotation_vector_error(R_estimate: np.ndarray, R_truth: np.ndarray) -> np.ndarray:
     """The rotation vector of ``R_estimate R_truth^T``: the error as a left perturbation."""
-    return cv2.Rodrigues(np.asarray(R_estimate) @ np.asarray(R_truth).T)[0].ravel()
+    return so3_log(np.asarray(R_estimate) @ np.asarray(R_truth).T)
 
 
 def p_rmse(truth: np.ndarray, estimate: np.ndarray) -> float:
@@ -62,12 +63,7 @@ def geodesic_angle(truth: np.ndarray, estimate: np.ndarray) -> np.ndarray:
 
 
 def _transforms(positions: np.ndarray, quaternions: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    T = np.tile(np.eye(4), (len(positions), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(np.asarray(quaternions, dtype=np.float64)).as_matrix()
-    T[:, :3, 3] = positions
-    return T
+    return transforms_from_xyzw(positions, quaternions)
 
 
 def relative_pose_errors(truth_positions: np.ndarray, truth_quaternions: np.ndarray, positions: np.ndarray,

@@ -22,21 +22,19 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.spatial.transform import Rotation, Slerp
 
+from mmtrack.geometry import quaternions_xyzw, se3, se3_inverse, so3_exp, transforms_from_xyzw
 from mmtrack.io.poses import PoseTrack
 
 
 def as_matrices(track: PoseTrack) -> np.ndarray:
     """(N, 4, 4) homogeneous poses of a track."""
-    T = np.tile(np.eye(4), (len(track), 1, 1))
-    T[:, :3, :3] = Rotation.from_quat(track.quaternion).as_matrix()
-    T[:, :3, 3] = track.position
-    return T
+    return transforms_from_xyzw(track.position, track.quaternion)
 
 
 def from_matrices(body: str, t: np.ndarray, T: np.ndarray, valid: np.ndarray | None = None) -> PoseTrack:
     valid = np.ones(len(t), dtype=bool) if valid is None else valid
     return PoseTrack(body, np.asarray(t, dtype=np.float64), T[:, :3, 3].copy(),
-                     Rotation.from_matrix(T[:, :3, :3]).as_quat(), valid)
+                     quaternions_xyzw(T[:, :3, :3]), valid)
 
 
 def interpolate(track: PoseTrack, times: np.ndarray, max_gap: float = 0.05) -> PoseTrack:
@@ -137,16 +135,11 @@ def hand_eye(mocap_relative: np.ndarray, tracked: np.ndarray) -> tuple[np.ndarra
     R_g = [np.ascontiguousarray(T[:3, :3]) for T in mocap_relative]
     t_g = [np.ascontiguousarray(T[:3, 3:4]) for T in mocap_relative]
     R_bw, t_bw, R_cg, t_cg = cv2.calibrateRobotWorldHandEye(R_c, t_c, R_g, t_g)
-    X, Y_inverse = np.eye(4), np.eye(4)
-    X[:3, :3], X[:3, 3] = R_cg, np.ravel(t_cg)
-    Y_inverse[:3, :3], Y_inverse[:3, 3] = R_bw, np.ravel(t_bw)
-    return X, np.linalg.inv(Y_inverse)
+    return se3(R_cg, np.ravel(t_cg)), se3_inverse(se3(R_bw, np.ravel(t_bw)))
 
 
 def _exp(xi: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = Rotation.from_rotvec(xi[:3]).as_matrix(), xi[3:]
-    return T
+    return se3(so3_exp(xi[:3]), xi[3:])
 
 
 def hand_eye_least_squares(mocap_relative: np.ndarray, tracked: np.ndarray,
@@ -193,6 +186,4 @@ def rigid_alignment(source: np.ndarray, target: np.ndarray) -> np.ndarray:
     from mmtrack.pose import kabsch
 
     R, t = kabsch(np.asarray(source), np.asarray(target))
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
+    return se3(R, t)

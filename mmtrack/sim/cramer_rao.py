@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 from scipy.stats import norm
 
+from mmtrack.geometry import so3_exp
 from mmtrack.sim.render import NirRenderer, NirSettings, Scene, SceneBody
 
 
@@ -128,10 +129,6 @@ def expose(mean: np.ndarray, read_noise: float, shot_noise: float, rng: np.rando
 # --------------------------------------------------------------------------
 # a body's pose
 # --------------------------------------------------------------------------
-def _rotation(rotvec: np.ndarray) -> np.ndarray:
-    return cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64).reshape(3, 1))[0]
-
-
 def pose_cramer_rao(renderer: NirRenderer, scene_body: SceneBody, t: float, lever: float,
                     step: float = 2e-5) -> np.ndarray:
     """(6, 6) bound on one body's pose at time t, order (x, y, z, rot_x, rot_y, rot_z), left frame.
@@ -149,7 +146,7 @@ def pose_cramer_rao(renderer: NirRenderer, scene_body: SceneBody, t: float, leve
     base_pose: Callable[[float], np.ndarray] = scene_body.pose_at
 
     def signal(delta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        rotate = _rotation(delta[3:])
+        rotate = so3_exp(delta[3:])
 
         def moved(tk: float) -> np.ndarray:
             T = base_pose(tk).copy()

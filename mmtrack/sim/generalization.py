@@ -33,11 +33,11 @@ import itertools
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
-import cv2
 import numpy as np
 
 from mmtrack.bodies import BodyModel, check_distinguishable
 from mmtrack.errors import InputFileError
+from mmtrack.geometry import se3, so3_exp
 from mmtrack.match import MatcherConfig
 from mmtrack.rig import Camera, StereoRig
 from mmtrack.sim.render import NirSettings, Scene, SceneBody, SimMarker
@@ -56,10 +56,6 @@ MIN_DISTANCE = 0.4
 IMAGE_MARGIN_PX = 4.0
 
 
-def _rotation(rotvec: np.ndarray) -> np.ndarray:
-    return cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64).reshape(3, 1))[0]
-
-
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
@@ -67,12 +63,6 @@ def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
                      [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
                      [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
-def _pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
 
 
 # --------------------------------------------------------------------------
@@ -138,7 +128,7 @@ def random_rig(rng: np.random.Generator) -> StereoRig:
             break
     baseline = rng.uniform(0.05, 0.15)
     toe_in, roll, pitch = np.deg2rad(rng.uniform(-2, 2)), np.deg2rad(rng.uniform(-2, 2)), np.deg2rad(rng.normal(0, 0.3))
-    R = _rotation([pitch, toe_in, roll])
+    R = so3_exp([pitch, toe_in, roll])
     right_centre = np.array([baseline, rng.normal(0, 0.002), rng.normal(0, 0.003)])
     return StereoRig(size, Camera(K_left, D_left), Camera(K_right, D_right), R, -R @ right_centre,
                      source="generated")
@@ -209,21 +199,21 @@ def _rotation_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     axis = np.cross(a, b)
     sine, cosine = float(np.linalg.norm(axis)), float(a @ b)
     if sine > 1e-9:
-        return _rotation(axis / sine * np.arctan2(sine, cosine))
+        return so3_exp(axis / sine * np.arctan2(sine, cosine))
     if cosine > 0:
         return np.eye(3)
     helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     perpendicular = np.cross(a, helper)
-    return _rotation(perpendicular / np.linalg.norm(perpendicular) * np.pi)
+    return so3_exp(perpendicular / np.linalg.norm(perpendicular) * np.pi)
 
 
 def _facing_rotation(rng: np.random.Generator, body: BodyModel, sight: np.ndarray, max_tilt: float) -> np.ndarray:
     """A rotation turning the body's marker normal towards the camera, tilted by at most ``max_tilt``."""
     target = -sight / np.linalg.norm(sight)
     align = _rotation_between(np.asarray(body.normal), target)
-    spin = _rotation(target * rng.uniform(-np.pi, np.pi))
+    spin = so3_exp(target * rng.uniform(-np.pi, np.pi))
     tilt_axis = np.cross(target, rng.normal(size=3))
-    tilt = _rotation(tilt_axis / np.linalg.norm(tilt_axis) * rng.uniform(0, max_tilt))
+    tilt = so3_exp(tilt_axis / np.linalg.norm(tilt_axis) * rng.uniform(0, max_tilt))
     return tilt @ spin @ align
 
 
@@ -303,7 +293,7 @@ def _place(rng: np.random.Generator, rig: StereoRig, body: BodyModel, distance: 
         ray = np.append(rig.left.normalize(uv)[0], 1.0)
         centre = ray * distance
         R = _facing_rotation(rng, body, centre, max_tilt)
-        T = _pose(R, centre - R @ body.markers.mean(axis=0))
+        T = se3(R, centre - R @ body.markers.mean(axis=0))
         seen = marker_visibility(rig, body, T, margin_px=IMAGE_MARGIN_PX + 6)
         if seen.both == len(body):
             return T
@@ -446,8 +436,8 @@ def _smooth_motion(rng: np.random.Generator, rig: StereoRig, bodies: list[BodyMo
                 s = t - duration / 2
                 offset = v * s + a * (np.sin(2 * np.pi * f * t + p) - np.sin(p))
                 rotvec = w * s + b * (np.sin(2 * np.pi * g * t + q) - np.sin(q))
-                R = _rotation(rotvec) @ R0
-                return _pose(R, centroid + offset - R @ body.markers.mean(axis=0))
+                R = so3_exp(rotvec) @ R0
+                return se3(R, centroid + offset - R @ body.markers.mean(axis=0))
 
             samples = np.linspace(0, duration, 25)
             if all(marker_visibility(rig, body, pose_at(float(t))).both == len(body) for t in samples):

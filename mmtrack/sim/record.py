@@ -22,11 +22,12 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from mmtrack.bodies import save_bodies
+from mmtrack.geometry import quaternions_xyzw, se3_inverse
 from mmtrack.io.motive import write_motive_csv
 from mmtrack.io.poses import write_truth_csv
 from mmtrack.rig import StereoRig, save_rig
 from mmtrack.sim.render import NirRenderer, RgbRenderer
-from mmtrack.sim.testbed import T_A_L, T_A_M, T_B_P, Scenario, invert, paper_rig, rgb_camera
+from mmtrack.sim.testbed import T_A_L, T_A_M, T_B_P, Scenario, paper_rig, rgb_camera
 
 MOCAP_RATE = 120.0
 
@@ -42,7 +43,7 @@ class SimFrame:
 
 
 def pose_to_xyzw(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return T[:3, 3].copy(), Rotation.from_matrix(T[:3, :3]).as_quat()
+    return T[:3, 3].copy(), quaternions_xyzw(T[:3, :3])
 
 
 def render_frames(scenario: Scenario, rig: StereoRig | None = None, seed: int = 0, frames: int | None = None,
@@ -55,7 +56,7 @@ def render_frames(scenario: Scenario, rig: StereoRig | None = None, seed: int = 
     if rgb:
         camera, T_L_rgb = rgb_camera()
         rgb_renderer = RgbRenderer(camera, rig.image_size, scenario.tag_plate(), seed=seed)
-        T_rgb_L = invert(T_L_rgb)
+        T_rgb_L = se3_inverse(T_L_rgb)
         # the AprilTag sits on the plate (the first body whose name starts with "plate")
         tag_body = next((b.name for b in scenario.bodies if b.name.startswith("plate")), scenario.bodies[0].name)
     count = scenario.frames if frames is None else min(frames, scenario.frames)
@@ -168,7 +169,7 @@ def write_recording(scenario: Scenario, out: str | Path, seed: int = 0, frames: 
             "clock_offset": float(clock_offset),
             "note": "mocap time = camera time + clock_offset; rigid body 'assembly' is frame M on the camera "
                     "assembly, each other rigid body is its body's mocap frame P",
-            "T_M_left": _as_list(invert(T_A_M) @ T_A_L),
+            "T_M_left": _as_list(se3_inverse(T_A_M) @ T_A_L),
             "T_body_P": _as_list(T_B_P),
         },
         "rgb_camera": {"K": _as_list(camera.K), "D": [float(v) for v in camera.D], "T_left_rgb": _as_list(T_L_rgb),

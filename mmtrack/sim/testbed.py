@@ -29,6 +29,7 @@ import cv2
 import numpy as np
 
 from mmtrack.bodies import BodyModel
+from mmtrack.geometry import se3, se3_inverse
 from mmtrack.rig import Camera, StereoRig
 from mmtrack.sim.render import ImageBlob, NirSettings, Scene, SceneBody, SimMarker, TagPlate
 
@@ -57,17 +58,6 @@ def _rot_y(angle: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
-def make_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
-def invert(T: np.ndarray) -> np.ndarray:
-    R, t = T[:3, :3], T[:3, 3]
-    return make_pose(R.T, -R.T @ t)
-
-
 #: camera axes in A (and in W at yaw 0): x = x_A, y = -y_A, z = -z_A
 _CAMERA_AXES = np.diag([1.0, -1.0, -1.0])
 #: plate axes in W, the same flip: seen head-on, B's axes equal the camera's
@@ -93,27 +83,27 @@ def rgb_camera() -> tuple[Camera, np.ndarray]:
     """The RGB camera (same model, unmodified) and its pose in the left frame, T_L_rgb."""
     K = np.array([[286.0, 0.0, 319.5], [0.0, 286.0, 239.5], [0.0, 0.0, 1.0]])
     D = np.array([-0.050, 0.0050, 0.0, 0.0, 0.0])
-    return Camera(K, D), make_pose(np.eye(3), np.array([BASELINE / 2, 0.0, 0.0]))
+    return Camera(K, D), se3(np.eye(3), np.array([BASELINE / 2, 0.0, 0.0]))
 
 
 #: left camera in the assembly frame: 5 cm left of the axis, SERVO_TO_LENS in front of it
-T_A_L = make_pose(_CAMERA_AXES, np.array([-BASELINE / 2, 0.0, -SERVO_TO_LENS]))
+T_A_L = se3(_CAMERA_AXES, np.array([-BASELINE / 2, 0.0, -SERVO_TO_LENS]))
 #: the assembly's mocap marker tree (frame M), mounted behind the cameras and tilted
-T_A_M = make_pose(cv2.Rodrigues(np.array([0.05, 0.3, -0.02]))[0], np.array([0.012, 0.045, 0.060]))
+T_A_M = se3(cv2.Rodrigues(np.array([0.05, 0.3, -0.02]))[0], np.array([0.012, 0.045, 0.060]))
 #: the plate's mocap markers (frame P), on the plate's back
-T_B_P = make_pose(cv2.Rodrigues(np.array([0.0, 0.1, 0.04]))[0], np.array([0.010, -0.020, 0.008]))
+T_B_P = se3(cv2.Rodrigues(np.array([0.0, 0.1, 0.04]))[0], np.array([0.010, -0.020, 0.008]))
 #: the plate in the world: at the rail's end, at camera height
-T_W_B = make_pose(_PLATE_AXES, np.array([0.0, CAMERA_HEIGHT, 0.0]))
+T_W_B = se3(_PLATE_AXES, np.array([0.0, CAMERA_HEIGHT, 0.0]))
 
 
 def assembly_pose(distance: float, yaw: float) -> np.ndarray:
     """T_W_A with the lenses ``distance`` from the plate and the servo at ``yaw``."""
-    return make_pose(_rot_y(yaw), np.array([0.0, CAMERA_HEIGHT, distance + SERVO_TO_LENS]))
+    return se3(_rot_y(yaw), np.array([0.0, CAMERA_HEIGHT, distance + SERVO_TO_LENS]))
 
 
 def left_from_plate(distance: float, yaw: float) -> np.ndarray:
     """T_L_B for the assembly at (distance, yaw)."""
-    return invert(assembly_pose(distance, yaw) @ T_A_L) @ T_W_B
+    return se3_inverse(assembly_pose(distance, yaw) @ T_A_L) @ T_W_B
 
 
 @dataclass(frozen=True)
@@ -185,7 +175,7 @@ class Scenario:
         """T_L_body at time t (the truth)."""
         offset = self.body_offsets.get(name)
         T_B_body = offset(t) if offset is not None else np.eye(4)
-        return invert(self.left_camera_at(t)) @ T_W_B @ T_B_body
+        return se3_inverse(self.left_camera_at(t)) @ T_W_B @ T_B_body
 
     def world_pose(self, name: str, t: float) -> np.ndarray:
         """T_W_body at time t."""
@@ -285,7 +275,7 @@ def _two_bodies() -> Scenario:
     def wand(t: float) -> np.ndarray:
         angle = 0.4 * np.sin(2 * np.pi * 0.25 * t)
         R = cv2.Rodrigues(np.array([0.2 * angle, angle, 0.1]))[0]
-        return make_pose(R, np.array([-0.25 + 0.08 * np.sin(2 * np.pi * 0.2 * t), 0.05, -0.30]))
+        return se3(R, np.array([-0.25 + 0.08 * np.sin(2 * np.pi * 0.2 * t), 0.05, -0.30]))
 
     return Scenario(
         name="two-bodies",
@@ -326,7 +316,7 @@ def wander_scenario(seed: int = 0, duration: float = 3.0, acceleration_noise: fl
         T_body_left = table[k].copy() if t <= 0 else table[k] + (t / step - k) * (table[k + 1] - table[k])
         u, _, vt = np.linalg.svd(T_body_left[:3, :3])  # linear interpolation of 1 ms neighbours, re-orthonormalised
         T_body_left[:3, :3] = u @ vt
-        return invert(left_from_plate(distance, 0.0)) @ invert(T_body_left)
+        return se3_inverse(left_from_plate(distance, 0.0)) @ se3_inverse(T_body_left)
 
     return Scenario(
         name="wander", description=f"four-marker plate wandering as white noise on acceleration (seed {seed})",

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mmtrack.geometry import rotations_from_xyzw
 from mmtrack.testbed.natnet import (
     HEADER,
     NAT_CONNECT,
@@ -143,9 +144,7 @@ def frame_payload(version: tuple[int, ...], frame: int, motive_time: float, bodi
 
 
 def _matrix(quaternion: np.ndarray) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
-    return Rotation.from_quat(quaternion).as_matrix()
+    return rotations_from_xyzw(quaternion)
 
 
 def packet(message: int, payload: bytes) -> bytes:

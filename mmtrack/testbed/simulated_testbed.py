@@ -20,6 +20,7 @@ import time
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from mmtrack.geometry import se3_inverse
 from mmtrack.sim.testbed import (
     T_A_L,
     T_A_M,
@@ -28,7 +29,6 @@ from mmtrack.sim.testbed import (
     Motion,
     Scenario,
     assembly_pose,
-    invert,
     plate_body,
 )
 from mmtrack.testbed.servo import CENTRE_UNITS, RADIANS_PER_UNIT
@@ -67,7 +67,7 @@ class SimulatedTestbed:
         mocap = protocol.section("mocap")
         self.camera_body, self.target_body = mocap["camera_body"], mocap["target_body"]
         # the transforms a lab measures once; scoring needs them (trial.yaml carries them)
-        mocap["T_M_left"] = (invert(T_A_M) @ T_A_L).tolist()
+        mocap["T_M_left"] = (se3_inverse(T_A_M) @ T_A_L).tolist()
         mocap["T_body_P"] = T_B_P.tolist()
         markers = plate_body().markers
         self.motive = SimulatedMotive([

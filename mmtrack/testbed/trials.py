@@ -461,9 +461,9 @@ def score_trial(folder: str | Path, config=None) -> TrialScore:
     from mmtrack.eval.evaluate import load_tracks
     from mmtrack.eval.experiment import TESTBED_CONFIG, clock_offset_from, result_against_mocap
     from mmtrack.eval.metrics import quaternion_angles
+    from mmtrack.geometry import se3_inverse
     from mmtrack.io.sources import StereoSource
     from mmtrack.rig import load_rig
-    from mmtrack.sim.testbed import invert
     from mmtrack.tracker import Tracker
 
     folder = Path(folder)
@@ -495,7 +495,7 @@ def score_trial(folder: str | Path, config=None) -> TrialScore:
             raise InputFileError(folder / "natnet.csv", f"has no rigid body {name!r} (it has: {', '.join(mocap)})")
     camera_body, target_track = mocap[record["camera_body"]], mocap[record["target_body"]]
     target_track = dataclasses.replace(target_track, body=target.name)  # Motive's name may not be the file's
-    T_L_M, T_P_B = invert(transforms["T_M_left"]), invert(transforms["T_body_P"])
+    T_L_M, T_P_B = se3_inverse(transforms["T_M_left"]), se3_inverse(transforms["T_body_P"])
     # both clocks are this machine's monotonic one: only a dynamic trial can show what offset is left
     offset = 0.0 if record["kind"] == "static" else clock_offset_from(smoothed, camera_body, target_track, T_L_M,
                                                                       T_P_B, default=0.0)
