@@ -44,4 +44,15 @@ __all__ = [
     "BodyModel", "Camera", "InputFileError", "MmtrackError", "PoseEstimate", "StereoRig", "Tracker", "TrackerConfig",
     "load_bodies", "load_config", "load_rig", "save_rig",
 ]
-__version__ = "0.1.0"
+
+def _version() -> str:
+    """The installed distribution's version: pyproject.toml is its one source."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("mmtrack")
+    except PackageNotFoundError:  # run from a source tree that was never installed
+        return "0+unknown"
+
+
+__version__ = _version()

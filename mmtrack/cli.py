@@ -627,7 +627,10 @@ def _board_args(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from mmtrack import __version__
+
     parser = _Parser(prog="mmtrack", description="Mobile motion capture with a near-infrared stereo pair.")
+    parser.add_argument("--version", action="version", version=f"mmtrack {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     p = sub.add_parser("track", help="track rigid bodies in a recorded stereo sequence")

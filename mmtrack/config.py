@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from mmtrack.bodies import DEFAULT_DISTANCE_TOLERANCE
 from mmtrack.detect import DetectorConfig
 from mmtrack.errors import ConfigError
 from mmtrack.io.files import read_yaml
@@ -30,7 +31,7 @@ class TriangulationConfig:
 @dataclass(frozen=True)
 class IdentificationConfig:
     method: str = "hypotheses"  # "hypotheses": test every assignment on the images; "distances": the paper's way
-    distance_tolerance: float = 0.006  # metres, on each pairwise marker distance...
+    distance_tolerance: float = DEFAULT_DISTANCE_TOLERANCE  # metres, on each pairwise marker distance...
     distance_sigmas: float = 4.0  # ...or this many sigmas of it, from the points' covariances, if larger
     min_markers: int = 3
     max_hypotheses: int = 32  # assignments tested per body and frame, the most complete first

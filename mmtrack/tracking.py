@@ -23,6 +23,7 @@ is rejected with probability ``1 - gate_probability``.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
@@ -42,6 +43,9 @@ from mmtrack.pipeline import FrameMeasurement, FramePipeline
 from mmtrack.pose import residuals_and_jacobian
 from mmtrack.rig import StereoRig
 from mmtrack.smoother import BodyWindow
+
+#: the decisions that change a track (acquire, restart, drop, a rebuilt window) at INFO; gate rejections at DEBUG
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -78,9 +82,13 @@ class TrackManager:
             self._gate_levels[dof] = float(chi2.ppf(self.config.tracking.gate_probability, dof))
         return self._gate_levels[dof]
 
-    def _count(self, decision: str, name: str) -> None:
+    def _count(self, decision: str, name: str, t: float) -> None:
         self.decisions[decision] = self.decisions.get(decision, 0) + 1
         self.last_decisions[name] = decision
+        if decision != "follow":
+            # a gate rejection shows as "follow identified" (rescued by identification), "coast" or "restart"
+            level = logging.DEBUG if decision in ("coast", "follow identified") else logging.INFO
+            logger.log(level, "%s at t=%.6f: %s", name, t, decision)
 
     # -- one frame ----------------------------------------------------------------
     def update(self, left: np.ndarray, right: np.ndarray, t: float) -> tuple[list[PoseEstimate],
@@ -100,6 +108,8 @@ class TrackManager:
             if gap > tracking.max_frame_gap or gap <= 0 or t - window.t_seen > tracking.coast_time:
                 # frames lost for longer than the motion model bridges, unseen too long, or time that did not
                 # advance (a looped recording, a repeated stamp: no motion model spans it): start again
+                logger.info("%s at t=%.6f: track dropped (frame gap %.3f s, unseen for %.3f s)", name, t, gap,
+                            t - window.t_seen)
                 smoothed += self._drop(name)
         free_left, free_right = np.ones(len(blobs_left), bool), np.ones(len(blobs_right), bool)
         followed: dict[str, Followed] = {}
@@ -147,31 +157,31 @@ class TrackManager:
         if window is None:
             if found is None:
                 return None, None, []
-            self._count("acquire", name)
+            self._count("acquire", name, t)
             return self._start(body, found, t), found, []
         assert followed is not None
         if followed.passed and followed.observation is not None:
             # identification of a followed body is its periodic check
             if found is not None and _disagree(found, followed.observation, window.predict(t)[0]):
-                self._count("restart after check", name)
+                self._count("restart after check", name, t)
                 lost = self._drop(name)
                 return self._start(body, found, t), found, lost
             if found is not None:
                 self.since_check[name] = 0
-            self._count("follow", name)
+            self._count("follow", name, t)
             return self._extend(window, followed, t)
         if found is not None:
             R, position, covariance = window.predict(t)
             if self._agrees(found, R, position, covariance):
                 # association let an outlier through (or missed markers); identification's own association
                 # of the same body, at its fitted pose, keeps the track going
-                self._count("follow identified", name)
+                self._count("follow identified", name, t)
                 chi2_value, residual = self._innovation(found, R, position, covariance)
                 return self._extend(window, Followed(found, True, chi2_value, residual), t)
-            self._count("restart", name)
+            self._count("restart", name, t)
             lost = self._drop(name)
             return self._start(body, found, t), found, lost
-        self._count("coast", name)
+        self._count("coast", name, t)
         return window.estimate(t, False, np.zeros(0, int)), None, []
 
     # -- the actions --------------------------------------------------------------
@@ -230,6 +240,8 @@ class TrackManager:
             # frame, say): the window is lost, the body is not. Start again from this frame, fitted per frame.
             from mmtrack.observation import fit_observation
 
+            logger.info("%s at t=%.6f: the window's system was indeterminate; started again from this frame",
+                        name, t)
             R, position, _ = window.predict(t)
             fit = fit_observation(self.rig, observation, R, position, self.config.pose.refine)
             lost = self._drop(name)

@@ -84,7 +84,7 @@ def test_charuco_board_renders_and_is_detected() -> None:
     assert len(view.ids) == (7 - 1) * (5 - 1)
 
 
-def test_charuco_stereo_calibration_on_synthetic_views() -> None:
+def test_charuco_stereo_calibration_on_synthetic_views(tmp_path: Path) -> None:
     """Project a ChArUco board into a known rig from several poses and recover the rig."""
     from tests.conftest import make_rig
 
@@ -95,10 +95,8 @@ def test_charuco_stereo_calibration_on_synthetic_views() -> None:
     px_per_m = 300 / 0.0254
     corners_board = np.float32([[0, 0], [w, 0], [w, h], [0, h]]) / px_per_m
     rng = np.random.default_rng(3)
-    import tempfile
-
     pairs = []
-    tmp = Path(tempfile.mkdtemp())
+    tmp = tmp_path
     for k in range(8):
         rvec = rng.normal(0, 0.25, 3)
         R, _ = cv2.Rodrigues(rvec)

@@ -94,3 +94,27 @@ def test_other_hostile_input_is_one_line(tmp_path: Path, capsys) -> None:
     existing = tmp_path / "exists.txt"
     existing.write_text("x")
     _one_line_error(capsys, ["sim", "demo", "--out", str(existing)], "exists and is not a folder")
+
+
+def test_the_version_comes_from_the_installed_distribution(capsys) -> None:
+    from importlib.metadata import version
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--version"])
+    assert exit_info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"mmtrack {version('mmtrack')}"
+
+
+def test_the_demo_the_readme_runs_tracks_every_frame_and_the_smoother_helps(capsys) -> None:
+    """`mmtrack demo` (the README's main job): every frame tracked per frame, filtered and smoothed; on its smooth
+    motion each filter in turn has less error than the last, and the covariances are of the right size."""
+    import re
+
+    assert main(["demo"]) == 0
+    out = capsys.readouterr().out
+    rows = re.findall(r"(\d+)/(\d+) frames\s+position RMSE\s+([\d.]+) mm", out)
+    assert len(rows) == 3 and all(done == total for done, total, _ in rows), out
+    per_frame, filtered, smoothed = (float(rmse) for _, _, rmse in rows)
+    assert smoothed < filtered < per_frame
+    for nees in re.findall(r"mean NEES\s+([\d.]+)", out):  # 6 for an honest covariance (6 dof)
+        assert 2.0 <= float(nees) <= 12.0

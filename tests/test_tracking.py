@@ -46,8 +46,11 @@ def test_no_checks_when_switched_off() -> None:
     assert identified == 1
 
 
-def test_time_that_does_not_advance_restarts_the_tracks() -> None:
-    """A recording played twice, or a repeated stamp: the windows start again instead of failing."""
+def test_time_that_does_not_advance_restarts_the_tracks(caplog) -> None:
+    """A recording played twice, or a repeated stamp: the windows start again instead of failing, and the
+    module's logger says so."""
+    import logging
+
     from mmtrack.config import TrackerConfig
     from mmtrack.sim.record import render_frames
     from mmtrack.sim.testbed import get_scenario, paper_rig
@@ -57,10 +60,13 @@ def test_time_that_does_not_advance_restarts_the_tracks() -> None:
     frames = list(render_frames(scenario, rig, seed=4, frames=12))
     tracker = Tracker(rig, scenario.bodies, TrackerConfig())
     seen = []
-    for frame in frames + frames[:6] + frames[5:6]:  # back to the start, then one stamp twice
-        seen += [e for e in tracker.process(frame.left, frame.right, frame.t) if e.valid]
+    with caplog.at_level(logging.INFO, logger="mmtrack.tracking"):
+        for frame in frames + frames[:6] + frames[5:6]:  # back to the start, then one stamp twice
+            seen += [e for e in tracker.process(frame.left, frame.right, frame.t) if e.valid]
     assert len(seen) == len(frames) + 7
     assert tracker.tracks.decisions.get("acquire", 0) == 3
+    messages = [r.getMessage() for r in caplog.records if r.name == "mmtrack.tracking"]
+    assert sum("acquire" in m for m in messages) == 3 and sum("track dropped" in m for m in messages) == 2
 
 
 def test_frames_the_rig_cannot_have_taken_are_refused() -> None:
