@@ -15,6 +15,7 @@ import math
 import os
 from collections.abc import Iterable, Iterator
 from pathlib import Path
+from typing import Any, cast
 
 import cv2
 import numpy as np
@@ -45,10 +46,10 @@ def split_bag_topic(spec: str) -> tuple[Path, str] | None:
 def image_from_message(message, path: str | Path) -> np.ndarray:
     """A numpy image from a sensor_msgs Image or CompressedImage."""
     if hasattr(message, "format"):  # CompressedImage
-        image = cv2.imdecode(np.frombuffer(bytes(message.data), np.uint8), cv2.IMREAD_UNCHANGED)
-        if image is None:
+        decoded = cv2.imdecode(np.frombuffer(bytes(message.data), np.uint8), cv2.IMREAD_UNCHANGED)
+        if decoded is None:
             raise InputFileError(path, f"a {message.format!r} compressed image does not decode")
-        return image
+        return np.asarray(decoded)
     encoding = message.encoding.lower()
     channels = {"mono8": 1, "8uc1": 1, "bgr8": 3, "rgb8": 3, "8uc3": 3, "mono16": 1, "16uc1": 1, "bgra8": 4,
                 "rgba8": 4}
@@ -59,10 +60,10 @@ def image_from_message(message, path: str | Path) -> np.ndarray:
     if dtype == np.uint16 and message.is_bigendian:
         data = data.byteswap()
     row = message.step // np.dtype(dtype).itemsize
-    image = data.reshape(message.height, row)[:, : message.width * channels[encoding]]
+    image: np.ndarray = data.reshape(message.height, row)[:, : message.width * channels[encoding]]
     image = image.reshape(message.height, message.width, channels[encoding]) if channels[encoding] > 1 else image
     if encoding.startswith("rgb"):
-        image = cv2.cvtColor(image, cv2.COLOR_RGBA2BGRA if channels[encoding] == 4 else cv2.COLOR_RGB2BGR)
+        image = np.asarray(cv2.cvtColor(image, cv2.COLOR_RGBA2BGRA if channels[encoding] == 4 else cv2.COLOR_RGB2BGR))
     return np.ascontiguousarray(image)
 
 
@@ -246,7 +247,7 @@ class BagPoseSink:
                                "before are kept in a readable bag") from None
 
     def _seal(self) -> _SealedBag:
-        storage = self.writer.storage
+        storage: Any = self.writer.storage  # rosbags' MCAP writer: its chunk and buffer have no public API
         if storage.chunk.bio.tell():
             storage.close_chunk()
         storage.bio.flush()
@@ -258,7 +259,7 @@ class BagPoseSink:
         if self._ended:
             return
         self._ended = True
-        storage = self.writer.storage
+        storage: Any = self.writer.storage
         try:
             storage.bio.close()
         except OSError:
@@ -270,7 +271,7 @@ class BagPoseSink:
                 handle.write(MCAP_FOOTER_WITHOUT_SUMMARY)
             self.writer.counts = dict(sealed.counts)
             self.writer.min_timestamp, self.writer.max_timestamp = sealed.min_timestamp, sealed.max_timestamp
-            self.writer.storage = _AlreadyEnded(storage.path)
+            cast(Any, self.writer).storage = _AlreadyEnded(storage.path)
             self.writer.close()
 
     def close(self) -> None:

@@ -61,6 +61,8 @@ class LinearRail(Protocol):
 
     def wait(self, timeout: float) -> list[RailStatus]: ...
 
+    def close(self) -> None: ...
+
 
 class GrblRail:
     """A GRBL 1.1 controller driving the rail's carriage along X."""

@@ -30,12 +30,19 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, TextIO
 
 import numpy as np
 import yaml
 
 from mmtrack.errors import InputFileError, MmtrackError
 from mmtrack.io.files import read_yaml
+
+if TYPE_CHECKING:
+    from mmtrack.io.recording import RecordingWriter
+    from mmtrack.testbed.natnet import NatNetClient
+    from mmtrack.testbed.rail import LinearRail
+    from mmtrack.testbed.servo import AX12Servo
 
 #: the paper's protocol (Section V), the defaults of a protocol file
 PAPER_PROTOCOL = {
@@ -187,9 +194,9 @@ class DeviceLog:
 class Devices:
     """What a trial drives and hears from: the servo and rail drivers and the NatNet client."""
 
-    servo: object  # AX12Servo
-    rail: object  # LinearRail
-    natnet: object  # NatNetClient, started
+    servo: AX12Servo
+    rail: LinearRail
+    natnet: NatNetClient  # started
 
     def close(self) -> None:
         self.natnet.close()
@@ -207,7 +214,7 @@ class TrialRunner:
     protocol: Protocol
     out: Path
     devices: Devices
-    cameras: object  # RenderedCameras (dry run) or LiveCameras
+    cameras: RenderedCameras | LiveCameras  # the dry run's or the rig's
     progress: Callable[[str], None] | None = None
     poll_s: float = 0.02
     done: list[Path] = field(default_factory=list)
@@ -327,9 +334,9 @@ class LiveCameras:
             grabber = open_camera(cameras["rgb"], config.camera, rig.image_size)
             self.rgb = CameraStream(grabber, config.camera.queue, config.camera.exposure_us * 1e-6, stall_s=2.0)
             self.rgb.start()
-        self._writer = None
+        self._writer: RecordingWriter | None = None
         self._rgb_folder: Path | None = None
-        self._rgb_stamps = None
+        self._rgb_stamps: TextIO | None = None
         self._window_start = math.inf
         self._lock = threading.Lock()
         self._stop = threading.Event()
@@ -352,6 +359,7 @@ class LiveCameras:
 
         from mmtrack.io.recording import PNG_FAST
 
+        assert self.rgb is not None
         count, counted_for = 0, None
         for t, image in self.rgb:
             if self._stop.is_set():
@@ -363,6 +371,7 @@ class LiveCameras:
                 if folder != counted_for:  # a new trial: its frames count from 0
                     count, counted_for = 0, folder
                 cv2.imwrite(str(folder / "rgb" / f"{count:06d}.png"), image, PNG_FAST)
+                assert self._rgb_stamps is not None  # set with the folder
                 self._rgb_stamps.write(f"{count},{t!r}\n")
                 self._rgb_stamps.flush()
                 count += 1
@@ -386,6 +395,7 @@ class LiveCameras:
             end = time.monotonic()
             writer, self._writer, self._rgb_folder = self._writer, None, None
             stamps, self._rgb_stamps = self._rgb_stamps, None
+        assert writer is not None and stamps is not None, "stop() without begin()"
         writer.close()
         stamps.close()
         return end
@@ -516,7 +526,8 @@ def live_devices(protocol: Protocol) -> Devices:
                       reply_margin_ms=float(servo_settings["reply_margin_ms"]))
     servo.open()
     servo.enable(True)
-    rail = GrblRail(rail_settings["port"], travel=tuple(float(v) for v in rail_settings["travel"]))
+    low, high = (float(v) for v in rail_settings["travel"])
+    rail = GrblRail(rail_settings["port"], travel=(low, high))
     natnet = NatNetClient(mocap["server"], int(mocap["command_port"]), mocap["multicast"])
     natnet.start()
     return Devices(servo, rail, natnet)
@@ -530,6 +541,7 @@ def run_protocol(path: str | Path, out: str | Path, dry_run: bool = False, seed:
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise MmtrackError(f"--out {out}: exists and is not an empty folder (trials are recorded once)")
     testbed = None
+    cameras: RenderedCameras | LiveCameras
     if dry_run:
         from mmtrack.testbed.simulated_testbed import SimulatedTestbed
 
