@@ -11,11 +11,13 @@ import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 
 import cv2
 import numpy as np
 
 from mmtrack.config import TrackerConfig
+from mmtrack.detect import BlobDetector
 from mmtrack.geometry import se3, so3_exp
 from mmtrack.pose import StereoObservations, residuals_and_jacobian
 from mmtrack.sim.record import render_frames
@@ -62,7 +64,7 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
     scene = scenario.scene()
     renderer.render(scene, 0.0, 0)  # ray tables
     times = scenario.times[:frames]
-    render_ms = np.array([1e3 * _times(lambda t=t, k=k: renderer.render(scene, float(t), k), 1)[0]
+    render_ms = np.array([1e3 * _times(partial(renderer.render, scene, float(t), k), 1)[0]
                           for k, t in enumerate(times)])
     sim_frames = list(render_frames(scenario, rig, seed=seed, frames=frames))
     config = TrackerConfig()
@@ -110,7 +112,7 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
 def _end_to_end_ms(tracker: Tracker, frames: list, skip: int | None = None) -> np.ndarray:
     """Per-frame wall time of ``tracker.process``, from frame ``skip`` on (default: once the first frames
     have warmed the caches)."""
-    ms = 1e3 * np.array([_times(lambda f=f: tracker.process(f.left, f.right, f.t), 1)[0] for f in frames])
+    ms = 1e3 * np.array([_times(partial(tracker.process, f.left, f.right, f.t), 1)[0] for f in frames])
     return ms[min(10, len(ms) // 5) if skip is None else skip:]
 
 
@@ -134,7 +136,7 @@ def apriltag_ms(frames: int, seed: int = 0) -> tuple[np.ndarray, float]:
 
     images = [cv2.cvtColor(renderer.render(pose_at, k / 30.0, k), cv2.COLOR_BGR2GRAY) for k in range(min(frames, 60))]
     found = sum(1 for image in images if baseline.detect(image))
-    ms = 1e3 * np.array([_times(lambda image=image: baseline.detect(image), 1)[0] for image in images * 2])
+    ms = 1e3 * np.array([_times(partial(baseline.detect, image), 1)[0] for image in images * 2])
     return ms, found / len(images)
 
 
@@ -241,7 +243,9 @@ def run_soak(minutes: float = 60.0, interval_minutes: float = 10.0, seed: int = 
     body = scenario.bodies[0].name
     per_interval = int(round(interval_minutes * 60 * scenario.fps))
     total = int(round(minutes * 60 * scenario.fps))
-    ms, errors, valid, first = [], [], 0, None
+    ms: list[float] = []
+    errors: list[float] = []
+    valid, first = 0, (0.0, 0.0)
     for k in range(total):
         lap, index = divmod(k, len(period))
         frame = period[index]
@@ -252,12 +256,12 @@ def run_soak(minutes: float = 60.0, interval_minutes: float = 10.0, seed: int = 
         for e in estimates:
             if e.valid:
                 valid += 1
-                errors.append(np.linalg.norm(pose_error(e.position, e.rotation, frame.truth[body])[:3]))
+                errors.append(float(np.linalg.norm(pose_error(e.position, e.rotation, frame.truth[body])[:3])))
         if len(ms) == per_interval or k == total - 1:
             rss = _resident_mb()
             values = np.array(ms)
             summary = (float(np.median(values)), rss)
-            first = first or summary
+            first = summary if k < per_interval else first
             lines.append(f"  minutes {(k + 1 - len(ms)) / scenario.fps / 60:5.1f}-{(k + 1) / scenario.fps / 60:5.1f}: "
                          f"median {summary[0]:.3f} ms  p99 {np.percentile(values, 99):.3f} ms  RSS {rss:.0f} MB  "
                          f"valid {100 * valid / len(ms):5.1f}%  position RMSE "
@@ -299,10 +303,10 @@ def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,
         for label, estimates in results.items():
             errors, scores = [], []
             for frame in sim_frames:
-                e = estimates.get((body, frame.index))
-                if e is not None and e.valid:
-                    errors.append(pose_error(e.position, e.rotation, frame.truth[body]))
-                    scores.append(nees(errors[-1], e.covariance))
+                found = estimates.get((body, frame.index))
+                if found is not None and found.valid:
+                    errors.append(pose_error(found.position, found.rotation, frame.truth[body]))
+                    scores.append(nees(errors[-1], found.covariance))
             if not errors:
                 lines.append(f"    {label:<10s} no valid estimate")
                 continue
@@ -330,13 +334,14 @@ def run_cramer_rao(seed: int = 11) -> list[str]:
         body = scenario.bodies[0]
         tracker = Tracker(rig, scenario.bodies, TrackerConfig(smoother=SmootherConfig(enabled=False)))
         errors, pixel = [], []
-        truth_left = truth_right = T = None
+        truth_left = truth_right = T = np.zeros(0)
         for frame in render_frames(scenario, rig, seed=seed):
             T = frame.truth[body.name]
             truth_left, truth_right = marker_image_centres(rig, body.markers, np.asarray(body.normal),
                                                            body.marker_diameter / 2, body.marker_type, T)
             estimates = tracker.process(frame.left, frame.right, frame.t)
             m = tracker.last_measurement
+            assert m is not None
             for detected, truth in ((m.blobs_left.uv, truth_left), (m.blobs_right.uv, truth_right)):
                 for target in truth:
                     if len(detected):
@@ -445,7 +450,7 @@ def measure_cell(cell: BlobCell, rng: np.random.Generator, positions: int = 4, r
     methods: dict[str, Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]] = {}
     for name in ("fit", "centroid"):
         detector = BlobDetector(DetectorConfig(method=name))
-        methods[name] = lambda image, d=detector: (lambda b: (b.uv, b.sigma))(d.detect(image))
+        methods[name] = partial(_centres_and_sigmas, detector)
     methods["plain"] = plain_centroid
     per: dict[str, list] = {name: [] for name in methods}
     bounds = []
@@ -489,9 +494,14 @@ def detection_timing(frames: int = 60) -> list[str]:
     for name in ("fit", "centroid", "paper"):
         detector = BlobDetector(DetectorConfig(method=name))
         detector.detect(images[0])
-        ms = 1e3 * np.array([_times(lambda image=image, d=detector: d.detect(image), 1)[0] for image in images])
+        ms = 1e3 * np.array([_times(partial(detector.detect, image), 1)[0] for image in images])
         lines.append(StageTiming(f"detect one 640x480 image ({name})", ms).line())
     return lines
+
+
+def _centres_and_sigmas(detector: BlobDetector, image: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    blobs = detector.detect(image)
+    return blobs.uv, blobs.sigma
 
 
 def run_detection(cells: int = 150, seed: int = 5) -> list[str]:
@@ -566,6 +576,7 @@ def run_live(seconds: float = 20.0, seed: int = 0, publish: bool = True) -> list
         for _, estimates in tracker.track(source):
             if publisher is not None:
                 publisher.write(estimates)
+            assert tracker.last_measurement is not None
             latency.append(1e3 * (time.monotonic() - tracker.last_measurement.t))
             valid += sum(e.valid for e in estimates)
     finally:

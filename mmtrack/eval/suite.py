@@ -100,6 +100,7 @@ def score_scene(scene: GeneratedScene, seed: int | None = None, config: TrackerC
     smoother = Tracker(scene.rig, models, config)
     smoother.keep_smoothed()
     frame_estimates, filtered, smoothed, decisions = [], [], {}, []
+    assert smoother.tracks is not None  # the smoother is on: the tracking policy runs
     for frame in frames:
         frame_estimates.append({e.body: e for e in per_frame.process(frame.left, frame.right, frame.t)})
         filtered.append({e.body: e for e in smoother.process(frame.left, frame.right, frame.t)})
@@ -115,7 +116,7 @@ def score_scene(scene: GeneratedScene, seed: int | None = None, config: TrackerC
             scene, crb_every)}
         bound_keys = np.array(sorted(bound_at))
         visible = np.array([scene.visibility(body.name, f.t).both >= 3 for f in frames])
-        errors = {"frame": [], "filtered": [], "smoothed": []}
+        errors: dict[str, list[np.ndarray]] = {"frame": [], "filtered": [], "smoothed": []}
         tracked = {"frame": 0, "filtered": 0}
         flips = {"frame": 0, "filtered": 0}
         expected_median, nees = [], []
@@ -245,7 +246,7 @@ def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 3
     from mmtrack.sim.generalization import generate_scenes
 
     config = TrackerConfig()
-    totals = {"exact": [], "file": [], "refined": []}
+    totals: dict[str, list[float]] = {"exact": [], "file": [], "refined": []}
     scenes: list[str] = []  # the scene of each body scored
     marker_errors, skipped = [], 0
     for scene in generate_scenes(count, frames=frames, first_seed=first_seed):
@@ -271,17 +272,18 @@ def run_refinement_suite(count: int = 20, frames: int = 30, take_frames: int = 3
         for label, models in (("exact", None), ("file", wrong), ("refined", refined)):
             totals[label] += [s.p_rmse_filtered for s in score_scene(scene, config=config, tracked_bodies=models)]
         scenes += [scene.name] * len(scene.bodies)
-    exact, file, refined = (np.array(totals[k]) for k in ("exact", "file", "refined"))
-    ok = np.isfinite(exact) & np.isfinite(refined)
-    lost = int(np.sum(ok & ~np.isfinite(file)))
+    exact, with_file, with_refined = (np.array(totals[k]) for k in ("exact", "file", "refined"))
+    ok = np.isfinite(exact) & np.isfinite(with_refined)
+    lost = int(np.sum(ok & ~np.isfinite(with_file)))
     errors = np.array(marker_errors)
+    ratio = with_refined[ok] / exact[ok]
+    worst = scenes[int(np.argmax(np.where(ok, with_refined / np.where(ok, exact, 1.0), 0.0)))]
     return [f"refinement: {count} generated scenes ({skipped} skipped: a body found in too few frames of its "
             f"take), markers moved {1e3 * error_m:g} mm in the file, refined on another take of {take_frames} frames",
             f"  refined markers: median error {1e3 * np.median(errors):.3f} mm, 90% "
             f"{1e3 * np.quantile(errors, 0.9):.3f} mm, max {1e3 * errors.max():.3f} mm ({len(errors)} markers)",
             f"  filtered position RMSE summed over {ok.sum()} bodies: exact markers {1e3 * exact[ok].sum():.2f} mm, "
-            f"refined {1e3 * refined[ok].sum():.2f} mm (refined / exact {refined[ok].sum() / exact[ok].sum():.3f}); "
-            f"the wrong file tracked {ok.sum() - lost} of them at all",
-            f"  per body, refined / exact: median {np.median(refined[ok] / exact[ok]):.3f}, within 10 % for "
-            f"{int(np.sum(refined[ok] <= 1.1 * exact[ok]))} of {ok.sum()}, worst {np.max(refined[ok] / exact[ok]):.2f} "
-            f"({scenes[int(np.argmax(np.where(ok, refined / np.where(ok, exact, 1.0), 0.0)))]})"]
+            f"refined {1e3 * with_refined[ok].sum():.2f} mm (refined / exact "
+            f"{with_refined[ok].sum() / exact[ok].sum():.3f}); the wrong file tracked {ok.sum() - lost} of them at all",
+            f"  per body, refined / exact: median {np.median(ratio):.3f}, within 10 % for "
+            f"{int(np.sum(ratio <= 1.1))} of {ok.sum()}, worst {np.max(ratio):.2f} ({worst})"]

@@ -34,12 +34,25 @@ STDOUT = "-"
 
 
 class PoseLike(Protocol):
-    body: str
-    t: float
-    position: np.ndarray
-    quaternion: np.ndarray
-    covariance: np.ndarray
-    valid: bool
+    """What the writers read of a pose (read-only: a frozen :class:`~mmtrack.estimate.PoseEstimate` is one)."""
+
+    @property
+    def body(self) -> str: ...
+
+    @property
+    def t(self) -> float: ...
+
+    @property
+    def position(self) -> np.ndarray: ...
+
+    @property
+    def quaternion(self) -> np.ndarray: ...
+
+    @property
+    def covariance(self) -> np.ndarray: ...
+
+    @property
+    def valid(self) -> bool: ...
 
 
 @dataclass

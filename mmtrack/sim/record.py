@@ -15,18 +15,19 @@ from __future__ import annotations
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from mmtrack.bodies import save_bodies
+from mmtrack.bodies import BodyModel, save_bodies
 from mmtrack.geometry import quaternions_xyzw, se3_inverse
 from mmtrack.io.motive import write_motive_csv
 from mmtrack.io.poses import write_truth_csv
 from mmtrack.rig import StereoRig, save_rig
-from mmtrack.sim.render import NirRenderer, RgbRenderer
+from mmtrack.sim.render import NirRenderer, NirSettings, RgbRenderer, Scene
 from mmtrack.sim.testbed import T_A_L, T_A_M, T_B_P, Scenario, paper_rig, rgb_camera
 
 MOCAP_RATE = 120.0
@@ -46,7 +47,23 @@ def pose_to_xyzw(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return T[:3, 3].copy(), quaternions_xyzw(T[:3, :3])
 
 
-def render_frames(scenario: Scenario, rig: StereoRig | None = None, seed: int = 0, frames: int | None = None,
+class RenderableScene(Protocol):
+    """What :func:`render_frames` needs of a scenario: the testbed's :class:`Scenario` or a generated scene."""
+
+    frames: int
+    bodies: list[BodyModel]
+
+    @property
+    def times(self) -> np.ndarray: ...
+
+    def nir_settings(self) -> NirSettings: ...
+
+    def scene(self) -> Scene: ...
+
+    def body_pose(self, name: str, t: float) -> np.ndarray: ...
+
+
+def render_frames(scenario: RenderableScene, rig: StereoRig | None = None, seed: int = 0, frames: int | None = None,
                   rgb: bool = False) -> Iterator[SimFrame]:
     """Yield the scenario's frames (NIR pair, optional RGB) with the exact truth."""
     rig = rig or paper_rig()
@@ -54,6 +71,8 @@ def render_frames(scenario: Scenario, rig: StereoRig | None = None, seed: int = 
     scene = scenario.scene()
     rgb_renderer = None
     if rgb:
+        if not isinstance(scenario, Scenario):
+            raise TypeError("RGB frames are rendered for the testbed's scenarios (the AprilTag on their plate)")
         camera, T_L_rgb = rgb_camera()
         rgb_renderer = RgbRenderer(camera, rig.image_size, scenario.tag_plate(), seed=seed)
         T_rgb_L = se3_inverse(T_L_rgb)
