@@ -167,7 +167,7 @@ def _parse_body(path: Path, index: int, entry: object) -> BodyModel:
                                        f"the {len(markers)} markers")
     return BodyModel(
         name=name, id=body_id, markers=markers, marker_diameter=float(diameter), marker_type=marker_type,
-        normal=tuple(float(v) for v in normal), marker_sigma=marker_sigma,
+        normal=(float(normal[0]), float(normal[1]), float(normal[2])), marker_sigma=marker_sigma,
     )
 
 

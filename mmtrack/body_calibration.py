@@ -46,6 +46,7 @@ from __future__ import annotations
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -184,27 +185,27 @@ def define_body(sightings: Sequence[MarkerSighting], name: str, body_id: int, fo
         raise MmtrackError(f"the markers seen together most often ({len(ids)}) are found together in only "
                            f"{len(shapes)} frames; at least {MIN_FRAMES} are needed")
     used_diameters = np.concatenate([d for _, d in shapes])
-    shapes = np.array([points for points, _ in shapes])
-    mean, aligned = mean_shape(shapes)
+    stacked = np.array([points for points, _ in shapes])
+    mean, aligned = mean_shape(stacked)
     origin, axes = body_axes(mean)
     markers = (mean - origin) @ axes
     # a stable order: counter-clockwise around the body's z from +x (the order `frame` indices refer to)
     order = np.argsort(np.mod(np.arctan2(markers[:, 1], markers[:, 0]), 2 * np.pi))
-    mean, aligned, shapes = mean[order], aligned[:, order], shapes[:, order]
+    mean, aligned, stacked = mean[order], aligned[:, order], stacked[:, order]
     if frame is not None:
         if max(frame) >= len(order) or len(set(frame)) != 3:
             raise MmtrackError(f"--frame needs three different marker numbers below {len(order)}, got {frame}")
         origin, axes = body_axes(mean, frame)
     markers = (mean - origin) @ axes
     scatter = (aligned - mean) @ axes  # each frame's markers, in the body frame, about their mean
-    depth = float(np.median(shapes[:, :, 2]))
-    sigma = np.hypot(scatter.std(axis=0, ddof=1) / np.sqrt(len(shapes)), systematic_sigma(depth, focal))
+    depth = float(np.median(stacked[:, :, 2]))
+    sigma = np.hypot(scatter.std(axis=0, ddof=1) / np.sqrt(len(stacked)), systematic_sigma(depth, focal))
     if diameter is None:
         diameter = float(np.median(used_diameters))
-    distances = np.median(np.linalg.norm(shapes[:, :, None] - shapes[:, None, :], axis=3), axis=0)
+    distances = np.median(np.linalg.norm(stacked[:, :, None] - stacked[:, None, :], axis=3), axis=0)
     body = BodyModel(name, body_id, markers, diameter, marker_type, marker_sigma=sigma)
     top = [(len(s), n) for s, n in counts.most_common(3)]
-    return DefinedBody(body, len(shapes), top, distances)
+    return DefinedBody(body, len(stacked), top, distances)
 
 
 def _frames_of_shape(sightings: Sequence[MarkerSighting], shape: np.ndarray,
@@ -269,7 +270,7 @@ def _residuals(graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
     squared whitened ones (chi-square, before any robust weight) and their number."""
     squares, chi2, count = 0.0, 0.0, 0
     for i in range(measurement_factors):
-        factor = graph.at(i)
+        factor: Any = graph.at(i)  # a NoiseModelFactor; GTSAM's stubs type it as its base
         error = np.asarray(factor.unwhitenedError(values))
         whitened = np.asarray(factor.whitenedError(values))
         squares += float(error @ error)
@@ -337,7 +338,7 @@ def pose_paths(rig: StereoRig, observations: Sequence[tuple[float, BodyObservati
     follows the nearest minimum stays in one. A body that is not flat has one
     minimum, and one path.
     """
-    candidates = [fit_pose_candidates(rig, o.centres(rig), o.fit.R, o.fit.t) for _, o in observations]
+    candidates = [fit_pose_candidates(rig, o.centres(rig), o.fitted.R, o.fitted.t) for _, o in observations]
     segments, first = [], 0
     for k in range(1, len(candidates)):
         # far away a frame's rotation scatters by tenths of a radian: a jump must stand out of that noise too
@@ -397,7 +398,8 @@ def _adjust(observations: Sequence[tuple[float, BodyObservation]], rig: StereoRi
     factors = MeasurementFactors(rig, config.smoother)
     graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
     for k, (_, observation) in enumerate(observations):
-        values.insert(X(k), contract_to_gtsam(se3(observation.fit.R, observation.fit.t), observation.fit.covariance)[0])
+        fit = observation.fitted
+        values.insert(X(k), contract_to_gtsam(se3(fit.R, fit.t), fit.covariance)[0])
         factors.add(graph, observation, X(k), L)
     measured = graph.size()
     for i, marker in enumerate(body.markers):
@@ -442,7 +444,7 @@ def _adjust(observations: Sequence[tuple[float, BodyObservation]], rig: StereoRi
     projector = np.eye(len(covariance)) - basis @ np.linalg.pinv(basis)
     covariance = projector @ covariance @ projector.T
     sigma = np.sqrt(np.clip(np.diag(covariance), 0.0, None)).reshape(-1, 3)
-    depth = float(np.median([o.fit.t[2] for _, o in observations]))
+    depth = float(np.median([o.fitted.t[2] for _, o in observations]))
     written = np.hypot(sigma, systematic_sigma(depth, float(rig.left.K[0, 0])))
     return Refinement(replace(body, markers=refined, marker_sigma=written), refined - body.markers, written,
                       covariance, rms_before, rms_after, chi2 / dof, len(observations), seen)
@@ -473,11 +475,11 @@ def check_body(observations: Sequence[tuple[float, BodyObservation]], rig: Stere
         kept = np.flatnonzero(present)
         sub = replace(body, markers=body.markers[kept], marker_sigma=None)
         remapped = []
-        for t, observation in observations:
+        for stamp, observation in observations:
             keep = np.isin(observation.marker_index, kept)
             if keep.sum() >= 2:
                 renumbered = np.searchsorted(kept, observation.marker_index[keep])
-                remapped.append((t, _select_markers(observation, keep, renumbered, sub)))
+                remapped.append((stamp, _select_markers(observation, keep, renumbered, sub)))
         refinement = refine_body(remapped, rig, sub, config)
     kept = np.flatnonzero(present)
     if refinement is None:

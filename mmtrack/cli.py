@@ -156,13 +156,14 @@ class _Progress:
 def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool):
     from mmtrack.bodies import load_bodies
     from mmtrack.config import load_config
-    from mmtrack.io.capture import is_live, open_live
+    from mmtrack.io.capture import LiveStereoSource, is_live, open_live
     from mmtrack.io.sources import StereoSource
     from mmtrack.rig import load_rig
 
     config = load_config(args.config)
     rig = load_rig(args.rig)
     bodies = load_bodies(args.bodies, config.identification.distance_tolerance) if with_bodies else []
+    source: StereoSource | LiveStereoSource
     if args.stereo is not None or is_live(args.left) or is_live(args.right):
         if args.stereo is not None and (args.left or args.right):
             raise MmtrackError("give --stereo DEVICE or --left and --right, not both")
@@ -227,7 +228,7 @@ def _report_source(source, args: argparse.Namespace) -> None:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from mmtrack.io.poses import STDOUT, PoseSink
+    from mmtrack.io.poses import STDOUT, PoseSink, PoseWriter
     from mmtrack.tracker import Tracker
 
     if args.out is None and not args.publish and args.view is None:
@@ -241,7 +242,7 @@ def cmd_track(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     names = [b.name for b in bodies]
     with contextlib.ExitStack() as outputs:
-        sinks = []
+        sinks: list[PoseWriter] = []
         if args.out is not None:
             if args.format == "rosbag" or (args.format is None and args.out.endswith(".bag")):
                 from mmtrack.io.ros import RosNames
@@ -361,14 +362,15 @@ def cmd_bodies_define(args: argparse.Namespace) -> int:
     from mmtrack.bodies import check_distinguishable, load_bodies, save_bodies
     from mmtrack.body_calibration import define_body, sight_markers
 
-    frame = None
+    frame: tuple[int, int, int] | None = None
     if args.frame is not None:
         try:
-            frame = tuple(int(v) for v in args.frame.split(","))
+            numbers = [int(v) for v in args.frame.split(",")]
         except ValueError:
-            frame = ()
-        if len(frame) != 3:
+            numbers = []
+        if len(numbers) != 3:
             raise MmtrackError(f"--frame takes three marker numbers A,B,C, got {args.frame!r}")
+        frame = (numbers[0], numbers[1], numbers[2])
     if args.diameter is not None and not (math.isfinite(args.diameter) and 0 < args.diameter < 1):
         raise MmtrackError(f"--diameter must be a positive number of metres below 1, got {args.diameter}")
     config, rig, _, source = _load_tracking_inputs(args, with_bodies=False)
@@ -389,6 +391,7 @@ def cmd_bodies_define(args: argparse.Namespace) -> int:
     body = defined.body
     print(f"{len(sightings)} frames; the {len(body)} markers seen together most often (by identity, markers x "
           f"frames: {', '.join(f'{m}x{n}' for m, n in defined.set_counts)}) form the body in {defined.frames} frames")
+    assert body.marker_sigma is not None  # define writes every marker's
     for i, (marker, sigma) in enumerate(zip(body.markers, body.marker_sigma, strict=True)):
         print(f"  marker {i}: [{marker[0]:+.5f}, {marker[1]:+.5f}, {marker[2]:+.5f}] m  "
               f"sigma [{', '.join(f'{1e3 * v:.3f}' for v in sigma)}] mm")
@@ -461,9 +464,12 @@ def cmd_bodies_check(args: argparse.Namespace) -> int:
         checks = check_body(observations, rig, body, config)
         print(f"body '{body.name}': found in {len(observations)} of {len(recording)} frames")
         for c in checks:
-            where = ("not found where the file puts it" if c.correction is None else
-                     f"off by [{', '.join(f'{1e3 * v:+.3f}' for v in c.correction)}] mm "
-                     f"(|{1e3 * np.linalg.norm(c.correction):.3f}| mm, sigma {1e3 * np.linalg.norm(c.sigma):.3f} mm)")
+            if c.correction is None or c.sigma is None:
+                where = "not found where the file puts it"
+            else:
+                where = (f"off by [{', '.join(f'{1e3 * v:+.3f}' for v in c.correction)}] mm "
+                         f"(|{1e3 * np.linalg.norm(c.correction):.3f}| mm, "
+                         f"sigma {1e3 * np.linalg.norm(c.sigma):.3f} mm)")
             mark = {"ok": "ok", "moved": "MOVED", "missing": "MISSING (fell off, or moved beyond the tolerance)"}
             print(f"  marker {c.marker}: {mark[c.verdict]:<8s} seen in {100 * c.seen_fraction:5.1f}% of its "
                   f"body's frames, {where}")
@@ -541,7 +547,7 @@ def cmd_experiment(args: argparse.Namespace) -> int:
 
     if args.quick:
         repetitions = {"static": 1, "angular": 1, "linear": 1}
-        caps = {"static": 15, "angular": 75, "linear": 75}
+        caps: dict[str, int | None] = {"static": 15, "angular": 75, "linear": 75}
     else:
         repetitions = {"static": 30, "angular": 30, "linear": 5}  # the paper's
         caps = {"static": None, "angular": None, "linear": None}

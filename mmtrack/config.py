@@ -235,11 +235,11 @@ def config_from_dict(data: Any, path: str | Path = "tracker.yaml") -> TrackerCon
     if not isinstance(data, dict):
         raise ConfigError(path, "expected a mapping of sections (detection, matching, ...)")
     sections = {f.name: f for f in dataclasses.fields(TrackerConfig)}
-    values = {}
+    values: dict[str, Any] = {}
     for name, section_data in data.items():
         if name not in sections:
             raise ConfigError(path, f"unknown key '{name}' (known: {', '.join(sections)})")
-        cls = sections[name].default_factory  # type: ignore[misc]
+        cls: Any = sections[name].default_factory  # each section's dataclass is its own default factory
         if name == "smoother" and section_data in ("none", False):
             values[name] = SmootherConfig(enabled=False)
             continue

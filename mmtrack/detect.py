@@ -195,14 +195,15 @@ class BlobDetector:
 
     def __init__(self, config: DetectorConfig | None = None) -> None:
         self.config = config or DetectorConfig()
-        self._binary: np.ndarray | None = None
-        self._owner: np.ndarray | None = None
+        # sized by the first frame: a threshold buffer and the fit's pixel-owner map (-1 everywhere between calls)
+        self._binary = np.empty((0, 0), np.uint8)
+        self._owner = np.empty((0, 0), np.int64)
         self._shot_sums = np.zeros(2)
         self.kappa = 0.0
 
     def detect(self, image: np.ndarray) -> Blobs:
         grey = to_grey(image, self.config)
-        if self._binary is None or self._binary.shape != grey.shape:
+        if self._binary.shape != grey.shape:
             self._binary = np.empty_like(grey)
             self._owner = np.full(grey.shape, -1, np.int64)
         if self.config.method == "paper":

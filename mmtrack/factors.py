@@ -19,6 +19,8 @@ frame, ``L(i)`` marker i in the body frame.
 
 from __future__ import annotations
 
+from typing import Any
+
 import gtsam
 import numpy as np
 
@@ -28,7 +30,7 @@ from mmtrack.observation import BodyObservation
 from mmtrack.pose import StereoObservations
 from mmtrack.rig import StereoRig
 
-_ESTIMATORS = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
+_ESTIMATORS: dict[str, Any] = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
                "geman_mcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
 
 

@@ -15,6 +15,8 @@ is fastest at that size.
 
 from __future__ import annotations
 
+from typing import Any
+
 import cv2
 import gtsam
 import numpy as np
@@ -62,16 +64,20 @@ def so3_log(R: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(R.reshape(-1, 3, 3)).as_rotvec().reshape(*R.shape[:-2], 3)
 
 
-def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray | float:
+def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
     """The angle (radians) of the rotation between ``R_a`` and ``R_b``: ``|log(R_a R_b^T)|``."""
+    return float(np.linalg.norm(so3_log(np.asarray(R_a, dtype=np.float64) @ np.asarray(R_b, dtype=np.float64).T)))
+
+
+def rotation_angles(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
+    """:func:`rotation_angle` of (..., 3, 3) stacks, item by item."""
     between = np.asarray(R_a, dtype=np.float64) @ np.swapaxes(np.asarray(R_b, dtype=np.float64), -1, -2)
-    angle = np.linalg.norm(so3_log(between), axis=-1)
-    return float(angle) if np.ndim(angle) == 0 else angle
+    return np.linalg.norm(so3_log(between), axis=-1)
 
 
 def quaternion_xyzw(R: np.ndarray) -> np.ndarray:
     """(qx, qy, qz, qw) of one rotation matrix, qw >= 0 (GTSAM's conversion: ~50x faster than scipy's for one)."""
-    q = gtsam.Rot3(np.asarray(R, dtype=np.float64)).toQuaternion()
+    q: Any = gtsam.Rot3(np.asarray(R, dtype=np.float64)).toQuaternion()  # GTSAM's stubs leave its type unknown
     xyzw = np.array([q.x(), q.y(), q.z(), q.w()])
     return -xyzw if xyzw[3] < 0 else xyzw
 

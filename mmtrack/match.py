@@ -267,7 +267,8 @@ def match_paper(blobs_left: Blobs, blobs_right: Blobs, config: MatcherConfig | N
             assignments.append((error, i, j))
     assignments.sort()
     used_left, used_right = set(), set()
-    pairs, costs = [], []
+    pairs: list[tuple[int, int]] = []
+    costs: list[float] = []
     for position, (error, i, j) in enumerate(assignments):
         if i in used_left or j in used_right:
             continue

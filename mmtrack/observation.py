@@ -68,6 +68,13 @@ class BodyObservation:
     def stereo_count(self) -> int:
         return int(np.sum(self.seen_left & self.seen_right))
 
+    @property
+    def fitted(self) -> PoseFit:
+        """The per-frame pose, for an observation that carries one (identified, or fitted by its caller)."""
+        if self.fit is None:
+            raise ValueError(f"this observation of '{self.body.name}' has no fitted pose")
+        return self.fit
+
     def centres(self, rig: StereoRig) -> StereoObservations:
         """Measurements of the markers' projected centres: shifts removed, right rows corrected.
 

@@ -132,6 +132,7 @@ class TrackManager:
             # a body being checked competes for its own detections; the others' stay claimed
             for name in checking:
                 observation = followed[name].observation
+                assert observation is not None  # only a followed body that passed is checked
                 free_left[observation.blob_left[observation.seen_left]] = True
                 free_right[observation.blob_right[observation.seen_right]] = True
             identification = self.pipeline.identifier.identify(blobs_left, blobs_right, points,

@@ -55,6 +55,14 @@ class PoseLike(Protocol):
     def valid(self) -> bool: ...
 
 
+class PoseWriter(Protocol):
+    """A destination of estimates: a pose file (:class:`PoseSink`), a bag (``BagPoseSink``), a publisher."""
+
+    def write(self, estimates: Iterable[PoseLike]) -> None: ...
+
+    def close(self) -> None: ...
+
+
 @dataclass
 class PoseTrack:
     """A time series of one body's poses.
@@ -189,9 +197,9 @@ def read_pose_csv(path: str | Path) -> dict[str, PoseTrack]:
         data.setdefault(body, []).append((values, valid, cov))
     tracks = {}
     for body, entries in data.items():
-        values = np.array([e[0] for e in entries])
+        table = np.array([e[0] for e in entries])
         covariance = np.array([e[2] for e in entries]).reshape(-1, 6, 6) if has_cov else None
-        tracks[body] = PoseTrack(body, values[:, 0], values[:, 1:4], values[:, 4:8],
+        tracks[body] = PoseTrack(body, table[:, 0], table[:, 1:4], table[:, 4:8],
                                  np.array([e[1] for e in entries]), covariance)
     return tracks
 

@@ -105,7 +105,7 @@ class Ros2Publisher:
     def close(self) -> None:
         # reliable writers hand what is queued to the readers before the participant goes
         time.sleep(FLUSH_S)
-        self.participant = None
+        self.participant = None  # type: ignore[assignment]  # released: the DDS entities go with it
         self.pose_writers = {}
 
 

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from mmtrack.errors import InputFileError, MmtrackError
+from mmtrack.io.poses import PoseLike
 from mmtrack.io.ros import POSE_QOS_DEPTH, POSE_TYPE, TF_QOS_DEPTH, TF_TYPE, RosMessages, RosNames, stamp
 from mmtrack.io.ros import typestore as _typestore
 
@@ -77,7 +78,8 @@ class BagImageSource:
 
         self.bag, self.topic = Path(bag), topic
         self.name = f"{bag}:{topic}"
-        self.fps = None
+        self.fps: float | None = None
+        self.count: int | None = None
         try:
             with Reader(self.bag) as reader:
                 connections = [c for c in reader.connections if c.topic == topic]
@@ -225,7 +227,7 @@ class BagPoseSink:
         except Exception as exc:
             raise MmtrackError(f"{self.path}: cannot write a ROS 2 bag: {exc}") from None
 
-    def write(self, estimates: Iterable) -> None:
+    def write(self, estimates: Iterable[PoseLike]) -> None:
         """One frame's messages; a stamp a bag cannot hold (before 1970) is refused before anything is written."""
         messages = self.messages.frame(estimates, self.bodies)
         for _, t, _ in messages:

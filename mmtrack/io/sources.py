@@ -12,6 +12,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from itertools import chain, islice
 from pathlib import Path
+from typing import Protocol
 
 import cv2
 import numpy as np
@@ -42,24 +43,41 @@ def list_images(spec: str | Path) -> list[Path]:
     raise InputFileError(path, "expected a folder of images or a glob")
 
 
-class FrameSource:
-    """One camera's frames, in order. ``fps`` is None when the source has no rate."""
+class FrameSource(Protocol):
+    """One camera's frames, in order (an image folder or glob, a video, a bag topic: :func:`open_source`).
+
+    ``fps`` and ``count`` are None where the source does not know them.
+    """
+
+    name: str
+    fps: float | None
+    count: int | None
+    has_stamps: bool  # True where each frame carries its own time (ROS bags)
+
+    def frames(self) -> Iterator[np.ndarray]: ...
+
+    def timed_frames(self) -> Iterator[tuple[float | None, np.ndarray]]:
+        """Frames with the source's own time stamps, where it has them (ROS bags), else None."""
+        ...
+
+
+class _UnstampedSource:
+    """A source whose frames carry no time of their own (files)."""
 
     name: str
     fps: float | None = None
     count: int | None = None
-    has_stamps = False  # True where each frame carries its own time (ROS bags)
+    has_stamps = False
 
-    def frames(self) -> Iterator[np.ndarray]:  # pragma: no cover - interface
+    def frames(self) -> Iterator[np.ndarray]:  # pragma: no cover - each source defines it
         raise NotImplementedError
 
     def timed_frames(self) -> Iterator[tuple[float | None, np.ndarray]]:
-        """Frames with the source's own time stamps, where it has them (ROS bags), else None."""
         for frame in self.frames():
             yield None, frame
 
 
-class ImageFolderSource(FrameSource):
+class ImageFolderSource(_UnstampedSource):
     def __init__(self, spec: str | Path) -> None:
         self.files = list_images(spec)
         self.name = str(spec)
@@ -70,7 +88,7 @@ class ImageFolderSource(FrameSource):
             yield read_image(path)
 
 
-class VideoSource(FrameSource):
+class VideoSource(_UnstampedSource):
     def __init__(self, path: str | Path) -> None:
         self.name = str(path)
         capture = cv2.VideoCapture(self.name)
@@ -94,6 +112,14 @@ class VideoSource(FrameSource):
                 yield frame
         finally:
             capture.release()
+
+
+def _stamped(source: FrameSource) -> Iterator[tuple[float, np.ndarray]]:
+    """The frames of a source that stamps each of them (``has_stamps``), with their stamps."""
+    for t, frame in source.timed_frames():
+        if t is None:
+            raise SourceError(f"{source.name}: a frame without a stamp, in a source that stamps its frames")
+        yield t, frame
 
 
 def open_source(spec: str | Path) -> FrameSource:
@@ -122,7 +148,7 @@ def read_stamps(path: str | Path) -> np.ndarray:
     if "frame" not in header or "t" not in header:
         raise InputFileError(path, f"header must name columns 'frame' and 't', got {','.join(header)}")
     i_frame, i_t = header.index("frame"), header.index("t")
-    times = []
+    times: list[float] = []
     for line, row in enumerate(rows[1:], start=2):
         if not any(cell.strip() for cell in row):
             continue
@@ -178,7 +204,7 @@ class StereoSource:
             raise SourceError(
                 f"{self.left.name} has {self.left.count} frames but {self.right.name} has {self.right.count}"
             )
-        if self.stamps is not None and folders and len(self.stamps) != self.left.count:
+        if stamps is not None and self.stamps is not None and folders and len(self.stamps) != self.left.count:
             raise InputFileError(stamps, f"{len(self.stamps)} rows but the image folders hold {self.left.count} frames")
         if fps is not None and not (np.isfinite(fps) and fps > 0):
             raise SourceError(f"--fps must be a positive finite frame rate, got {fps}")
@@ -198,12 +224,12 @@ class StereoSource:
 
         A frame lost on one topic then costs that frame, not every later pair.
         """
-        lefts = iter(self.left.timed_frames())
+        lefts = _stamped(self.left)
         ahead = list(islice(lefts, self.PERIOD_LOOKAHEAD))
         period = 1.0 / self.fps if self.fps else frame_period(t for t, _ in ahead)
         if period is None:
             period = np.inf  # one frame: anything pairs with it
-        pairs = pair_by_stamp(chain(ahead, lefts), self.right.timed_frames(), self.pair_window * period,
+        pairs = pair_by_stamp(chain(ahead, lefts), _stamped(self.right), self.pair_window * period,
                               self.pairing)
         for index, (t, left, right, _, _) in enumerate(pairs):
             yield StereoFrame(index, t, left, right)

@@ -333,7 +333,8 @@ class NatNetClient:
         samples = []
         for body in frame.rigid_bodies:
             position = tuple(float(v) for v in body.pos)
-            quaternion = tuple(float(v) for v in body.rot)
+            qx, qy, qz, qw = (float(v) for v in body.rot)
+            quaternion = (qx, qy, qz, qw)
             finite = all(math.isfinite(v) for v in (*position, *quaternion))
             valid = bool(body.tracking_valid if body.tracking_valid is not None else True) and finite
             samples.append(RigidBodySample(

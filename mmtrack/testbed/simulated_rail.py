@@ -47,7 +47,7 @@ class SimulatedGrbl(PseudoTerminalDevice):
         self._buffer = b""
         super().__init__()
         self.start()
-        self._send(BANNER)
+        self._send_text(BANNER)
 
     # -- the outside world --------------------------------------------------------
     def trigger_alarm(self, code: int = ALARM_HARD_LIMIT) -> None:
@@ -56,11 +56,12 @@ class SimulatedGrbl(PseudoTerminalDevice):
             self._tick()
             self.target = self.position
             self.state = "Alarm"
-            self._send(f"ALARM:{code}\r\n")
+            self._send_text(f"ALARM:{code}\r\n")
 
     # -- the controller -----------------------------------------------------------
-    def _send(self, text: str) -> None:  # type: ignore[override] - GRBL speaks text
-        super()._send(text.encode())
+    def _send_text(self, text: str) -> None:
+        """GRBL speaks text."""
+        self._send(text.encode())
 
     def _tick(self) -> None:
         now = time.monotonic()
@@ -79,11 +80,11 @@ class SimulatedGrbl(PseudoTerminalDevice):
             if byte == ord("?"):  # real-time: answered at once, never queued as a line
                 with self._lock:
                     self._tick()
-                    self._send(f"<{self.state}|MPos:{self.position:.3f},0.000,0.000|FS:{self.feed:.0f},0>\r\n")
+                    self._send_text(f"<{self.state}|MPos:{self.position:.3f},0.000,0.000|FS:{self.feed:.0f},0>\r\n")
             elif byte == 0x18:
                 with self._lock:
                     self.target, self.state, self._buffer = self.position, "Alarm", b""
-                    self._send(BANNER)
+                    self._send_text(BANNER)
             elif byte in (ord("\n"), ord("\r")):
                 line, self._buffer = self._buffer.decode(errors="replace").strip(), b""
                 if line:
@@ -95,7 +96,7 @@ class SimulatedGrbl(PseudoTerminalDevice):
         if self.drop_next_reply:
             self.drop_next_reply = False
             return
-        self._send(text)
+        self._send_text(text)
 
     def _command(self, line: str) -> None:
         self.lines_seen.append(line)
@@ -130,7 +131,7 @@ class SimulatedGrbl(PseudoTerminalDevice):
                 # GRBL checks a target against the travel before moving and alarms without moving
                 self.state = "Alarm"
                 self._reply("ok\r\n")
-                self._send(f"ALARM:{ALARM_SOFT_LIMIT}\r\n")
+                self._send_text(f"ALARM:{ALARM_SOFT_LIMIT}\r\n")
                 return
             self.target = target
             self.state = "Run" if self.target != self.position else self.state
