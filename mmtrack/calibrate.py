@@ -166,7 +166,7 @@ def calibrate_stereo(pairs: Sequence[tuple[str | Path, str | Path]], board: Boar
     finder = BoardFinder(board)
     object_points, left_points, right_points = [], [], []
     found, used = [], []
-    image_size = None
+    image_size: tuple[int, int] | None = None
     for index, (left_path, right_path) in enumerate(pairs):
         grey_l, grey_r = _read_grey(Path(left_path)), _read_grey(Path(right_path))
         size = (grey_l.shape[1], grey_l.shape[0])
@@ -190,7 +190,7 @@ def calibrate_stereo(pairs: Sequence[tuple[str | Path, str | Path]], board: Boar
         left_points.append(common[1])
         right_points.append(common[2])
         used.append(index)
-    if len(used) < 3:
+    if len(used) < 3 or image_size is None:
         raise MmtrackError(f"the board was found in both images of only {len(used)} pair(s); at least 3 are needed")
     mono_flags = cv2.CALIB_FIX_K3
     rms_l, K1, D1, _, _ = cv2.calibrateCamera(object_points, left_points, image_size, None, None, flags=mono_flags)

@@ -48,7 +48,7 @@ def serve(requests, results) -> None:
     try:
         from multiprocessing import resource_tracker
 
-        resource_tracker.unregister(memory._name, "shared_memory")  # noqa: SLF001 - no public handle before 3.13
+        resource_tracker.unregister(memory._name, "shared_memory")  # type: ignore[attr-defined]  # noqa: SLF001 - no public handle before 3.13
     except (ImportError, AttributeError, KeyError):
         pass
     ring = np.ndarray((slots, 2, *shape), dtype=np.dtype(dtype), buffer=memory.buf)
@@ -64,6 +64,7 @@ def serve(requests, results) -> None:
                 break
             slot, images = request
             left, right = (ring[slot, 0], ring[slot, 1]) if slot != _INLINE else images
+            answer: tuple[Blobs | None, Blobs | None, str | None]
             try:
                 answer = (left_detector.detect(left), right_detector.detect(right), None)
             except Exception as exc:  # noqa: BLE001 - handed to the caller, who raises it
@@ -151,6 +152,7 @@ class DetectionProcess:
         if self._process is not None:
             process, self._process = self._process, None
             try:
+                assert process.stdin is not None  # started with stdin=PIPE
                 pickle.dump(None, process.stdin)
                 process.stdin.close()
             except OSError:  # it is gone already

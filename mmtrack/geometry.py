@@ -20,6 +20,7 @@ from typing import Any
 import cv2
 import gtsam
 import numpy as np
+import numpy.typing as npt
 from scipy.spatial.transform import Rotation
 
 
@@ -48,7 +49,7 @@ def se3_inverse(T: np.ndarray) -> np.ndarray:
     return se3(R_inverse, -np.einsum("...ij,...j->...i", R_inverse, T[..., :3, 3]))
 
 
-def so3_exp(rotation_vector: np.ndarray) -> np.ndarray:
+def so3_exp(rotation_vector: npt.ArrayLike) -> np.ndarray:
     """(..., 3) rotation vectors → (..., 3, 3) rotation matrices."""
     v = np.asarray(rotation_vector, dtype=np.float64)
     if v.shape == (3,):

@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -355,10 +356,10 @@ def _as_rotation(path: Path, name: str, value: object) -> np.ndarray:
     return u @ vt
 
 
-def _as_image_size(path: Path, value: object) -> tuple[int, int]:
+def _as_image_size(path: Path, value: Any) -> tuple[int, int]:
     try:
-        width, height = (int(v) for v in value)  # type: ignore[union-attr]
-        exact = all(float(v) == int(v) for v in value)  # type: ignore[union-attr]
+        width, height = (int(v) for v in value)
+        exact = all(float(v) == int(v) for v in value)
     except (TypeError, ValueError, OverflowError):
         raise InputFileError(path, f"image_size must be [width, height], got {value!r}") from None
     if not exact or width <= 0 or height <= 0:
@@ -494,7 +495,7 @@ def load_opencv_storage(path: str | Path) -> StereoRig:
         for key, value in values.items():
             if value is None:
                 raise InputFileError(path, f"missing key '{key}'")
-        size = None
+        size: Any = None
         for key in ("image_size", "imageSize", "size"):
             candidate = _fs_matrix(storage, key)
             if candidate is not None:
@@ -507,9 +508,8 @@ def load_opencv_storage(path: str | Path) -> StereoRig:
             size = [width.real(), height.real()]
     finally:
         storage.release()
-    return rig_from_arrays(
-        path, size, values["M1"], values["D1"], values["M2"], values["D2"], values["R"], values["T"].ravel()
-    )
+    m = {key: value for key, value in values.items() if value is not None}  # every one of them, checked above
+    return rig_from_arrays(path, size, m["M1"], m["D1"], m["M2"], m["D2"], m["R"], m["T"].ravel())
 
 
 def _ros_matrix(path: Path, info: dict, key: str) -> np.ndarray:

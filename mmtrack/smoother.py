@@ -118,13 +118,13 @@ class BodyWindow:
         values.insert(X(0), pose)
         values.insert(V(0), np.zeros(6))
         graph.add(gtsam.PriorFactorVector(V(0), np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(_FIRST_VELOCITY_SIGMA)))
-        stamps = {X(0): t, V(0): t}
+        stamps: dict[int, float] = {X(0): t, V(0): t}
         for i, marker in enumerate(body.markers):
             values.insert(L(i), gtsam.Point3(marker))
             graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker), landmark_noise(body, i, settings)))
             stamps[L(i)] = t
         factors.add(graph, observation, X(0), L)
-        self.smoother.update(graph, values, stamps)
+        self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
         self.window.append((0, t, observation.marker_index))
         self._read_back()
 
@@ -175,9 +175,9 @@ class BodyWindow:
         graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), self.t),
                                               gtsam.StateData(X(k), V(k), t), self.q))
         self.factors.add(graph, observation, X(k), L, centres)
-        stamps = {X(k): t, V(k): t}
+        stamps: dict[int, float] = {X(k): t, V(k): t}
         stamps.update({L(i): t for i in range(len(self.body))})
-        self.smoother.update(graph, values, stamps)
+        self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
         # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started. Where even the
         # robust start misses the detections by more than their noise (an outlier, too few detections to fit),
         # the robust weights evaluated there under-count the frame's information and the pose is a step short

@@ -72,7 +72,7 @@ class RerunViewer:
                 self.stream.save(self.path)
             except Exception as exc:  # rerun's own error for an unwritable path
                 raise MmtrackError(f"{self.path}: cannot write the viewer's log: {exc}") from None
-        self.trails = {b.name: deque(maxlen=trail) for b in bodies}
+        self.trails: dict[str, deque[np.ndarray]] = {b.name: deque(maxlen=trail) for b in bodies}
         self.stream.log("world", rr.ViewCoordinates.RDF, static=True)  # OpenCV's camera frame: x right, y down
         for body in bodies:
             self.stream.log(f"world/bodies/{body.name}/markers",

@@ -9,6 +9,7 @@ from mmtrack.geometry import (
     quaternion_xyzw,
     quaternions_xyzw,
     rotation_angle,
+    rotation_angles,
     rotations_from_xyzw,
     se3,
     se3_inverse,
@@ -49,7 +50,7 @@ def test_the_angle_between_two_rotations() -> None:
     turn = so3_exp(np.array([0.0, 0.3, 0.0]))
     assert np.isclose(rotation_angle(turn @ R, R), 0.3)
     assert isinstance(rotation_angle(R, R), float)
-    assert np.allclose(rotation_angle(np.stack([turn @ R, R]), np.stack([R, R])), [0.3, 0.0])
+    assert np.allclose(rotation_angles(np.stack([turn @ R, R]), np.stack([R, R])), [0.3, 0.0])
 
 
 def test_quaternions_round_trip_with_the_scalar_last_and_w_non_negative() -> None:

@@ -146,6 +146,7 @@ def run_trial(scenario: Scenario, seed: int, frames: int | None = None) -> tuple
     count = 0
     for frame in render_frames(scenario, rig, seed=seed, frames=frames, rgb=True):
         count += 1
+        assert frame.rgb is not None  # rendered with rgb=True
         tags = [tag for tag in apriltag.detect(frame.rgb) if tag.tag_id == scenario.tag_plate().tag_id]
         if tags:
             T = T_left_rgb @ se3(tags[0].R, tags[0].t)  # the tag frame is the plate's body frame

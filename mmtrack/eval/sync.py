@@ -172,12 +172,13 @@ def hand_eye_least_squares(mocap_relative: np.ndarray, tracked: np.ndarray,
             starts.append(hand_eye(A, T))
         except cv2.error:
             pass  # too few poses for OpenCV's solver; the first start serves
-    best = None
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
     for X0, Y0 in starts:
         fit = least_squares(residuals, np.zeros(12), args=(X0, Y0), method="trf", x_scale=np.r_[[1.0] * 3,
                             [0.1] * 3, [1.0] * 3, [0.1] * 3])
         if best is None or fit.cost < best[0]:
             best = (fit.cost, X0 @ _exp(fit.x[:6]), _exp(fit.x[6:]) @ Y0)
+    assert best is not None  # there is always the first start
     return best[1], best[2], 2.0 * best[0] / (6 * len(A))
 
 

@@ -27,7 +27,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol
 
 import cv2
 import numpy as np
@@ -80,7 +80,7 @@ def camera_settings(config: CameraConfig, size: tuple[int, int]) -> list[tuple[s
     """(name, OpenCV property, value, shown value) in the order they are applied: the format first."""
     settings = []
     if config.fourcc:
-        settings.append(("fourcc", cv2.CAP_PROP_FOURCC, float(cv2.VideoWriter_fourcc(*config.fourcc)), config.fourcc))
+        settings.append(("fourcc", cv2.CAP_PROP_FOURCC, float(cv2.VideoWriter.fourcc(*config.fourcc)), config.fourcc))
     settings += [("width", cv2.CAP_PROP_FRAME_WIDTH, float(size[0]), str(size[0])),
                  ("height", cv2.CAP_PROP_FRAME_HEIGHT, float(size[1]), str(size[1])),
                  ("fps", cv2.CAP_PROP_FPS, config.fps, f"{config.fps:g}")]
@@ -116,7 +116,7 @@ class OpenCVCamera:
     """A UVC camera through OpenCV's V4L2 backend, with the ``camera:`` settings applied and checked."""
 
     def __init__(self, device: str | int, config: CameraConfig, size: tuple[int, int],
-                 open_capture: Callable[..., object] = cv2.VideoCapture) -> None:
+                 open_capture: Callable[..., Any] = cv2.VideoCapture) -> None:
         self.name = str(device)
         target = int(device) if str(device).isdigit() else str(device)
         self.capture = open_capture(target, cv2.CAP_V4L2)
@@ -155,7 +155,7 @@ class RecordingCamera:
     stamps on arrival).
     """
 
-    def __init__(self, images: Sequence[np.ndarray], stamps: Sequence[float], *, name: str = "play",
+    def __init__(self, images: Sequence[np.ndarray], stamps: Sequence[float] | np.ndarray, *, name: str = "play",
                  start: float | None = None, drop: Sequence[int] = (), jitter_s: float = 0.0,
                  stop_after: int | None = None, skip: int = 0, driver_stamps: bool = True, seed: int = 0) -> None:
         if len(images) != len(stamps):

@@ -118,7 +118,7 @@ class WholeFrameFiles:
         """``paths``: a file per key, opened for writing; or ``stream`` (standard output) under the key ""."""
         self.label = label
         self.frames = 0
-        self._handles: dict[str, IO[str]] = {}
+        self._handles: dict[str, IO[str] | _Unclosed] = {}
         self._whole: dict[str, int] = {}
         self._truncatable = stream is None
         try:
@@ -183,3 +183,6 @@ class _Unclosed:
 
     def close(self) -> None:
         self.stream.flush()
+
+    def tell(self) -> int:  # pragma: no cover - standard output is never truncated, so never asked
+        return 0

@@ -92,7 +92,7 @@ def read_motive_csv(path: str | Path) -> MotiveTake:
             valid = np.all(np.isfinite(rotation), axis=1) & np.all(np.isfinite(position), axis=1)
             take.rigid_bodies[name] = PoseTrack(name, take.t.copy(), position, rotation, valid)
         elif kind == "Marker" and quantity == "Position" and None not in xyz:
-            take.markers[name] = table[:, xyz] * scale
+            take.markers[name] = table[:, [i for i in xyz if i is not None]] * scale
     return take
 
 

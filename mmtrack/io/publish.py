@@ -65,7 +65,7 @@ class Ros2Publisher:
             return Qos(Policy.Reliability.Reliable(duration(milliseconds=100)), Policy.History.KeepLast(depth),
                        Policy.Durability.Volatile)
 
-        self.pose_writers = {}
+        self.pose_writers: dict[str, DataWriter] = {}
         for body in self.bodies:
             topic = Topic(self.participant, msg.dds_topic(self.names.pose_topic(body)), msg.PoseWithCovarianceStamped)
             self.pose_writers[body] = DataWriter(self.participant, topic, qos(POSE_QOS_DEPTH))

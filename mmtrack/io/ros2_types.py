@@ -56,7 +56,7 @@ class Pose(IdlStruct, typename="geometry_msgs::msg::dds_::Pose_"):
 @dataclass
 class PoseWithCovariance(IdlStruct, typename="geometry_msgs::msg::dds_::PoseWithCovariance_"):
     pose: Pose
-    covariance: array[float64, 36]
+    covariance: array[float64, 36]  # type: ignore[type-arg, valid-type]  # cyclonedds reads it at run time
 
 
 @dataclass
@@ -80,7 +80,7 @@ class TransformStamped(IdlStruct, typename="geometry_msgs::msg::dds_::TransformS
 
 @dataclass
 class TFMessage(IdlStruct, typename="tf2_msgs::msg::dds_::TFMessage_"):
-    transforms: sequence[TransformStamped]
+    transforms: sequence[TransformStamped]  # type: ignore[type-arg]
 
 
 def dds_topic(ros_topic: str) -> str:

@@ -89,9 +89,9 @@ def blob_signal(size: tuple[int, int], centre: tuple[float, float], diameter: fl
             kernel[j, i + 1] += a * (1 - b)
             kernel[j + 1, i] += (1 - a) * b
             kernel[j + 1, i + 1] += a * b
-        fine = cv2.filter2D(fine, -1, kernel / kernel.sum(), borderType=cv2.BORDER_CONSTANT)
+        fine = np.asarray(cv2.filter2D(fine, -1, kernel / kernel.sum(), borderType=cv2.BORDER_CONSTANT))
     if psf_sigma > 0:
-        fine = cv2.GaussianBlur(fine, (0, 0), psf_sigma * s, borderType=cv2.BORDER_CONSTANT)
+        fine = np.asarray(cv2.GaussianBlur(fine, (0, 0), psf_sigma * s, borderType=cv2.BORDER_CONSTANT))
     image = np.zeros((height, width))
     image[v0:v1, u0:u1] = fine.reshape(v1 - v0, s, u1 - u0, s).mean(axis=(1, 3))
     return image
@@ -108,15 +108,15 @@ def blob_cramer_rao(size: tuple[int, int], centre: tuple[float, float], diameter
     scale = contrast / image.max()
     mean = scale * image + background
     weight = pixel_information_weight(mean, read_noise, shot_noise)
-    gradient = []
+    rows = []
     for axis in range(2):
-        plus, minus = list(centre), list(centre)
-        plus[axis] += step
-        minus[axis] -= step
-        difference = blob_signal(size, tuple(plus), diameter, psf_sigma, blur) - blob_signal(
-            size, tuple(minus), diameter, psf_sigma, blur)
-        gradient.append(scale * difference.ravel() / (2 * step))
-    gradient = np.array(gradient)
+        offset = (step, 0.0) if axis == 0 else (0.0, step)
+        plus = (centre[0] + offset[0], centre[1] + offset[1])
+        minus = (centre[0] - offset[0], centre[1] - offset[1])
+        difference = blob_signal(size, plus, diameter, psf_sigma, blur) - blob_signal(
+            size, minus, diameter, psf_sigma, blur)
+        rows.append(scale * difference.ravel() / (2 * step))
+    gradient = np.array(rows)
     return np.linalg.inv((gradient * weight.ravel()) @ gradient.T), mean
 
 

@@ -56,6 +56,10 @@ MIN_DISTANCE = 0.4
 IMAGE_MARGIN_PX = 4.0
 
 
+def _triple(v: np.ndarray) -> tuple[float, float, float]:
+    return float(v[0]), float(v[1]), float(v[2])
+
+
 def _random_rotation(rng: np.random.Generator) -> np.ndarray:
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
@@ -182,7 +186,7 @@ def random_body(rng: np.random.Generator, name: str, body_id: int,
         origin *= rng.uniform(0.02, 0.10) / np.linalg.norm(origin)
         markers = centred @ frame.T + origin
         body = BodyModel(name=name, id=body_id, markers=markers, marker_diameter=float(diameter), marker_type=kind,
-                         normal=tuple(float(v) for v in frame @ np.array([0.0, 0.0, -1.0])))
+                         normal=_triple(frame @ np.array([0.0, 0.0, -1.0])))
         try:
             check_distinguishable([*others, body], ASYMMETRY)
         except InputFileError:
@@ -340,7 +344,7 @@ class GeneratedScene:
         poses = poses or self.poses
         out = []
         for body in self.bodies:
-            markers = [SimMarker(tuple(m), body.marker_diameter / 2, kind=body.marker_type, normal=tuple(body.normal),
+            markers = [SimMarker(_triple(m), body.marker_diameter / 2, kind=body.marker_type, normal=body.normal,
                                  reflectivity=float(self.parameters.get(f"reflectivity_{body.name}_{i}", 1.0)))
                        for i, m in enumerate(body.markers)]
             out.append(SceneBody(body.name, markers, poses[body.name]))

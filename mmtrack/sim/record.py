@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Protocol
 
@@ -102,6 +103,7 @@ def write_stamped_recording(scenario: Scenario, out: str | Path, start: float, s
     stamps, truth_rows = [], []
     for frame in render_frames(scenario, rig, seed=seed, rgb=True):
         name = f"{frame.index:06d}.png"
+        assert frame.rgb is not None  # rendered with rgb=True
         for sub, image in (("left", frame.left), ("right", frame.right), ("rgb", frame.rgb)):
             cv2.imwrite(str(out / sub / name), image, png)
         stamps.append((frame.index, start + frame.t))
@@ -114,6 +116,11 @@ def write_stamped_recording(scenario: Scenario, out: str | Path, start: float, s
 
 
 MocapStreams = dict[str, tuple[np.ndarray, np.ndarray]]
+
+
+def _world_pose_of_marker_plate(scenario: Scenario, body: str, t: float) -> np.ndarray:
+    """Where the mocap sees a body's plate: its pose in the world times the plate's offset."""
+    return scenario.world_pose(body, t) @ T_B_P
 
 
 def mocap_stream(scenario: Scenario, seed: int = 0, clock_offset: float = 0.007, position_noise: float = 0.0002,
@@ -131,7 +138,7 @@ def mocap_stream(scenario: Scenario, seed: int = 0, clock_offset: float = 0.007,
     streams: MocapStreams = {}
     pose_functions = {"assembly": lambda t: scenario.assembly_at(t) @ T_A_M}
     for body in scenario.bodies:
-        pose_functions[body.name] = lambda t, n=body.name: scenario.world_pose(n, t) @ T_B_P
+        pose_functions[body.name] = partial(_world_pose_of_marker_plate, scenario, body.name)
     for name, pose_at in pose_functions.items():
         positions, quaternions = [], []
         for t in camera_t:

@@ -261,7 +261,7 @@ class NirRenderer:
             for index, marker in enumerate(body.markers):
                 if index in hidden:
                     continue
-                centres = np.array([transform(p, marker.centre) for p in poses])
+                centres = np.array([transform(p, np.asarray(marker.centre)) for p in poses])
                 normals = np.array([p[:3, :3] @ np.asarray(marker.normal) for p in poses])
                 states.append(_MarkerState(centres, normals, marker))
         return states
@@ -313,7 +313,8 @@ class NirRenderer:
             if st.optical_blur_px > 0:
                 # the optics blur the light before the pixels integrate it: blurring pixel values instead
                 # would keep the pixel grid's sampling error in every centroid ("pixel locking", 0.01 px)
-                signal = cv2.GaussianBlur(signal, (0, 0), st.optical_blur_px * s, borderType=cv2.BORDER_CONSTANT)
+                signal = np.asarray(cv2.GaussianBlur(signal, (0, 0), st.optical_blur_px * s,
+                                                     borderType=cv2.BORDER_CONSTANT), dtype=np.float32)
             image[v0:v1, u0:u1] += signal.reshape(v1 - v0, s, u1 - u0, s).mean(axis=(1, 3))
         return image
 
@@ -500,7 +501,7 @@ class RgbRenderer:
             accum /= samples
             image[v0:v1, u0:u1] = accum.reshape(v1 - v0, s, u1 - u0, s).mean(axis=(1, 3))
         if st.optical_blur_px > 0:
-            image = cv2.GaussianBlur(image, (0, 0), st.optical_blur_px)
+            image = np.asarray(cv2.GaussianBlur(image, (0, 0), st.optical_blur_px), dtype=np.float32)
         rng = np.random.default_rng(np.random.SeedSequence([self.seed, frame, 7]).generate_state(1)[0])
         planes = []
         for _ in range(3):

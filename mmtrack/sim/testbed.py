@@ -24,6 +24,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import cv2
 import numpy as np
@@ -185,9 +186,9 @@ class Scenario:
     def scene(self) -> Scene:
         bodies = []
         for model in self.bodies:
-            markers = [SimMarker(tuple(m), model.marker_diameter / 2, kind=model.marker_type,
-                                 normal=tuple(model.normal)) for m in model.markers]
-            bodies.append(SceneBody(model.name, markers, lambda t, n=model.name: self.body_pose(n, t),
+            markers = [SimMarker((float(m[0]), float(m[1]), float(m[2])), model.marker_diameter / 2,
+                                 kind=model.marker_type, normal=model.normal) for m in model.markers]
+            bodies.append(SceneBody(model.name, markers, partial(self.body_pose, model.name),
                                     self.hidden.get(model.name, lambda frame: set())))
         return Scene(bodies + self.clutter, list(self.blobs))
 
@@ -340,11 +341,11 @@ def scenarios() -> dict[str, Callable[[], Scenario]]:
     table: dict[str, Callable[[], Scenario]] = {}
     for d in STATIC_DISTANCES:
         for a in STATIC_YAWS:
-            table[_static(d, a).name] = lambda d=d, a=a: _static(d, a)
+            table[_static(d, a).name] = partial(_static, d, a)
     for w in ANGULAR_SPEEDS:
-        table[_angular(w).name] = lambda w=w: _angular(w)
+        table[_angular(w).name] = partial(_angular, w)
     for v in LINEAR_SPEEDS_CM:
-        table[_linear(v).name] = lambda v=v: _linear(v)
+        table[_linear(v).name] = partial(_linear, v)
     for factory in (_clutter, _occlusion, _two_bodies, _demo):
         table[factory().name] = factory
     return table

@@ -332,7 +332,8 @@ class NatNetClient:
         mid_exposure = exposure + self._clock.offset(received, received - transmit)
         samples = []
         for body in frame.rigid_bodies:
-            position = tuple(float(v) for v in body.pos)
+            x, y, z = (float(v) for v in body.pos)
+            position = (x, y, z)
             qx, qy, qz, qw = (float(v) for v in body.rot)
             quaternion = (qx, qy, qz, qw)
             finite = all(math.isfinite(v) for v in (*position, *quaternion))
