@@ -10,7 +10,8 @@ if TYPE_CHECKING:  # what type checkers and editors see; at run time, __getattr_
     from mmtrack.config import TrackerConfig, load_config
     from mmtrack.errors import InputFileError, MmtrackError
     from mmtrack.estimate import PoseEstimate
-    from mmtrack.rig import Camera, StereoRig, load_rig, save_rig
+    from mmtrack.io.rig_files import load_rig, save_rig
+    from mmtrack.rig import Camera, StereoRig
     from mmtrack.tracker import Tracker
 
 # The public names are imported when first used (PEP 562), not with the package: ``import mmtrack.cli`` then
@@ -21,7 +22,8 @@ _PUBLIC = {
     "TrackerConfig": "mmtrack.config", "load_config": "mmtrack.config",
     "InputFileError": "mmtrack.errors", "MmtrackError": "mmtrack.errors",
     "PoseEstimate": "mmtrack.estimate",
-    "Camera": "mmtrack.rig", "StereoRig": "mmtrack.rig", "load_rig": "mmtrack.rig", "save_rig": "mmtrack.rig",
+    "Camera": "mmtrack.rig", "StereoRig": "mmtrack.rig", "load_rig": "mmtrack.io.rig_files",
+    "save_rig": "mmtrack.io.rig_files",
     "Tracker": "mmtrack.tracker",
 }
 

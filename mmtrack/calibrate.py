@@ -19,7 +19,8 @@ import numpy as np
 
 from mmtrack.errors import InputFileError, MmtrackError
 from mmtrack.io.files import read_image
-from mmtrack.rig import StereoRig, rig_from_arrays
+from mmtrack.io.rig_files import rig_from_arrays
+from mmtrack.rig import StereoRig
 
 #: ArUco dictionaries by the names OpenCV gives them
 ARUCO_DICTIONARIES = {

@@ -49,8 +49,8 @@ def _stereo_input_args(parser: argparse.ArgumentParser) -> None:
 # --------------------------------------------------------------------------
 def cmd_calibrate(args: argparse.Namespace) -> int:
     from mmtrack.calibrate import Board, calibrate_stereo
+    from mmtrack.io.rig_files import save_rig
     from mmtrack.io.sources import list_images
-    from mmtrack.rig import save_rig
 
     _check_board_numbers(args)
     cols, rows = Board.parse_size(args.board)
@@ -157,8 +157,8 @@ def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool):
     from mmtrack.bodies import load_bodies
     from mmtrack.config import load_config
     from mmtrack.io.capture import LiveStereoSource, is_live, open_live
+    from mmtrack.io.rig_files import load_rig
     from mmtrack.io.sources import StereoSource
-    from mmtrack.rig import load_rig
 
     config = load_config(args.config)
     rig = load_rig(args.rig)
@@ -317,13 +317,8 @@ def cmd_view(args: argparse.Namespace) -> int:
     return cmd_track(args)
 
 
-MARKER_COLUMNS = ["t", "frame", "marker", "x", "y", "z", "u_left", "v_left", "u_right", "v_right"]
-
-
 def cmd_markers(args: argparse.Namespace) -> int:
-    import numpy as np
-
-    from mmtrack.io.files import WholeFrameFiles, csv_text
+    from mmtrack.io.markers import MarkerCsvSink
     from mmtrack.marker_tracks import MarkerTracker
     from mmtrack.pipeline import FramePipeline
 
@@ -331,26 +326,22 @@ def cmd_markers(args: argparse.Namespace) -> int:
     pipeline = FramePipeline(rig, [], config)
     identities = MarkerTracker(config.markers.process_noise, gate_m=config.markers.gate_m) \
         if config.markers.persistent_ids else None
-    frames = rows = 0
+    frames = 0
     progress = _Progress(source.count)
     start = time.perf_counter()
-    out = WholeFrameFiles(args.out, {"": Path(args.out)})
-    with contextlib.closing(out), _frames_of(source, args, rig) as frame_stream:
-        out.put({"": csv_text([MARKER_COLUMNS])}, frame=False)
+    with MarkerCsvSink(args.out) as out, _frames_of(source, args, rig) as frame_stream:
         try:
             for frame in frame_stream:
                 _, _, _, points = pipeline.markers(frame.left, frame.right)
-                ids = identities.update(points.points, frame.t) if identities else np.arange(len(points))
-                out.put({"": csv_text([repr(frame.t), frame.index, int(ids[k]), *map(repr, points.points[k].tolist()),
-                                        *map(repr, points.uv_left[k].tolist()), *map(repr, points.uv_right[k].tolist())]
-                                       for k in range(len(points)))})
-                rows += len(points)
+                out.write(frame.t, frame.index, points,
+                          identities.update(points.points, frame.t) if identities else None)
                 frames += 1
                 progress.step(frames)
         except KeyboardInterrupt:
             _stop_live(source)
         finally:
             progress.close()
+    rows = out.rows
     elapsed = time.perf_counter() - start
     _report_source(source, args)
     print(f"{frames} frames, {rows} markers ({rows / max(frames, 1):.2f} per frame), "

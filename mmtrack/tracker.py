@@ -25,9 +25,10 @@ from mmtrack.detect import Blobs
 from mmtrack.detection_process import DetectionProcess
 from mmtrack.errors import FrameError, MmtrackError
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
+from mmtrack.io.rig_files import load_rig
 from mmtrack.io.sources import StereoFrame
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
-from mmtrack.rig import StereoRig, load_rig
+from mmtrack.rig import StereoRig
 
 
 class Tracker:

@@ -10,7 +10,7 @@ import pytest
 
 from mmtrack.calibrate import Board, BoardFinder, calibrate_stereo, render_board
 from mmtrack.errors import MmtrackError
-from mmtrack.rig import load_rig
+from mmtrack.io.rig_files import load_rig
 from tests.conftest import shared_data
 
 

@@ -67,7 +67,7 @@ def _one_line_error(capsys, argv: list[str], expected: str) -> None:
     (lambda text: text.replace("cols:", "cols", 1), "not a readable OpenCV FileStorage"),     # a typo
 ])
 def test_a_malformed_opencv_rig_file_is_one_line(tmp_path: Path, capsys, mangle, expected) -> None:
-    from mmtrack.rig import save_opencv_storage
+    from mmtrack.io.rig_files import save_opencv_storage
     from mmtrack.sim.testbed import paper_rig
 
     save_opencv_storage(paper_rig(), tmp_path / "good.yml")

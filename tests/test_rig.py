@@ -9,13 +9,8 @@ import pytest
 import yaml
 
 from mmtrack.errors import InputFileError
-from mmtrack.rig import (
-    Camera,
-    load_rig,
-    save_opencv_storage,
-    save_rig,
-    save_ros_camera_info_pair,
-)
+from mmtrack.io.rig_files import load_rig, save_opencv_storage, save_rig, save_ros_camera_info_pair
+from mmtrack.rig import Camera
 from mmtrack.triangulate import triangulate_pixels
 from tests.conftest import make_rig, shared_data
 
@@ -112,7 +107,7 @@ def _write(tmp_path: Path, data, name="rig.yaml") -> Path:
 
 
 def _good() -> dict:
-    from mmtrack.rig import rig_to_dict
+    from mmtrack.io.rig_files import rig_to_dict
 
     return rig_to_dict(make_rig())
 

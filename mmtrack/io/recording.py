@@ -29,7 +29,7 @@ class RecordingWriter:
             for side in ("left", "right"):
                 (self.folder / side).mkdir(parents=True, exist_ok=True)
             if rig is not None:
-                from mmtrack.rig import save_rig
+                from mmtrack.io.rig_files import save_rig
 
                 save_rig(rig, self.folder / "rig.yaml", comment="the rig these frames were tracked with")
             self.stamps = (self.folder / "stamps.csv").open("w", encoding="utf-8")

@@ -27,7 +27,8 @@ from mmtrack.bodies import BodyModel, save_bodies
 from mmtrack.geometry import quaternions_xyzw, se3_inverse
 from mmtrack.io.motive import write_motive_csv
 from mmtrack.io.poses import write_truth_csv
-from mmtrack.rig import StereoRig, save_rig
+from mmtrack.io.rig_files import save_rig
+from mmtrack.rig import StereoRig
 from mmtrack.sim.render import NirRenderer, NirSettings, RgbRenderer, Scene
 from mmtrack.sim.testbed import T_A_L, T_A_M, T_B_P, Scenario, paper_rig, rgb_camera
 

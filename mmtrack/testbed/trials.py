@@ -472,8 +472,8 @@ def score_trial(folder: str | Path, config=None) -> TrialScore:
     from mmtrack.eval.experiment import TESTBED_CONFIG, clock_offset_from, result_against_mocap
     from mmtrack.eval.metrics import quaternion_angles
     from mmtrack.geometry import se3_inverse
+    from mmtrack.io.rig_files import load_rig
     from mmtrack.io.sources import StereoSource
-    from mmtrack.rig import load_rig
     from mmtrack.tracker import Tracker
 
     folder = Path(folder)
@@ -551,7 +551,7 @@ def run_protocol(path: str | Path, out: str | Path, dry_run: bool = False, seed:
     else:
         from mmtrack.bodies import load_bodies
         from mmtrack.config import load_config
-        from mmtrack.rig import load_rig
+        from mmtrack.io.rig_files import load_rig
 
         settings = protocol.section("cameras")
         base = Path(protocol.source).parent
