@@ -18,10 +18,11 @@ import numpy as np
 
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import BlobDetector
+from mmtrack.errors import MmtrackError
 from mmtrack.geometry import se3, so3_exp
 from mmtrack.pose import StereoObservations, residuals_and_jacobian
+from mmtrack.sim.nir import NirRenderer
 from mmtrack.sim.record import render_frames
-from mmtrack.sim.render import NirRenderer
 from mmtrack.sim.testbed import get_scenario, paper_rig
 from mmtrack.tracker import Tracker
 
@@ -101,10 +102,14 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
     two = get_scenario("two-bodies")
     two_ms = _end_to_end_ms(Tracker(rig, two.bodies, config), list(render_frames(two, rig, seed=seed, frames=frames)))
     lines.append(StageTiming(f"end to end, two bodies ({two.name})", two_ms).line())
-    tag_ms, tag_found = apriltag_ms(frames, seed)
-    lines.append(StageTiming("AprilTag 3 (tag36h11, quad_decimate 2, 1 thread)", tag_ms).line()
-                 + f"   tag found in {100 * tag_found:.0f}% of frames")
-    lines.append(f"  throughput against AprilTag 3 on the same core: {np.mean(tag_ms) / np.mean(ms):.1f}x")
+    try:
+        tag_ms, tag_found = apriltag_ms(frames, seed)
+    except MmtrackError as exc:  # the baseline is an extra ([eval])
+        lines.append(f"  AprilTag 3: not measured ({exc})")
+    else:
+        lines.append(StageTiming("AprilTag 3 (tag36h11, quad_decimate 2, 1 thread)", tag_ms).line()
+                     + f"   tag found in {100 * tag_found:.0f}% of frames")
+        lines.append(f"  throughput against AprilTag 3 on the same core: {np.mean(tag_ms) / np.mean(ms):.1f}x")
     lines += run_pipelined(rig, scenario.bodies, sim_frames, config)
     return lines
 
@@ -123,7 +128,7 @@ def apriltag_ms(frames: int, seed: int = 0) -> tuple[np.ndarray, float]:
     camera (f = 286 px: the tag is ~15 px wide, where quad_decimate 2 starts to miss it).
     """
     from mmtrack.eval.apriltag import AprilTagBaseline
-    from mmtrack.sim.render import RgbRenderer, TagPlate
+    from mmtrack.sim.rgb import RgbRenderer, TagPlate
     from mmtrack.sim.testbed import rgb_camera
 
     camera, _ = rgb_camera()

@@ -46,3 +46,13 @@ class FrameError(MmtrackError, ValueError):
 
     A ``ValueError`` too, for callers of the Python API.
     """
+
+
+def need(module: str, extra: str, what: str) -> None:
+    """Import ``module`` for ``what``, or refuse in one line naming the extra that installs it."""
+    import importlib
+
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        raise MmtrackError(f"{what} needs the '{module}' package: pip install 'mmtrack[{extra}]'") from None

@@ -118,3 +118,17 @@ def test_the_demo_the_readme_runs_tracks_every_frame_and_the_smoother_helps(caps
     assert smoothed < filtered < per_frame
     for nees in re.findall(r"mean NEES\s+([\d.]+)", out):  # 6 for an honest covariance (6 dof)
         assert 2.0 <= float(nees) <= 12.0
+
+
+def test_a_missing_extra_is_named_in_one_line(monkeypatch, capsys) -> None:
+    """Without the [eval] extra, the AprilTag baseline says what to install instead of an ImportError."""
+    import sys
+
+    monkeypatch.setitem(sys.modules, "pupil_apriltags", None)  # an import of it now fails
+    monkeypatch.delitem(sys.modules, "mmtrack.eval.apriltag", raising=False)
+    from mmtrack.errors import MmtrackError
+
+    with pytest.raises(MmtrackError, match=r"the AprilTag baseline needs the 'pupil_apriltags' package: "
+                                           r"pip install 'mmtrack\[eval\]'"):
+        import mmtrack.eval.apriltag  # noqa: F401
+    monkeypatch.delitem(sys.modules, "mmtrack.eval.apriltag", raising=False)

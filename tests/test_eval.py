@@ -269,7 +269,7 @@ def test_apriltag_corners_are_moved_into_opencvs_pixel_convention() -> None:
     head-on tag at 0.6 m 0.5 px x 0.6 m / 286 px = 1.05 mm off laterally. Converted, the lateral bias over
     random sub-pixel placements is at the corners' noise (about 0.1 mm here), well under a third of that."""
     from mmtrack.geometry import se3
-    from mmtrack.sim.render import RgbRenderer, RgbSettings, TagPlate
+    from mmtrack.sim.rgb import RgbRenderer, RgbSettings, TagPlate
     from mmtrack.sim.testbed import rgb_camera
 
     camera, _ = rgb_camera()

@@ -7,7 +7,8 @@ import pytest
 
 from mmtrack.marker_image import disc_image_rays, image_centroid_shift, project_image_centroids
 from mmtrack.rig import Camera, StereoRig
-from mmtrack.sim.render import NirRenderer, NirSettings, Scene, SceneBody, SimMarker
+from mmtrack.sim.nir import NirRenderer, NirSettings
+from mmtrack.sim.scene import Scene, SceneBody, SimMarker
 
 K = np.array([[430.0, 0.0, 640.0], [0.0, 430.0, 400.0], [0.0, 0.0, 1.0]])
 STRONG = np.array([-0.29, 0.06, 0.0, 0.0, 0.0])

@@ -15,15 +15,9 @@ from mmtrack.io.motive import read_motive_csv
 from mmtrack.io.poses import read_pose_csv
 from mmtrack.marker_image import disc_image_rays
 from mmtrack.rig import Camera, StereoRig
-from mmtrack.sim.render import (
-    NirRenderer,
-    NirSettings,
-    RayTable,
-    Scene,
-    SceneBody,
-    SimMarker,
-    transform,
-)
+from mmtrack.sim.nir import NirRenderer, NirSettings
+from mmtrack.sim.rays import RayTable
+from mmtrack.sim.scene import Scene, SceneBody, SimMarker, transform
 from mmtrack.sim.testbed import get_scenario, paper_rig
 
 K = np.array([[286.0, 0.0, 319.5], [0.0, 286.0, 239.5], [0.0, 0.0, 1.0]])

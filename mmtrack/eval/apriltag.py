@@ -20,9 +20,12 @@ from functools import cache
 
 import cv2
 import numpy as np
-from pupil_apriltags import Detector
 
+from mmtrack.errors import need
 from mmtrack.rig import Camera
+
+need("pupil_apriltags", "eval", "the AprilTag baseline")
+from pupil_apriltags import Detector  # noqa: E402 - after the one-line refusal when it is missing
 
 #: where AprilTag puts the centre of pixel (0, 0); OpenCV puts it at 0
 APRILTAG_PIXEL_CENTRE = 0.5

@@ -33,6 +33,7 @@ import numpy as np
 
 from mmtrack.config import IdentificationConfig, PoseConfig, SmootherConfig, TrackerConfig, load_config
 from mmtrack.detect import DetectorConfig
+from mmtrack.errors import need
 from mmtrack.eval.apriltag import AprilTagBaseline
 from mmtrack.eval.metrics import quaternion_angles
 from mmtrack.eval.sync import estimate_clock_offset, relative_truth
@@ -417,6 +418,7 @@ def write_tables(rows: list[Condition], out: Path) -> None:
 # figures
 # ------------------------------------------------------------------------------
 def write_figures(rows: list[Condition], out: Path) -> None:
+    need("matplotlib", "eval", "the experiment's figures")
     import matplotlib
 
     matplotlib.use("Agg")

@@ -29,8 +29,8 @@ from mmtrack.config import SmootherConfig, TrackerConfig
 from mmtrack.eval.metrics import pose_error
 from mmtrack.sim.cramer_rao import pose_cramer_rao
 from mmtrack.sim.generalization import GeneratedScene, generate_scene
+from mmtrack.sim.nir import NirRenderer
 from mmtrack.sim.record import render_frames
-from mmtrack.sim.render import NirRenderer
 from mmtrack.tracker import Tracker
 
 #: a rotation error above this is a wrong identification (a flip), not noise

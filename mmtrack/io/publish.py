@@ -20,16 +20,13 @@ import time
 from collections.abc import Iterable, Sequence
 
 from mmtrack.config import PublishConfig
-from mmtrack.errors import MmtrackError
+from mmtrack.errors import MmtrackError, need
 from mmtrack.io.poses import PoseLike
 from mmtrack.io.ros import POSE_QOS_DEPTH, POSE_TYPE, TF_QOS_DEPTH, TF_TYPE, RosMessages, RosNames, published, stamp
 
 
 def _need(module: str, extra: str) -> None:
-    try:
-        __import__(module)
-    except ImportError:
-        raise MmtrackError(f"--publish needs the '{module}' package: pip install 'mmtrack[{extra}]'") from None
+    need(module, extra, "--publish")
 
 
 #: how long a publisher lets queued messages go out before it closes

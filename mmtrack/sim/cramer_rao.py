@@ -27,7 +27,8 @@ import numpy as np
 from scipy.stats import norm
 
 from mmtrack.geometry import so3_exp
-from mmtrack.sim.render import NirRenderer, NirSettings, Scene, SceneBody
+from mmtrack.sim.nir import NirRenderer, NirSettings
+from mmtrack.sim.scene import Scene, SceneBody
 
 
 def pixel_information_weight(mean: np.ndarray, read_noise: float, shot_noise: float = 0.0,
@@ -61,11 +62,11 @@ def blob_signal(size: tuple[int, int], centre: tuple[float, float], diameter: fl
                 blur: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
     """Noise-free image of a face-on disc (unit brightness) as the renderer makes one.
 
-    Soft coverage of the disc on a sub-sample grid (see ``sim/render.py``),
+    Soft coverage of the disc on a sub-sample grid (see :mod:`mmtrack.sim.rays`),
     swept along the motion ``blur`` (px over the exposure, centred on ``centre``)
     by a line kernel, blurred by the Gaussian PSF, then integrated over pixels.
     """
-    from mmtrack.sim.render import _soft_coverage
+    from mmtrack.sim.rays import soft_coverage
 
     height, width = size
     s = BLOB_SUBSAMPLES
@@ -75,7 +76,7 @@ def blob_signal(size: tuple[int, int], centre: tuple[float, float], diameter: fl
     u1, v1 = min(int(centre[0]) + reach_px + 1, width), min(int(centre[1]) + reach_px + 1, height)
     v, u = np.mgrid[0 : (v1 - v0) * s, 0 : (u1 - u0) * s]
     x, y = u0 + (u + 0.5) / s - 0.5, v0 + (v + 0.5) / s - 0.5
-    fine = _soft_coverage(np.sqrt((x - centre[0]) ** 2 + (y - centre[1]) ** 2) - diameter / 2).astype(np.float32)
+    fine = soft_coverage(np.sqrt((x - centre[0]) ** 2 + (y - centre[1]) ** 2) - diameter / 2).astype(np.float32)
     length = float(np.hypot(*blur))
     if length * s >= 1.0:
         reach = int(np.ceil(length * s / 2)) + 1

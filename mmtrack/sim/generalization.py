@@ -40,7 +40,8 @@ from mmtrack.errors import InputFileError
 from mmtrack.geometry import se3, so3_exp
 from mmtrack.match import MatcherConfig
 from mmtrack.rig import Camera, StereoRig
-from mmtrack.sim.render import NirSettings, Scene, SceneBody, SimMarker
+from mmtrack.sim.nir import NirSettings
+from mmtrack.sim.scene import Scene, SceneBody, SimMarker
 
 IMAGE_SIZES = ((640, 480), (752, 480), (800, 600), (1024, 768), (1280, 720), (1280, 800))
 MAX_FIELD_OF_VIEW = np.deg2rad(120.0)

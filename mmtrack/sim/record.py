@@ -29,7 +29,9 @@ from mmtrack.io.motive import write_motive_csv
 from mmtrack.io.poses import write_truth_csv
 from mmtrack.io.rig_files import save_rig
 from mmtrack.rig import StereoRig
-from mmtrack.sim.render import NirRenderer, NirSettings, RgbRenderer, Scene
+from mmtrack.sim.nir import NirRenderer, NirSettings
+from mmtrack.sim.rgb import RgbRenderer
+from mmtrack.sim.scene import Scene
 from mmtrack.sim.testbed import T_A_L, T_A_M, T_B_P, Scenario, paper_rig, rgb_camera
 
 MOCAP_RATE = 120.0

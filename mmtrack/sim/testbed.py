@@ -32,7 +32,9 @@ import numpy as np
 from mmtrack.bodies import BodyModel
 from mmtrack.geometry import se3, se3_inverse
 from mmtrack.rig import Camera, StereoRig
-from mmtrack.sim.render import ImageBlob, NirSettings, Scene, SceneBody, SimMarker, TagPlate
+from mmtrack.sim.nir import NirSettings
+from mmtrack.sim.rgb import TagPlate
+from mmtrack.sim.scene import ImageBlob, Scene, SceneBody, SimMarker
 
 FPS = 30.0
 IMAGE_SIZE = (640, 480)

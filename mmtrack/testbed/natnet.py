@@ -31,7 +31,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from mmtrack.errors import MmtrackError
+from mmtrack.errors import MmtrackError, need
 
 NAT_CONNECT = 0
 NAT_SERVERINFO = 1
@@ -152,6 +152,7 @@ class NatNetClient:
     def __init__(self, server: str = "127.0.0.1", command_port: int = COMMAND_PORT, multicast: str | None = None,
                  data_port: int = DATA_PORT, local: str = "0.0.0.0", timeout_s: float = 2.0,
                  clock: Callable[[], float] = time.monotonic) -> None:
+        need("natnet", "testbed", "the NatNet client")
         self.server, self.command_port = server, int(command_port)
         self.multicast, self.data_port, self.local = multicast, int(data_port), local
         self.timeout_s = float(timeout_s)

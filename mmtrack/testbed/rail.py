@@ -26,7 +26,7 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Protocol
 
-from mmtrack.errors import MmtrackError
+from mmtrack.errors import MmtrackError, need
 
 #: GRBL 1.1's error and alarm codes that a rail meets
 GRBL_ERRORS = {1: "G-code words consist of a letter and a value", 2: "numeric value format is not valid",
@@ -69,6 +69,7 @@ class GrblRail:
 
     def __init__(self, port: str, travel: tuple[float, float] = (0.0, 1.5), baudrate: int = 115200,
                  timeout: float = 2.0, serial_factory=None) -> None:
+        need("serial", "testbed", "the GRBL rail")
         import serial
 
         self.port_name = port

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import time
 
-from mmtrack.errors import MmtrackError
+from mmtrack.errors import MmtrackError, need
 
 #: AX-12A control table (address, size in bytes)
 MODEL_NUMBER = (0, 2)
@@ -59,6 +59,7 @@ class AX12Servo:
     def __init__(self, port: str, servo_id: int = 1, baudrate: int = 1_000_000, reply_margin_ms: float = 0.0) -> None:
         """``reply_margin_ms`` is added to the SDK's wait for a status packet (its transfer time plus twice a
         16 ms USB latency timer): for an adapter with a longer timer, or a host too busy to answer at once."""
+        need("dynamixel_sdk", "testbed", "the AX-12A servo")
         from dynamixel_sdk import PacketHandler, PortHandler
 
         class _PortHandler(PortHandler):
