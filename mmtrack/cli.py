@@ -534,14 +534,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def cmd_experiment(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from mmtrack.eval.experiment import run_experiment, stderr_progress
+    from mmtrack.eval.experiment import PRESETS, run_experiment, stderr_progress
 
-    if args.quick:
-        repetitions = {"static": 1, "angular": 1, "linear": 1}
-        caps: dict[str, int | None] = {"static": 15, "angular": 75, "linear": 75}
-    else:
-        repetitions = {"static": 30, "angular": 30, "linear": 5}  # the paper's
-        caps = {"static": None, "angular": None, "linear": None}
+    repetitions, caps = PRESETS["quick" if args.quick else "paper"]
     if args.repetitions is not None:
         if args.repetitions < 1:
             raise MmtrackError(f"--repetitions must be at least 1, got {args.repetitions}")

@@ -322,7 +322,7 @@ def test_interleaving_keeps_each_kinds_order() -> None:
 def test_experiment_writes_every_row_of_the_papers_tables(tmp_path: Path) -> None:
     """A tiny run (one repetition, 3 frames a trial): tables for every row of Tables I-IV, and figures."""
     from mmtrack.cli import main
-    from mmtrack.eval.experiment import read_paper_tables
+    from mmtrack.eval.tables import read_paper_tables
 
     out = tmp_path / "experiment"
     assert main(["experiment", "--out", str(out), "--repetitions", "1", "--frames", "3"]) == 0

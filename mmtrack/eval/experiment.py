@@ -22,25 +22,24 @@ all samples, ``q_err`` (mean of arccos|q1.q2|), and the detection rate.
 
 from __future__ import annotations
 
-import csv
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from mmtrack.config import IdentificationConfig, PoseConfig, SmootherConfig, TrackerConfig, load_config
 from mmtrack.detect import DetectorConfig
-from mmtrack.errors import need
 from mmtrack.eval.apriltag import AprilTagBaseline
-from mmtrack.eval.metrics import quaternion_angles
+from mmtrack.eval.figures import write_figures
+from mmtrack.eval.results import SYSTEMS, Condition, TrialResult
 from mmtrack.eval.sync import estimate_clock_offset, relative_truth
+from mmtrack.eval.tables import write_tables
 from mmtrack.geometry import quaternion_xyzw, se3, se3_inverse
 from mmtrack.io.poses import PoseTrack
 from mmtrack.match import MatcherConfig
-from mmtrack.sim.record import MOCAP_RATE, mocap_stream, render_frames
+from mmtrack.sim.record import MOCAP_CLOCK_OFFSET, MOCAP_RATE, mocap_stream, render_frames
 from mmtrack.sim.testbed import (
     ANGULAR_SPEEDS,
     LINEAR_SPEEDS_CM,
@@ -56,64 +55,7 @@ from mmtrack.sim.testbed import (
 )
 from mmtrack.tracker import Tracker
 
-PAPER_TABLES = Path(__file__).resolve().parents[1] / "data" / "paper_tables.csv"
 TESTBED_CONFIG = Path(__file__).resolve().parents[1] / "data" / "tracker-testbed.yaml"
-SYSTEMS = ("apriltag", "paper", "mmtrack")
-CLOCK_OFFSET = 0.007
-
-
-@dataclass
-class TrialResult:
-    """One trial, one system: its estimates beside the interpolated truth."""
-
-    system: str
-    frames: int
-    t: np.ndarray
-    position: np.ndarray
-    quaternion: np.ndarray
-    truth_position: np.ndarray
-    truth_quaternion: np.ndarray
-
-    @property
-    def detection_rate(self) -> float:
-        return len(self.t) / max(self.frames, 1)
-
-    @property
-    def p_rmse(self) -> float:
-        if len(self.t) == 0:
-            return float("nan")
-        return float(np.sqrt(np.mean(np.sum((self.position - self.truth_position) ** 2, axis=1))))
-
-
-@dataclass
-class Condition:
-    """One row of a table: a scenario and its repetitions."""
-
-    table: str
-    key: dict
-    scenario: str
-    results: dict[str, list[TrialResult]] = field(default_factory=dict)
-    clock_offsets: list[float] = field(default_factory=list)
-
-    def row(self, system: str) -> dict:
-        trials = self.results.get(system, [])
-        frames = sum(r.frames for r in trials)
-        detected = [r for r in trials if len(r.t)]
-        out = {"system": system, **self.key, "detection_rate": sum(len(r.t) for r in trials) / max(frames, 1),
-               "samples": sum(len(r.t) for r in trials)}
-        if not detected:
-            return out
-        error = np.vstack([r.position - r.truth_position for r in detected]) * 100.0
-        angles = np.concatenate([quaternion_angles(r.truth_quaternion, r.quaternion) for r in detected])
-        out.update({
-            "p_rmse_cm": 100.0 * float(np.mean([r.p_rmse for r in detected])),
-            "x_cm": float(error[:, 0].mean()), "x_sd": float(error[:, 0].std()),
-            "y_cm": float(error[:, 1].mean()), "y_sd": float(error[:, 1].std()),
-            "z_cm": float(error[:, 2].mean()), "z_sd": float(error[:, 2].std()),
-            "q_err": float(angles.mean()), "q_err_sd": float(angles.std()),
-            "geodesic": float(2 * angles.mean()),
-        })
-        return out
 
 
 def paper_pipeline_config() -> TrackerConfig:
@@ -126,7 +68,7 @@ def paper_pipeline_config() -> TrackerConfig:
 
 
 def _mocap_tracks(scenario: Scenario, seed: int, frames: int | None = None) -> tuple[PoseTrack, PoseTrack]:
-    mocap_t, streams = mocap_stream(scenario, seed=seed, clock_offset=CLOCK_OFFSET, frames=frames)
+    mocap_t, streams = mocap_stream(scenario, seed=seed, clock_offset=MOCAP_CLOCK_OFFSET, frames=frames)
     body = scenario.bodies[0].name
     tracks = {name: PoseTrack(name, mocap_t, p, q, np.ones(len(mocap_t), dtype=bool)) for name, (p, q) in
               streams.items()}
@@ -161,9 +103,9 @@ def run_trial(scenario: Scenario, seed: int, frames: int | None = None) -> tuple
     smoothed += [(e.t, e.position, e.quaternion) for e in trackers["mmtrack"].finish() if e.body == body]
     camera_body, target = _mocap_tracks(scenario, seed, frames)
     T_L_M, T_P_B = se3_inverse(T_A_L) @ T_A_M, se3_inverse(T_B_P)
-    offset = CLOCK_OFFSET
+    offset = MOCAP_CLOCK_OFFSET
     if scenario.kind != "static":
-        offset = clock_offset_from(smoothed, camera_body, target, T_L_M, T_P_B, default=CLOCK_OFFSET)
+        offset = clock_offset_from(smoothed, camera_body, target, T_L_M, T_P_B, default=MOCAP_CLOCK_OFFSET)
     results = {name: result_against_mocap(name, estimates[name], count, camera_body, target, T_L_M, T_P_B, offset)
                for name in SYSTEMS}
     return results, offset
@@ -279,6 +221,13 @@ def _interleaved(jobs_by_kind: dict[str, list]) -> list:
     return out
 
 
+#: repetitions of each kind of trial, and the frames each is capped at (None: the whole trial)
+PRESETS: dict[str, tuple[dict[str, int], dict[str, int | None]]] = {
+    "paper": ({"static": 30, "angular": 30, "linear": 5}, {"static": None, "angular": None, "linear": None}),
+    "quick": ({"static": 1, "angular": 1, "linear": 1}, {"static": 15, "angular": 75, "linear": 75}),
+}
+
+
 def run_experiment(out: Path, repetitions: dict[str, int], frame_cap: dict[str, int | None],
                    progress: Callable[[str], None] | None = None,
                    clock: Callable[[], float] = time.perf_counter) -> list[Condition]:
@@ -309,213 +258,6 @@ def run_experiment(out: Path, repetitions: dict[str, int], frame_cap: dict[str, 
     write_tables(rows, out)
     write_figures(rows, out)
     return rows
-
-
-# ------------------------------------------------------------------------------
-# tables
-# ------------------------------------------------------------------------------
-def read_paper_tables(path: Path = PAPER_TABLES) -> list[dict]:
-    with path.open(encoding="utf-8") as handle:
-        lines = [line for line in handle if not line.startswith("#")]
-    return list(csv.DictReader(lines))
-
-
-def _paper_row(paper: list[dict], table: str, system: str, key: dict) -> dict | None:
-    for row in paper:
-        if row["table"] != table or row["system"] != system:
-            continue
-        if table in ("I", "II"):
-            # the paper rounds the distances to one decimal (1.34 -> 1.3)
-            if abs(float(row["d_m"]) - key["d_m"]) < 0.06 and abs(float(row["a_rad"]) - key["a_rad"]) < 1e-6:
-                return row
-        elif float(row["vel"]) == float(key["vel"]):
-            return row
-    return None
-
-
-def _cell(value: float | None, paper: str | None, digits: int = 2, spread: float | None = None,
-          paper_spread: str | None = None) -> str:
-    if value is None or not np.isfinite(value):
-        ours = "n/a"
-    else:
-        ours = f"{value:.{digits}f}" + (f" ± {spread:.{digits}f}" if spread is not None else "")
-    theirs = "—" if not paper else paper + (f" ± {paper_spread}" if paper_spread else "")
-    return f"{ours} ({theirs})"
-
-
-def _detected(row: dict) -> bool:
-    return "p_rmse_cm" in row
-
-
-def write_tables(rows: list[Condition], out: Path) -> None:
-    paper = read_paper_tables()
-    markdown = ["# Tables I–IV regenerated in simulation",
-                "",
-                "Each cell: **ours** (the paper's figure). Positions in cm, angles in rad; x, y, z are the mean error",
-                "± its standard deviation; q_err is the paper's mean arccos|q1·q2| (half the rotation angle).",
-                "Where a system detected nothing the cell says so with its detection rate.", ""]
-    csv_rows = []
-    specs = [("I", "static", "apriltag", "Table I — AprilTag, static trials"),
-             ("II", "static", "mmtrack", "Table II — Mobile MoCap (mmtrack), static trials"),
-             ("II-p", "static", "paper", "Table II-p — the paper's own pipeline re-implemented, static trials")]
-    for label, kind, system, title in specs:
-        paper_system = "apriltag" if system == "apriltag" else "mobile_mocap"
-        paper_table = "I" if system == "apriltag" else "II"
-        markdown += [f"## {title}", "", "| d (m) | a (rad) | p_rmse (cm) | x (cm) | y (cm) | z (cm) | q_err (rad) |"
-                     " detected |", "|---|---|---|---|---|---|---|---|"]
-        for condition in (c for c in rows if c.table == kind):
-            row = condition.row(system)
-            ref = _paper_row(paper, paper_table, paper_system, condition.key) or {}
-            csv_rows.append({"table": label, **row, **{f"paper_{k}": v for k, v in ref.items()
-                                                       if k not in ("table", "system", "d_m", "a_rad", "vel")}})
-            rate = f"{100 * row['detection_rate']:.0f} %"
-            if not _detected(row):
-                markdown.append(f"| {condition.key['d_m']} | {condition.key['a_rad']} | not detected "
-                                f"({ref.get('p_rmse_cm', '—')}) | | | | | {rate} |")
-                continue
-            axes = [_cell(row[f"{a}_cm"], ref.get(f"{a}_cm"), spread=row[f"{a}_sd"], paper_spread=ref.get(f"{a}_sd"))
-                    for a in "xyz"]
-            markdown.append(f"| {condition.key['d_m']} | {condition.key['a_rad']} | "
-                            f"{_cell(row['p_rmse_cm'], ref.get('p_rmse_cm'))} | {' | '.join(axes)} | "
-                            f"{_cell(row['q_err'], ref.get('q_err'), digits=3)} | {rate} |")
-        markdown.append("")
-    for label, kind, unit in (("III", "angular", "a_vel (rad/s)"), ("IV", "linear", "l_vel (cm/s)")):
-        title = "Dynamic angular velocity trials" if kind == "angular" else "Dynamic linear velocity trials"
-        header = (f"| {unit} | AprilTag p_rmse (cm) | AprilTag q_err (rad) | mmtrack p_rmse (cm) | mmtrack q_err (rad) "
-                  "| paper pipeline p_rmse (cm) | paper pipeline q_err (rad) | detected (AprilTag / mmtrack / paper) "
-                  "| clock offset found (ms) |")
-        markdown += [f"## Table {label} — {title}", "", header, "|---|---|---|---|---|---|---|---|---|"]
-        for condition in (c for c in rows if c.table == kind):
-            cells, rates = [], []
-            for system in ("apriltag", "mmtrack", "paper"):
-                row = condition.row(system)
-                paper_system = "apriltag" if system == "apriltag" else "mobile_mocap"
-                ref = _paper_row(paper, label, paper_system, condition.key) or {}
-                if system == "paper":
-                    ref = {}  # the paper's figures are its own system's: compared under mmtrack
-                csv_rows.append({"table": label, **row, **{f"paper_{k}": v for k, v in ref.items()
-                                                           if k not in ("table", "system", "d_m", "a_rad", "vel")}})
-                rates.append(f"{100 * row['detection_rate']:.0f} %")
-                if not _detected(row):
-                    cells += [f"not detected ({ref.get('p_rmse_cm', '—')})", f"— ({ref.get('q_err', '—')})"]
-                    continue
-                cells += [_cell(row["p_rmse_cm"], ref.get("p_rmse_cm")),
-                          _cell(row["q_err"], ref.get("q_err"), digits=3, spread=row["q_err_sd"],
-                                paper_spread=ref.get("q_err_sd"))]
-            offsets = 1e3 * np.array(condition.clock_offsets)
-            markdown.append(f"| {condition.key['vel']} | " + " | ".join(cells) + f" | {' / '.join(rates)} | "
-                            f"{offsets.mean():.1f} (true {1e3 * CLOCK_OFFSET:.0f}) |")
-        markdown.append("")
-    (out / "tables.md").write_text("\n".join(markdown), encoding="utf-8")
-    columns = sorted({k for r in csv_rows for k in r}, key=lambda k: (k != "table", k != "system", k))
-    with (out / "tables.csv").open("w", newline="", encoding="utf-8") as handle:
-        writer = csv.DictWriter(handle, fieldnames=columns)
-        writer.writeheader()
-        writer.writerows(csv_rows)
-
-
-# ------------------------------------------------------------------------------
-# figures
-# ------------------------------------------------------------------------------
-def write_figures(rows: list[Condition], out: Path) -> None:
-    need("matplotlib", "eval", "the experiment's figures")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    colours = {"apriltag": "tab:red", "paper": "tab:orange", "mmtrack": "tab:blue"}
-    static = [c for c in rows if c.table == "static"]
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for system in SYSTEMS:
-        for yaw, style in zip(STATIC_YAWS, ("-", "--", ":"), strict=True):
-            cs = [c for c in static if c.key["a_rad"] == yaw]
-            d = [c.key["d_m"] for c in cs]
-            p = [c.row(system).get("p_rmse_cm", np.nan) for c in cs]
-            q = [c.row(system).get("q_err", np.nan) for c in cs]
-            axes[0].plot(d, p, style, marker="o", color=colours[system], label=f"{system}, a={yaw}")
-            axes[1].plot(d, q, style, marker="o", color=colours[system])
-    axes[0].set(xlabel="distance (m)", ylabel="p_rmse (cm)", yscale="log", title="static: error vs distance and angle")
-    axes[1].set(xlabel="distance (m)", ylabel="q_err (rad)", yscale="log", title="static: rotation error")
-    axes[0].legend(fontsize=7, ncol=2)
-    fig.tight_layout()
-    fig.savefig(out / "error_vs_distance.png", dpi=120)
-    plt.close(fig)
-
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for ax, kind, unit in ((axes[0], "angular", "rad/s"), (axes[1], "linear", "cm/s")):
-        cs = [c for c in rows if c.table == kind]
-        for system in SYSTEMS:
-            ax.plot([c.key["vel"] for c in cs], [c.row(system).get("p_rmse_cm", np.nan) for c in cs], marker="o",
-                    color=colours[system], label=system)
-        ax.set(xlabel=f"velocity ({unit})", ylabel="p_rmse (cm)", yscale="log", title=f"{kind} trials")
-        ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "error_vs_velocity.png", dpi=120)
-    plt.close(fig)
-
-    _write_boxplots(rows, out, colours, plt)
-
-
-#: what each trial type's boxes are grouped by, and how a group is labelled
-_GROUPS = {"static": ("d_m", "distance (m)", "{:.2f}"), "angular": ("vel", "angular velocity (rad/s)", "{:.2f}"),
-           "linear": ("vel", "linear velocity (cm/s)", "{:g}")}
-_LABELS = {"apriltag": "AprilTag 3", "paper": "the paper's pipeline", "mmtrack": "mmtrack"}
-
-
-def _write_boxplots(rows: list[Condition], out: Path, colours: dict[str, str], plt) -> None:
-    """The paper's box plots: per-trial RMSE, position (cm) and rotation (rad), one panel per trial type.
-
-    A box is one system at one condition (static trials pooled over the servo angles), over its trials'
-    RMSEs (one per repetition); the systems sit side by side in each group, coloured as the legend says.
-    """
-    from matplotlib.patches import Patch
-
-    fig, axes = plt.subplots(2, 3, figsize=(13, 6.5), sharey="row")
-    width = 0.8 / len(SYSTEMS)
-    for column, (table, (key, xlabel, fmt)) in enumerate(_GROUPS.items()):
-        conditions_here = [c for c in rows if c.table == table]
-        groups = sorted({c.key[key] for c in conditions_here})
-        for row, metric in enumerate(("position", "rotation")):
-            ax = axes[row, column]
-            for k, system in enumerate(SYSTEMS):
-                data, positions = [], []
-                for g, value in enumerate(groups):
-                    trials = [r for c in conditions_here if c.key[key] == value for r in c.results.get(system, [])
-                              if len(r.t)]
-                    rmse = [100 * r.p_rmse if metric == "position" else _rotation_rmse(r) for r in trials]
-                    if rmse:
-                        data.append(rmse)
-                        positions.append(g + (k - (len(SYSTEMS) - 1) / 2) * width)
-                if data:
-                    boxes = ax.boxplot(data, positions=positions, widths=0.9 * width, patch_artist=True,
-                                       showfliers=True, flierprops={"markersize": 3})
-                    for patch in boxes["boxes"]:
-                        patch.set(facecolor=colours[system], alpha=0.85)
-                    for median in boxes["medians"]:
-                        median.set_color("black")
-                    for x, values in zip(positions, data, strict=True):  # the trials themselves (one when --quick)
-                        ax.plot(np.full(len(values), x), values, ".", color=colours[system], markersize=4,
-                                markeredgecolor="black", markeredgewidth=0.3)
-            ax.set_xticks(range(len(groups)), [fmt.format(v) for v in groups], fontsize=9)
-            ax.set_yscale("log")
-            ax.grid(True, axis="y", which="both", alpha=0.3)
-            if row == 0:
-                ax.set_title(f"{table} trials", fontsize=11)
-            if row == 1:
-                ax.set_xlabel(xlabel)
-            if column == 0:
-                ax.set_ylabel("position RMSE (cm)" if metric == "position" else "rotation RMSE (rad)")
-    handles = [Patch(facecolor=colours[s], label=_LABELS[s]) for s in SYSTEMS]
-    fig.legend(handles=handles, loc="upper center", ncol=len(SYSTEMS), frameon=False, fontsize=10)
-    fig.tight_layout(rect=(0, 0, 1, 0.94))
-    fig.savefig(out / "boxplots.png", dpi=120)
-    plt.close(fig)
-
-
-def _rotation_rmse(result: TrialResult) -> float:
-    """RMS geodesic angle of one trial, radians."""
-    return float(np.sqrt(np.mean((2 * quaternion_angles(result.truth_quaternion, result.quaternion)) ** 2)))
 
 
 def stderr_progress(message: str) -> None:

@@ -119,6 +119,8 @@ def write_stamped_recording(scenario: Scenario, out: str | Path, start: float, s
 
 
 MocapStreams = dict[str, tuple[np.ndarray, np.ndarray]]
+#: the simulated mocap's clock runs this far ahead of the cameras' (seconds), as the paper's OptiTrack did
+MOCAP_CLOCK_OFFSET = 0.007
 
 
 def _world_pose_of_marker_plate(scenario: Scenario, body: str, t: float) -> np.ndarray:
@@ -126,7 +128,8 @@ def _world_pose_of_marker_plate(scenario: Scenario, body: str, t: float) -> np.n
     return scenario.world_pose(body, t) @ T_B_P
 
 
-def mocap_stream(scenario: Scenario, seed: int = 0, clock_offset: float = 0.007, position_noise: float = 0.0002,
+def mocap_stream(scenario: Scenario, seed: int = 0, clock_offset: float = MOCAP_CLOCK_OFFSET,
+                 position_noise: float = 0.0002,
                  rotation_noise: float = np.deg2rad(0.05),
                  frames: int | None = None) -> tuple[np.ndarray, MocapStreams]:
     """The 120 Hz mocap view of the trial, in the mocap's world frame and clock.
@@ -158,7 +161,7 @@ def _as_list(T: np.ndarray) -> list:
 
 
 def write_recording(scenario: Scenario, out: str | Path, seed: int = 0, frames: int | None = None,
-                    rgb: bool = True, clock_offset: float = 0.007,
+                    rgb: bool = True, clock_offset: float = MOCAP_CLOCK_OFFSET,
                     progress: Callable[[int], None] | None = None) -> Path:
     """Write the scenario as a recording folder; returns the folder. ``progress`` gets the frames written."""
     out = Path(out)
