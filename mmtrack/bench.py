@@ -281,7 +281,8 @@ def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,
                  config: TrackerConfig | None = None) -> list[str]:
     """Per-frame, filtered and smoothed RMSE against the simulator's truth, and the mean NEES."""
     from mmtrack.config import SmootherConfig
-    from mmtrack.eval.metrics import nees, pose_error, rmse_position_rotation
+    from mmtrack.eval.harness import track_frames
+    from mmtrack.eval.metrics import nees, rmse_position_rotation
 
     rig = paper_rig()
     lines = ["accuracy (RMSE against the simulator's exact truth; NEES: 6 is honest)"]
@@ -289,29 +290,19 @@ def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,
         scenario = get_scenario(name)
         sim_frames = list(render_frames(scenario, rig, seed=seed, frames=frames))
         body = scenario.bodies[0].name
-        results = {}
+        runs = {}
         for label, settings in (("per-frame", TrackerConfig(smoother=SmootherConfig(enabled=False))),
                                 ("smoother", config or TrackerConfig())):
             tracker = Tracker(rig, scenario.bodies, settings)
             tracker.keep_smoothed()
-            filtered, smoothed = {}, {}
-            for frame in sim_frames:
-                for e in tracker.process(frame.left, frame.right, frame.t):
-                    filtered[(e.body, frame.index)] = e
-                smoothed.update({(e.body, round(e.t * scenario.fps)): e for e in tracker.smoothed})
-            smoothed.update({(e.body, round(e.t * scenario.fps)): e for e in tracker.finish()})
-            results[label] = filtered
-            if label == "smoother":
-                results["filtered"], results["smoothed"] = filtered, smoothed
-                del results["smoother"]
+            runs[label] = track_frames(tracker, sim_frames)
+        results = {"per-frame": runs["per-frame"].matched(sim_frames, body),
+                   "filtered": runs["smoother"].matched(sim_frames, body),
+                   "smoothed": runs["smoother"].matched(sim_frames, body, smoothed=True)}
         lines.append(f"  {name} ({len(sim_frames)} frames)")
-        for label, estimates in results.items():
-            errors, scores = [], []
-            for frame in sim_frames:
-                found = estimates.get((body, frame.index))
-                if found is not None and found.valid:
-                    errors.append(pose_error(found.position, found.rotation, frame.truth[body]))
-                    scores.append(nees(errors[-1], found.covariance))
+        for label, matched in results.items():
+            errors = [error for _, _, error in matched]
+            scores = [nees(error, e.covariance) for _, e, error in matched]
             if not errors:
                 lines.append(f"    {label:<10s} no valid estimate")
                 continue

@@ -3,18 +3,15 @@
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
 from mmtrack.config import SmootherConfig, TrackerConfig, load_config
-from mmtrack.eval.metrics import nees, pose_error, rmse_position_rotation
+from mmtrack.eval.harness import track_frames
+from mmtrack.eval.metrics import nees, rmse_position_rotation
 from mmtrack.sim.record import render_frames
-from mmtrack.sim.testbed import get_scenario, paper_rig
+from mmtrack.sim.testbed import TESTBED_CONFIG, get_scenario, paper_rig
 from mmtrack.tracker import Tracker
-
-#: the testbed's motion model (constant-speed rail and servo), shipped beside the hardware description
-TESTBED_CONFIG = Path(__file__).resolve().parent / "data" / "tracker-testbed.yaml"
 
 
 def _line(label: str, errors: list, frames: int, extra: str = "") -> str:
@@ -49,22 +46,14 @@ def run_demo(scenario_name: str = "demo", seed: int = 0) -> list[str]:
     for label, config in configs.items():
         tracker = Tracker(rig, scenario.bodies, config)
         tracker.keep_smoothed()
-        latest, smoothed, scores = [], {}, []
-        start = time.perf_counter()
-        for frame in frames:
-            for e in tracker.process(frame.left, frame.right, frame.t):
-                if e.valid:
-                    latest.append(pose_error(e.position, e.rotation, frame.truth[body.name]))
-                    scores.append(nees(latest[-1], e.covariance))
-            smoothed.update({round(e.t, 9): e for e in tracker.smoothed})
-        smoothed.update({round(e.t, 9): e for e in tracker.finish()})
-        rate = len(frames) / (time.perf_counter() - start)
+        run = track_frames(tracker, frames)
+        latest = [error for _, _, error in run.matched(frames, body.name)]
+        scores = [nees(error, e.covariance) for _, e, error in run.matched(frames, body.name)]
         name = label if label == "per-frame pose" else "filtered (latest)"
         lines.append(_line(name, latest, len(frames), f"  mean NEES {np.mean(scores):5.2f} (6 = honest)  "
-                                                      f"{rate:.0f} frames/s"))
+                                                      f"{len(frames) / run.seconds:.0f} frames/s"))
         if label == "GTSAM smoother":
-            lagged = [pose_error(smoothed[round(f.t, 9)].position, smoothed[round(f.t, 9)].rotation, f.truth[body.name])
-                      for f in frames if round(f.t, 9) in smoothed]
+            lagged = [error for _, _, error in run.matched(frames, body.name, smoothed=True)]
             lines.append(_line(f"smoothed (lag {config.smoother.lag:.1f} s)", lagged, len(frames)))
     lines.append("  errors against the simulator's exact truth; `mmtrack bench` times each stage on one core")
     return lines

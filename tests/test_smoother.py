@@ -9,6 +9,7 @@ import pytest
 
 from mmtrack.config import SmootherConfig, TrackerConfig, load_config
 from mmtrack.detect import Blobs
+from mmtrack.eval.harness import track_frames
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.testbed import Motion, Scenario, get_scenario, paper_rig, plate_body, wander_scenario
 from mmtrack.smoother import contract_to_gtsam, gtsam_to_contract
@@ -29,14 +30,10 @@ def run(scenario: Scenario, frames, config: TrackerConfig, corrupt=None):
         detect = tracker.pipeline.detect
         tracker.pipeline.detect = lambda left, right: corrupt(*detect(left, right))
     name = scenario.bodies[0].name
-    filtered, smoothed = {}, {}
-    for frame in frames:
-        for e in tracker.process(frame.left, frame.right, frame.t):
-            if e.body == name:
-                filtered[round(e.t, 9)] = e
-        smoothed.update({round(e.t, 9): e for e in tracker.smoothed if e.body == name})
-    smoothed.update({round(e.t, 9): e for e in tracker.finish() if e.body == name})
-    return filtered, smoothed
+    tracked = track_frames(tracker, frames)
+    at_time = {frame.index: round(frame.t, 9) for frame in frames}
+    return ({at_time[k]: e for (body, k), e in tracked.filtered.items() if body == name},
+            {at_time[k]: e for (body, k), e in tracked.smoothed.items() if body == name})
 
 
 def errors(frames, estimates, name: str) -> np.ndarray:

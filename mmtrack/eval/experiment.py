@@ -48,14 +48,13 @@ from mmtrack.sim.testbed import (
     T_A_L,
     T_A_M,
     T_B_P,
+    TESTBED_CONFIG,
     Scenario,
     get_scenario,
     paper_rig,
     rgb_camera,
 )
 from mmtrack.tracker import Tracker
-
-TESTBED_CONFIG = Path(__file__).resolve().parents[1] / "data" / "tracker-testbed.yaml"
 
 
 def paper_pipeline_config() -> TrackerConfig:

@@ -26,6 +26,7 @@ import numpy as np
 
 from mmtrack.bodies import BodyModel
 from mmtrack.config import SmootherConfig, TrackerConfig
+from mmtrack.eval.harness import track_frames
 from mmtrack.eval.metrics import pose_error
 from mmtrack.sim.cramer_rao import pose_cramer_rao
 from mmtrack.sim.generalization import GeneratedScene, generate_scene
@@ -95,18 +96,12 @@ def score_scene(scene: GeneratedScene, seed: int | None = None, config: TrackerC
     frames = list(render_frames(scene, scene.rig, seed=seed))
     config = config or TrackerConfig()
     models = tracked_bodies or scene.bodies
-    per_frame = Tracker(scene.rig, models, TrackerConfig(**{**config.__dict__,
-                                                            "smoother": SmootherConfig(enabled=False)}))
+    per_frame_run = track_frames(Tracker(scene.rig, models, TrackerConfig(**{
+        **config.__dict__, "smoother": SmootherConfig(enabled=False)})), frames)
     smoother = Tracker(scene.rig, models, config)
     smoother.keep_smoothed()
-    frame_estimates, filtered, smoothed, decisions = [], [], {}, []
-    assert smoother.tracks is not None  # the smoother is on: the tracking policy runs
-    for frame in frames:
-        frame_estimates.append({e.body: e for e in per_frame.process(frame.left, frame.right, frame.t)})
-        filtered.append({e.body: e for e in smoother.process(frame.left, frame.right, frame.t)})
-        decisions.append(dict(smoother.tracks.last_decisions))
-        smoothed.update({(e.body, round(e.t, 9)): e for e in smoother.smoothed})
-    smoothed.update({(e.body, round(e.t, 9)): e for e in smoother.finish()})
+    smoother_run = track_frames(smoother, frames)
+    decisions = smoother_run.decisions
     renderer = NirRenderer(scene.rig, scene.settings)
     rng = np.random.default_rng(seed)
     scores = []
@@ -124,8 +119,8 @@ def score_scene(scene: GeneratedScene, seed: int | None = None, config: TrackerC
             truth = frame.truth[body.name]
             if not visible[k]:
                 continue
-            for label, estimates in (("frame", frame_estimates[k]), ("filtered", filtered[k])):
-                e = estimates.get(body.name)
+            for label, run in (("frame", per_frame_run), ("filtered", smoother_run)):
+                e = run.filtered.get((body.name, k))
                 if e is None or not e.valid:
                     continue
                 error = pose_error(e.position, e.rotation, truth)
@@ -137,13 +132,13 @@ def score_scene(scene: GeneratedScene, seed: int | None = None, config: TrackerC
                     expected_median.append(_median_norm(bound_at[nearest][:3, :3], rng))
                 elif np.linalg.norm(error[3:]) <= FLIP_RADIANS:
                     nees.append(float(error @ np.linalg.solve(e.covariance, error)))
-            e = smoothed.get((body.name, round(frame.t, 9)))
+            e = smoother_run.smoothed.get((body.name, k))
             if e is not None:
                 errors["smoothed"].append(pose_error(e.position, e.rotation, truth))
         reacquire = []
         for jump in sorted(scene.jumps):
             for lag in range(0, len(frames) - jump):
-                e = filtered[jump + lag].get(body.name)
+                e = smoother_run.filtered.get((body.name, jump + lag))
                 if e is not None and e.valid:
                     error = pose_error(e.position, e.rotation, frames[jump + lag].truth[body.name])
                     if error @ np.linalg.solve(e.covariance, error) <= REACQUIRED_SIGMAS**2 * 6:

@@ -25,6 +25,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -60,6 +61,9 @@ def _rot_y(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
+
+#: the testbed's tracker settings (its motion model: a constant-speed rail and servo); hardware/testbed links here
+TESTBED_CONFIG = Path(__file__).resolve().parents[1] / "data" / "tracker-testbed.yaml"
 
 #: camera axes in A (and in W at yaw 0): x = x_A, y = -y_A, z = -z_A
 _CAMERA_AXES = np.diag([1.0, -1.0, -1.0])

@@ -469,11 +469,12 @@ def score_trial(folder: str | Path, config=None) -> TrialScore:
     from mmtrack.bodies import load_bodies
     from mmtrack.config import load_config
     from mmtrack.eval.evaluate import load_tracks
-    from mmtrack.eval.experiment import TESTBED_CONFIG, clock_offset_from, result_against_mocap
+    from mmtrack.eval.experiment import clock_offset_from, result_against_mocap
     from mmtrack.eval.metrics import quaternion_angles
     from mmtrack.geometry import se3_inverse
     from mmtrack.io.rig_files import load_rig
     from mmtrack.io.sources import StereoSource
+    from mmtrack.sim.testbed import TESTBED_CONFIG
     from mmtrack.tracker import Tracker
 
     folder = Path(folder)
