@@ -501,7 +501,7 @@ def cmd_testbed_mocap(args: argparse.Namespace) -> int:
 
 
 def cmd_testbed_run(args: argparse.Namespace) -> int:
-    from mmtrack.testbed.trials import run_protocol
+    from mmtrack.testbed.run import run_protocol
 
     def progress(line: str) -> None:
         print(line, file=sys.stderr, flush=True)

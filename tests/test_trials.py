@@ -15,7 +15,8 @@ from mmtrack.errors import InputFileError
 from mmtrack.eval.experiment import run_trial
 from mmtrack.io.poses import read_pose_csv
 from mmtrack.sim.testbed import Scenario, get_scenario, linear_motion, plate_body
-from mmtrack.testbed.trials import load_protocol, run_protocol, score_trial
+from mmtrack.testbed.run import run_protocol
+from mmtrack.testbed.trials import load_protocol, score_trial
 
 REDUCED = """\
 static: {distances: [0.9], angles: [0.17], repetitions: 1, frames: 30}
