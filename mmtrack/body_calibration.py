@@ -194,7 +194,7 @@ def define_body(sightings: Sequence[MarkerSighting], name: str, body_id: int, fo
     mean, aligned, stacked = mean[order], aligned[:, order], stacked[:, order]
     if frame is not None:
         if max(frame) >= len(order) or len(set(frame)) != 3:
-            raise MmtrackError(f"--frame needs three different marker numbers below {len(order)}, got {frame}")
+            raise MmtrackError(f"a body frame needs three different marker numbers below {len(order)}, got {frame}")
         origin, axes = body_axes(mean, frame)
     markers = (mean - origin) @ axes
     scatter = (aligned - mean) @ axes  # each frame's markers, in the body frame, about their mean

@@ -57,21 +57,21 @@ class Board:
         try:
             cols, rows = (int(part) for part in text.lower().split("x"))
         except ValueError:
-            raise MmtrackError(f"--board must be COLSxROWS, e.g. 9x6, got {text!r}") from None
+            raise MmtrackError(f"a board size must be COLSxROWS, e.g. 9x6, got {text!r}") from None
         if cols < 2 or rows < 2:
-            raise MmtrackError(f"--board needs at least 2x2, got {text!r}")
+            raise MmtrackError(f"a board needs at least 2x2, got {text!r}")
         return cols, rows
 
     def __post_init__(self) -> None:
         if self.square <= 0:
-            raise MmtrackError(f"--square must be positive metres, got {self.square}")
+            raise MmtrackError(f"the board's square must be positive metres, got {self.square}")
         if self.kind == "charuco":
             if self.dictionary not in ARUCO_DICTIONARIES:
                 raise MmtrackError(
                     f"unknown ArUco dictionary {self.dictionary!r}; e.g. 4X4_50, 5X5_100, APRILTAG_36h11"
                 )
             if not 0 < self.marker < self.square:
-                raise MmtrackError(f"--marker must be positive and smaller than --square, got {self.marker}")
+                raise MmtrackError(f"a ChArUco marker must be positive and below the square, got {self.marker}")
 
     def charuco_board(self) -> cv2.aruco.CharucoBoard:
         dictionary = cv2.aruco.getPredefinedDictionary(ARUCO_DICTIONARIES[self.dictionary])

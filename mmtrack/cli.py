@@ -174,7 +174,8 @@ def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool):
     else:
         if not args.left or not args.right:
             raise MmtrackError("give --left and --right (recordings or cameras), or --stereo DEVICE")
-        source = StereoSource(args.left, args.right, stamps=args.stamps, fps=args.fps,
+        fps = _positive_fps(args) if args.fps is not None else None
+        source = StereoSource(args.left, args.right, stamps=args.stamps, fps=fps,
                               pair_window=config.camera.pair_window)
     return config, rig, bodies, source
 

@@ -119,7 +119,7 @@ def test_charuco_stereo_calibration_on_synthetic_views(tmp_path: Path) -> None:
 def test_board_size_errors() -> None:
     with pytest.raises(MmtrackError, match="COLSxROWS"):
         Board.parse_size("nine-by-six")
-    with pytest.raises(MmtrackError, match="--marker"):
+    with pytest.raises(MmtrackError, match="ChArUco marker must be positive and below the square"):
         Board("charuco", 7, 5, 0.03, marker=0.05)
     with pytest.raises(MmtrackError, match="dictionary"):
         Board("charuco", 7, 5, 0.03, marker=0.02, dictionary="NOPE")

@@ -207,10 +207,10 @@ class StereoSource:
         if stamps is not None and self.stamps is not None and folders and len(self.stamps) != self.left.count:
             raise InputFileError(stamps, f"{len(self.stamps)} rows but the image folders hold {self.left.count} frames")
         if fps is not None and not (np.isfinite(fps) and fps > 0):
-            raise SourceError(f"--fps must be a positive finite frame rate, got {fps}")
+            raise SourceError(f"fps must be a positive finite frame rate, got {fps}")
         self.fps = fps or self.left.fps or self.right.fps
         if self.stamps is None and self.fps is None and not self.left.has_stamps:
-            raise SourceError(f"{self.left.name}: no frame rate known; give --fps or --stamps")
+            raise SourceError(f"{self.left.name}: no frame rate known; give a frame rate (fps) or a stamps file")
 
     @property
     def count(self) -> int | None:
