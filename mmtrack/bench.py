@@ -277,6 +277,10 @@ def run_soak(minutes: float = 60.0, interval_minutes: float = 10.0, seed: int = 
     return lines
 
 
+#: what `mmtrack bench --accuracy` scores: a sweep, a rail run and the occlusion trial
+ACCURACY_SCENARIOS = ["angular-w0.20", "linear-v30", "occlusion"]
+
+
 def run_accuracy(scenarios: list[str], seed: int = 0, frames: int | None = None,
                  config: TrackerConfig | None = None) -> list[str]:
     """Per-frame, filtered and smoothed RMSE against the simulator's truth, and the mean NEES."""

@@ -229,7 +229,8 @@ def _report_source(source, args: argparse.Namespace) -> None:
 
 
 def cmd_track(args: argparse.Namespace) -> int:
-    from mmtrack.io.poses import STDOUT, PoseSink, PoseWriter
+    from mmtrack.io.pose_formats import open_pose_writer
+    from mmtrack.io.poses import STDOUT, PoseWriter
     from mmtrack.tracker import Tracker
 
     if args.out is None and not args.publish and args.view is None:
@@ -245,13 +246,9 @@ def cmd_track(args: argparse.Namespace) -> int:
     with contextlib.ExitStack() as outputs:
         sinks: list[PoseWriter] = []
         if args.out is not None:
-            if args.format == "rosbag" or (args.format is None and args.out.endswith(".bag")):
-                from mmtrack.io.ros import RosNames
-                from mmtrack.io.rosbag import BagPoseSink
-
-                sinks.append(outputs.enter_context(BagPoseSink(args.out, names, RosNames.from_config(config.publish))))
-            else:
-                sinks.append(outputs.enter_context(PoseSink(args.out, names, fmt=args.format)))
+            writer = open_pose_writer(args.out, names, args.format, config.publish)
+            outputs.callback(writer.close)
+            sinks.append(writer)
         publish_kinds = list(dict.fromkeys(args.publish or []))  # each once, in the order given
         if publish_kinds:
             from mmtrack.io.publish import open_publisher
@@ -577,7 +574,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     for line in bench.run_speed(args.scenario, frames=args.frames):
         print(line, flush=True)
     if args.accuracy:
-        for line in bench.run_accuracy(["angular-w0.20", "linear-v30", "occlusion"], frames=args.frames):
+        for line in bench.run_accuracy(bench.ACCURACY_SCENARIOS, frames=args.frames):
             print(line, flush=True)
     if args.crb:
         for line in bench.run_cramer_rao():

@@ -53,3 +53,20 @@ def test_tum_writes_a_file_per_body_with_only_valid_poses(tmp_path: Path) -> Non
         valid = [e for frame in stream for e in frame if e.body == body and e.valid]
         assert np.allclose(track.t, [e.t for e in valid]) and np.allclose(track.position, [e.position for e in valid])
         assert np.allclose(track.quaternion, [e.quaternion for e in valid])
+
+
+def test_the_registry_picks_the_format_by_name_or_by_ending(tmp_path: Path) -> None:
+    import pytest
+
+    from mmtrack.errors import MmtrackError
+    from mmtrack.io.pose_formats import format_of, open_pose_writer
+
+    assert [format_of(p).name for p in ("a.csv", "a.TUM", "run.bag", "poses", "-")] == ["csv", "tum", "rosbag",
+                                                                                       "csv", "csv"]
+    assert format_of("a.csv", "tum").name == "tum"
+    with pytest.raises(MmtrackError, match="unknown pose format 'xml'; one of csv, tum, rosbag"):
+        format_of("a.csv", "xml")
+    writer = open_pose_writer(tmp_path / "p.tum", ["plate"])
+    writer.write(_stream(["plate"], 2)[1])
+    writer.close()
+    assert len(read_tum(tmp_path / "p.tum", "plate").t) == 1
