@@ -1,0 +1,52 @@
+"""The public tracker (contracts.md's Python API): from files, frame by frame, or over a whole source."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mmtrack import Tracker
+from mmtrack.io.sources import StereoSource
+from mmtrack.sim.record import write_recording
+from mmtrack.sim.testbed import get_scenario
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory) -> Path:
+    return write_recording(get_scenario("demo"), tmp_path_factory.mktemp("tracker") / "rec", seed=6, frames=20,
+                           rgb=False)
+
+
+def _source(recording: Path) -> StereoSource:
+    return StereoSource(recording / "left", recording / "right", stamps=recording / "stamps.csv")
+
+
+def test_from_files_and_process_frame_by_frame(recording: Path) -> None:
+    tracker = Tracker.from_files(rig=recording / "rig.yaml", bodies=recording / "bodies.yaml")
+    out = [tracker.process(f.left, f.right, f.t) for f in _source(recording)]
+    assert all(len(estimates) == 1 for estimates in out)
+    e = out[-1][0]
+    assert e.body == "plate4" and e.valid and e.position.shape == (3,) and e.quaternion.shape == (4,)
+    assert e.covariance.shape == (6, 6) and np.all(np.linalg.eigvalsh(e.covariance) > 0)
+
+
+def test_track_yields_every_frame_in_order_filtered_or_smoothed(recording: Path) -> None:
+    tracker = Tracker.from_files(rig=recording / "rig.yaml", bodies=recording / "bodies.yaml")
+    filtered = list(tracker.track(_source(recording)))
+    assert [k for k, _ in filtered] == list(range(20))
+    tracker = Tracker.from_files(rig=recording / "rig.yaml", bodies=recording / "bodies.yaml")
+    smoothed = [e for _, estimates in tracker.track(_source(recording), estimate="smoothed") for e in estimates]
+    # each frame's estimate once, yielded with the frame at which the window had moved past it, then the rest
+    assert [e.t for e in smoothed] == [f.t for f in _source(recording)]
+    assert all(e.kind == "smoothed" for e in smoothed)
+
+
+def test_images_that_are_no_frames_are_refused(recording: Path) -> None:
+    tracker = Tracker.from_files(rig=recording / "rig.yaml", bodies=recording / "bodies.yaml")
+    frame = next(iter(_source(recording)))
+    with pytest.raises(ValueError):
+        tracker.process(frame.left[:100], frame.right, 0.0)
+    with pytest.raises(ValueError):
+        tracker.process(frame.left, frame.right, float("nan"))
