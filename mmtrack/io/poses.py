@@ -105,7 +105,7 @@ class PoseSink:
         if self.format not in ("csv", "tum"):
             raise MmtrackError(f"unknown pose format {self.format!r}; use csv or tum")
         if self.to_stdout and self.format != "csv":
-            raise MmtrackError("--out - writes CSV to standard output; TUM needs a file per body")
+            raise MmtrackError("standard output ('-') takes CSV; TUM needs a file per body")
         self.bodies = list(bodies)
         if self.to_stdout:
             self._files = WholeFrameFiles(self.path, {}, stream=sys.stdout)

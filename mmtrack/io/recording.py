@@ -24,7 +24,7 @@ class RecordingWriter:
     def __init__(self, folder: str | Path, rig=None) -> None:
         self.folder = Path(folder)
         if self.folder.exists() and (not self.folder.is_dir() or any(self.folder.iterdir())):
-            raise MmtrackError(f"--record {self.folder}: exists and is not an empty folder (a recording is new)")
+            raise MmtrackError(f"{self.folder}: exists and is not an empty folder (a recording is new)")
         try:
             for side in ("left", "right"):
                 (self.folder / side).mkdir(parents=True, exist_ok=True)
@@ -36,20 +36,20 @@ class RecordingWriter:
             self.stamps.write("frame,t\n")
             self.stamps.flush()
         except OSError as exc:
-            raise MmtrackError(f"--record {self.folder}: cannot write: {exc.strerror}") from None
+            raise MmtrackError(f"{self.folder}: cannot write: {exc.strerror}") from None
         self.frames = 0
 
     def write(self, frame: StereoFrame) -> None:
         name = f"{self.frames:06d}.png"
         for side, image in (("left", frame.left), ("right", frame.right)):
             if not cv2.imwrite(str(self.folder / side / name), image, PNG_FAST):
-                raise MmtrackError(f"--record {self.folder / side / name}: cannot write the image (disk full?); "
+                raise MmtrackError(f"{self.folder / side / name}: cannot write the image (disk full?); "
                                    f"the {self.frames} frames before are kept")
         try:
             self.stamps.write(f"{self.frames},{frame.t!r}\n")
             self.stamps.flush()
         except OSError as exc:
-            raise MmtrackError(f"--record {self.folder}/stamps.csv: cannot write: {exc.strerror}") from None
+            raise MmtrackError(f"{self.folder}/stamps.csv: cannot write: {exc.strerror}") from None
         self.frames += 1
 
     def close(self) -> None:
