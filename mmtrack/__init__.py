@@ -14,6 +14,8 @@ if TYPE_CHECKING:  # what type checkers and editors see; at run time, __getattr_
     from mmtrack.rig import Camera, StereoRig
     from mmtrack.tracker import Tracker
 
+    __version__: str
+
 # The public names are imported when first used (PEP 562), not with the package: ``import mmtrack.cli`` then
 # costs milliseconds instead of GTSAM's and OpenCV's second or two, so a Ctrl-C while a command starts up
 # reaches the command line's handler (one line, exit 130) instead of a traceback from the import.
@@ -29,6 +31,9 @@ _PUBLIC = {
 
 
 def __getattr__(name: str) -> object:
+    if name == "__version__":  # looked up when asked for: importlib.metadata would cost every start-up ~40 ms
+        globals()[name] = _version()
+        return globals()[name]
     if name not in _PUBLIC:
         raise AttributeError(f"module 'mmtrack' has no attribute {name!r}")
     import importlib
@@ -47,6 +52,7 @@ __all__ = [
     "load_bodies", "load_config", "load_rig", "save_rig",
 ]
 
+
 def _version() -> str:
     """The installed distribution's version: pyproject.toml is its one source."""
     from importlib.metadata import PackageNotFoundError, version
@@ -55,6 +61,3 @@ def _version() -> str:
         return version("mmtrack")
     except PackageNotFoundError:  # run from a source tree that was never installed
         return "0+unknown"
-
-
-__version__ = _version()

@@ -29,9 +29,9 @@ rigid-motion directions removed, which is what "in the file's frame" can
 mean. Levenberg–Marquardt is run twice: with the markers held at the file's
 values (the reprojection RMS *before*) and with them free (*after*).
 A flat body far away has two minima of its pose in each frame, and the
-frames' fits land in either: the adjustment is run along each continuous
-path through the minima (:func:`pose_paths`) and the one with the smallest
-chi-square kept.
+frames' fits land in either: each stretch of the take between jumps is
+followed through one minimum (:func:`pose_paths`), and each stretch's minimum
+is the one whose adjustment has the smaller chi-square.
 
 **Check** (``mmtrack bodies check``): the body refined from the recording,
 fitted to the file's frame by the markers that agree with the file (the worst
@@ -313,17 +313,13 @@ class PosePaths:
         for (first, end), start in zip(self.segments, starts, strict=True):
             out.append(self.candidates[first][min(start, len(self.candidates[first]) - 1)])
             for options in self.candidates[first + 1:end]:
-                out.append(min(options, key=lambda f: _rotation_between(f, out[-1])))
+                out.append(min(options, key=lambda f: rotation_angle(f.R, out[-1].R)))
         return out
 
 
 def _rotation_variance(fit: PoseFit) -> float:
     """The fit's rotation variance (trace, rad^2), scaled up by its reduced chi-square where that exceeds 1."""
     return float(np.trace(fit.covariance[3:, 3:])) * max(1.0, fit.chi2 / max(fit.dof, 1))
-
-
-def _rotation_between(a: PoseFit, b: PoseFit) -> float:
-    return rotation_angle(a.R, b.R)
 
 
 def pose_paths(rig: StereoRig, observations: Sequence[tuple[float, BodyObservation]]) -> PosePaths:
@@ -343,7 +339,7 @@ def pose_paths(rig: StereoRig, observations: Sequence[tuple[float, BodyObservati
     for k in range(1, len(candidates)):
         # far away a frame's rotation scatters by tenths of a radian: a jump must stand out of that noise too
         noise = np.sqrt(sum(_rotation_variance(f) for f in (candidates[k - 1][0], candidates[k][0])))
-        if min(_rotation_between(a, b) for a in candidates[k - 1] for b in candidates[k]) > max(
+        if min(rotation_angle(a.R, b.R) for a in candidates[k - 1] for b in candidates[k]) > max(
                 JUMP_RADIANS, JUMP_SIGMAS * noise):
             segments.append((first, k))
             first = k

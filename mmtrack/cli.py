@@ -28,6 +28,16 @@ class _Parser(argparse.ArgumentParser):
         raise SystemExit(EXIT_USAGE)
 
 
+class _VersionAction(argparse.Action):
+    """``--version``, with the version looked up only when asked for (it costs start-up otherwise)."""
+
+    def __call__(self, parser, namespace, values, option_string=None) -> None:
+        import mmtrack
+
+        print(f"mmtrack {mmtrack.__version__}")
+        parser.exit()
+
+
 def _stereo_input_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--rig", required=True, help="rig.yaml, an OpenCV FileStorage stereo file, or a ROS camera_info folder"
@@ -617,10 +627,8 @@ def _board_args(parser: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from mmtrack import __version__
-
     parser = _Parser(prog="mmtrack", description="Mobile motion capture with a near-infrared stereo pair.")
-    parser.add_argument("--version", action="version", version=f"mmtrack {__version__}")
+    parser.add_argument("--version", action=_VersionAction, nargs=0, help="print the version and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
 
     p = sub.add_parser("track", help="track rigid bodies in a recorded stereo sequence")

@@ -47,8 +47,9 @@ def run_demo(scenario_name: str = "demo", seed: int = 0) -> list[str]:
         tracker = Tracker(rig, scenario.bodies, config)
         tracker.keep_smoothed()
         run = track_frames(tracker, frames)
-        latest = [error for _, _, error in run.matched(frames, body.name)]
-        scores = [nees(error, e.covariance) for _, e, error in run.matched(frames, body.name)]
+        matched = run.matched(frames, body.name)
+        latest = [error for _, _, error in matched]
+        scores = [nees(error, e.covariance) for _, e, error in matched]
         name = label if label == "per-frame pose" else "filtered (latest)"
         lines.append(_line(name, latest, len(frames), f"  mean NEES {np.mean(scores):5.2f} (6 = honest)  "
                                                       f"{len(frames) / run.seconds:.0f} frames/s"))

@@ -27,6 +27,8 @@ from scipy.spatial.transform import Rotation
 def skew(v: np.ndarray) -> np.ndarray:
     """(..., 3) vectors → (..., 3, 3) cross-product matrices: ``skew(a) @ b = a x b``."""
     v = np.asarray(v, dtype=np.float64)
+    if v.shape == (3,):  # one vector, on the smoother's per-frame path: a literal is ~5x faster than the general case
+        return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
     out = np.zeros((*v.shape[:-1], 3, 3))
     out[..., 0, 1], out[..., 0, 2] = -v[..., 2], v[..., 1]
     out[..., 1, 0], out[..., 1, 2] = v[..., 2], -v[..., 0]

@@ -86,7 +86,7 @@ class Hypothesis:
         or put the body in poses a flip apart (a flat body and its mirror image claim the same detections)."""
         if other.body is not self.body:
             return bool(self.detections() & other.detections())
-        if _distinct_poses(self.fit, other.fit):
+        if distinct_rotations(self.fit.R, other.fit.R):
             return True
         mine, theirs = self.claims(), other.claims()
         by_marker = {(side, m): j for side, m, j in mine}
@@ -100,9 +100,9 @@ class Hypothesis:
         return {(side, j) for side, _, j in self.claims()}
 
 
-def _distinct_poses(a: PoseFit, b: PoseFit) -> bool:
-    """Whether two fits are different answers: their rotations differ by more than a flip (0.2 rad)."""
-    return rotation_angle(a.R, b.R) > POSE_CONFLICT_RADIANS
+def distinct_rotations(R_a: np.ndarray, R_b: np.ndarray) -> bool:
+    """Whether two poses are different answers, not noise: their rotations differ by more than a flip (0.2 rad)."""
+    return rotation_angle(R_a, R_b) > POSE_CONFLICT_RADIANS
 
 
 def _with_nearby_minimum(best: Hypothesis, near: Hypothesis) -> BodyObservation:

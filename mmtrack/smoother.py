@@ -57,11 +57,12 @@ _VELOCITY_COVARIANCE_EVERY = 5
 def _tangent_map(t: np.ndarray) -> np.ndarray:
     """M with ``(dt, dtheta) = M (omega, v)``: GTSAM's right perturbation of X = T_body_left → the contract's
     left perturbation of T_left_body = X^-1 (translation t), to first order."""
-    M = np.zeros((6, 6))
+    M = _TANGENT_MAP_BASE.copy()
     M[:3, :3] = skew(t)
-    M[:3, 3:] = -np.eye(3)
-    M[3:, :3] = -np.eye(3)
     return M
+
+
+_TANGENT_MAP_BASE = np.block([[np.zeros((3, 3)), -np.eye(3)], [-np.eye(3), np.zeros((3, 3))]])
 
 
 def gtsam_to_contract(T_body_left: gtsam.Pose3, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

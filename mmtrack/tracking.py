@@ -36,8 +36,8 @@ from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
 from mmtrack.estimate import PoseEstimate
 from mmtrack.factors import MeasurementFactors
-from mmtrack.geometry import rotation_angle, so3_log
-from mmtrack.identify import POSE_CONFLICT_RADIANS, Identification
+from mmtrack.geometry import so3_log
+from mmtrack.identify import Identification, distinct_rotations
 from mmtrack.observation import BodyObservation
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
 from mmtrack.pose import residuals_and_jacobian
@@ -271,7 +271,7 @@ def _disagree(found: BodyObservation, followed: BodyObservation, followed_R: np.
     """Whether identification makes some detection of the followed body another marker (or none of its markers),
     or puts the body in the other minimum of a flat body's pose (the same detections, a flip apart)."""
     assert found.fit is not None
-    if rotation_angle(found.fit.R, followed_R) > POSE_CONFLICT_RADIANS:
+    if distinct_rotations(found.fit.R, followed_R):
         return True
     for side in ("left", "right"):
         ours = {int(j): int(m) for m, j in zip(followed.marker_index, getattr(followed, f"blob_{side}"), strict=True)

@@ -24,11 +24,6 @@ from mmtrack.errors import MmtrackError, need
 from mmtrack.io.poses import PoseLike
 from mmtrack.io.ros import POSE_QOS_DEPTH, POSE_TYPE, TF_QOS_DEPTH, TF_TYPE, RosMessages, RosNames, published, stamp
 
-
-def _need(module: str, extra: str) -> None:
-    need(module, extra, "--publish")
-
-
 #: how long a publisher lets queued messages go out before it closes
 FLUSH_S = 0.25
 
@@ -38,7 +33,7 @@ class Ros2Publisher:
 
     def __init__(self, bodies: Sequence[str], config: PublishConfig | None = None,
                  domain_id: int | None = None) -> None:
-        _need("cyclonedds", "ros")
+        need("cyclonedds", "ros", "--publish ros2")
         from cyclonedds.core import Policy, Qos
         from cyclonedds.domain import DomainParticipant
         from cyclonedds.pub import DataWriter
@@ -110,7 +105,7 @@ class FoxglovePublisher:
     """Serves estimates on a Foxglove WebSocket (foxglove-sdk): the ROS 2 messages, CDR-encoded."""
 
     def __init__(self, bodies: Sequence[str], config: PublishConfig | None = None) -> None:
-        _need("foxglove", "live")
+        need("foxglove", "live", "--publish foxglove")
         import foxglove
         from foxglove.websocket import ServerListener
 

@@ -92,29 +92,41 @@ def render_frames(scenario: RenderableScene, rig: StereoRig | None = None, seed:
         yield SimFrame(index, float(t), left, right, truth, image)
 
 
+def _write_frames(scenario: Scenario, out: Path, seed: int, frames: int | None, rgb: bool, start: float,
+                  progress: Callable[[int], None] | None) -> int:
+    """rig.yaml, bodies.yaml, the rendered left/, right/ (and rgb/) PNGs, stamps.csv (from ``start``) and
+    truth.csv (the exact truth at each frame's stamp); returns the frames written."""
+    for sub in ("left", "right", "rgb") if rgb else ("left", "right"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    rig = paper_rig()
+    save_rig(rig, out / "rig.yaml", comment=f"simulated paper rig (scenario {scenario.name})")
+    save_bodies(scenario.bodies, out / "bodies.yaml")
+    truth_rows, stamps = [], []
+    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    for frame in render_frames(scenario, rig, seed=seed, frames=frames, rgb=rgb):
+        name = f"{frame.index:06d}.png"
+        cv2.imwrite(str(out / "left" / name), frame.left, png)
+        cv2.imwrite(str(out / "right" / name), frame.right, png)
+        if frame.rgb is not None:
+            cv2.imwrite(str(out / "rgb" / name), frame.rgb, png)
+        stamps.append((frame.index, start + frame.t))
+        for body, T in frame.truth.items():
+            truth_rows.append((start + frame.t, body, *pose_to_xyzw(T)))
+        if progress is not None:
+            progress(len(stamps))
+    (out / "stamps.csv").write_text("frame,t\n" + "".join(f"{i},{t!r}\n" for i, t in stamps))
+    write_truth_csv(out / "truth.csv", truth_rows)
+    return len(stamps)
+
+
 def write_stamped_recording(scenario: Scenario, out: str | Path, start: float, seed: int = 0) -> Path:
     """The scenario's frames as a recording whose stamps begin at ``start`` (a live clock, not zero):
     left/, right/, rgb/ (with rgb_stamps.csv), stamps.csv, truth.csv (the exact truth), rig.yaml and
     bodies.yaml. The testbed's dry run records its trials with it."""
     out = Path(out)
-    for sub in ("left", "right", "rgb"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    rig = paper_rig()
-    save_rig(rig, out / "rig.yaml", comment=f"simulated paper rig ({scenario.name})")
-    save_bodies(scenario.bodies, out / "bodies.yaml")
-    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-    stamps, truth_rows = [], []
-    for frame in render_frames(scenario, rig, seed=seed, rgb=True):
-        name = f"{frame.index:06d}.png"
-        assert frame.rgb is not None  # rendered with rgb=True
-        for sub, image in (("left", frame.left), ("right", frame.right), ("rgb", frame.rgb)):
-            cv2.imwrite(str(out / sub / name), image, png)
-        stamps.append((frame.index, start + frame.t))
-        truth_rows += [(start + frame.t, body, *pose_to_xyzw(T)) for body, T in frame.truth.items()]
-    text = "frame,t\n" + "".join(f"{i},{t!r}\n" for i, t in stamps)
-    (out / "stamps.csv").write_text(text)
-    (out / "rgb_stamps.csv").write_text(text)  # the simulated RGB camera exposes with the pair
-    write_truth_csv(out / "truth.csv", truth_rows)
+    _write_frames(scenario, out, seed, None, True, start, None)
+    # the simulated RGB camera exposes with the pair
+    (out / "rgb_stamps.csv").write_text((out / "stamps.csv").read_text())
     return out
 
 
@@ -165,26 +177,7 @@ def write_recording(scenario: Scenario, out: str | Path, seed: int = 0, frames: 
                     progress: Callable[[int], None] | None = None) -> Path:
     """Write the scenario as a recording folder; returns the folder. ``progress`` gets the frames written."""
     out = Path(out)
-    for sub in ("left", "right", "rgb") if rgb else ("left", "right"):
-        (out / sub).mkdir(parents=True, exist_ok=True)
-    rig = paper_rig()
-    save_rig(rig, out / "rig.yaml", comment=f"simulated paper rig (scenario {scenario.name})")
-    save_bodies(scenario.bodies, out / "bodies.yaml")
-    truth_rows, stamps = [], []
-    png = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-    for frame in render_frames(scenario, rig, seed=seed, frames=frames, rgb=rgb):
-        name = f"{frame.index:06d}.png"
-        cv2.imwrite(str(out / "left" / name), frame.left, png)
-        cv2.imwrite(str(out / "right" / name), frame.right, png)
-        if frame.rgb is not None:
-            cv2.imwrite(str(out / "rgb" / name), frame.rgb, png)
-        stamps.append((frame.index, frame.t))
-        for body, T in frame.truth.items():
-            truth_rows.append((frame.t, body, *pose_to_xyzw(T)))
-        if progress is not None:
-            progress(len(stamps))
-    (out / "stamps.csv").write_text("frame,t\n" + "".join(f"{i},{t!r}\n" for i, t in stamps))
-    write_truth_csv(out / "truth.csv", truth_rows)
+    count = _write_frames(scenario, out, seed, frames, rgb, 0.0, progress)
     mocap_t, streams = mocap_stream(scenario, seed=seed, clock_offset=clock_offset, frames=frames)
     write_motive_csv(out / "mocap.csv", mocap_t, streams, MOCAP_RATE, take_name=scenario.name)
     camera, T_L_rgb = rgb_camera()
@@ -192,7 +185,7 @@ def write_recording(scenario: Scenario, out: str | Path, seed: int = 0, frames: 
         "scenario": scenario.name,
         "description": scenario.description,
         "seed": int(seed),
-        "frames": len(stamps),
+        "frames": count,
         "fps": float(scenario.fps),
         "parameters": {k: float(v) for k, v in scenario.parameters.items()},
         "mocap": {
