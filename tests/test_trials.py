@@ -90,8 +90,10 @@ def test_the_live_path_records_a_trial_window_through_the_cameras(tmp_path: Path
         testbed.close()
     record = yaml.safe_load((folder / "trial.yaml").read_text())
     stamps = np.loadtxt(folder / "stamps.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1]
-    # 15 frames at 30 Hz, fewer when a busy machine makes the newest-wins queues drop some (counted)
-    assert 3 <= len(stamps) <= 16
+    # 15 frames at 30 Hz, fewer when a busy machine makes the newest-wins queues drop some (counted); never
+    # more than the window the runner recorded holds (a busy machine closes it a little late)
+    in_window = int((record["end_time"] - record["start"]) * 30.0) + 1
+    assert 3 <= len(stamps) <= max(16, in_window)
     assert record["start"] <= stamps.min() and stamps.max() <= record["end_time"]
     lefts, rights = sorted((folder / "left").iterdir()), sorted((folder / "right").iterdir())
     assert len(lefts) == len(stamps) == len(rights)
@@ -102,7 +104,7 @@ def test_the_live_path_records_a_trial_window_through_the_cameras(tmp_path: Path
         assert np.array_equal(played["right"][k], cv2.imread(str(right), -1))
     rgb = np.loadtxt(folder / "rgb_stamps.csv", delimiter=",", skiprows=1, ndmin=2)
     # the RGB thread writes each PNG itself: on a busy machine its newest-wins queue drops some (counted)
-    assert 3 <= len(rgb) <= 17 and len(list((folder / "rgb").iterdir())) == len(rgb)
+    assert 3 <= len(rgb) <= max(17, in_window) and len(list((folder / "rgb").iterdir())) == len(rgb)
     assert np.all((record["start"] <= rgb[:, 1]) & (rgb[:, 1] <= record["end_time"]))
     natnet = read_pose_csv(folder / "natnet.csv")
     assert set(natnet) == {"assembly", "plate"} and len(natnet["plate"]) > 0.5 * 120 * (stamps[-1] - stamps[0])
