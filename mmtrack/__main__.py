@@ -9,6 +9,21 @@ import os
 import sys
 
 
+def is_interrupt(exc: BaseException) -> bool:
+    """Whether ``exc`` is a Ctrl-C, or an error that one caused.
+
+    A SIGINT that lands while a compiled extension initializes (GTSAM's pybind11 module calls into numpy
+    then) comes back as ``ImportError: initialization failed`` with the KeyboardInterrupt as its cause."""
+    seen: set[int] = set()
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        if isinstance(current, KeyboardInterrupt):
+            return True
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
+    return False
+
+
 def main() -> int:
     # OpenCV's and FFmpeg's own log lines ("[ WARN:0@1.2] ... can't open camera by index", "[mjpeg @ 0x...]
     # overread") would stand beside the command's one-line error; set these variables to see them again.
@@ -18,6 +33,11 @@ def main() -> int:
         from mmtrack.cli import main as run
 
         return run()
+    except Exception as exc:
+        if not is_interrupt(exc):
+            raise
+        sys.stderr.write("interrupted\n")
+        return 130
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130

@@ -825,6 +825,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130
+    except Exception as exc:
+        from mmtrack.__main__ import is_interrupt
+
+        if not is_interrupt(exc):
+            raise
+        sys.stderr.write("interrupted\n")
+        return 130
 
 
 if __name__ == "__main__":

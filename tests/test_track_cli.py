@@ -306,6 +306,41 @@ sys.exit(main())
     assert result.returncode == 130 and result.stderr.strip().splitlines() == ["interrupted"], result.stderr
 
 
+@pytest.mark.parametrize("entry", ["mmtrack.__main__", "mmtrack.cli"])
+def test_ctrl_c_while_an_extension_initializes_is_one_line(entry: str) -> None:
+    """pybind11 turns a SIGINT during GTSAM's module initialization into ``ImportError: initialization
+    failed`` caused by the KeyboardInterrupt (seen once in CI); that is still a Ctrl-C."""
+    script = f"""
+import sys
+class FailingInit:
+    def find_spec(self, name, path=None, target=None):
+        if name == "gtsam":
+            try:
+                raise KeyboardInterrupt
+            except KeyboardInterrupt as interrupt:
+                raise ImportError("initialization failed") from interrupt
+sys.meta_path.insert(0, FailingInit())
+sys.argv = ["mmtrack", "bench", "--frames", "5"]
+from {entry} import main
+sys.exit(main())
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 130 and result.stderr.strip().splitlines() == ["interrupted"], result.stderr
+
+
+def test_an_import_error_of_its_own_is_not_called_an_interrupt() -> None:
+    from mmtrack.__main__ import is_interrupt
+
+    assert not is_interrupt(ImportError("initialization failed"))
+    try:
+        try:
+            raise KeyboardInterrupt
+        except KeyboardInterrupt as interrupt:
+            raise ImportError("initialization failed") from interrupt
+    except ImportError as wrapped:
+        assert is_interrupt(wrapped)
+
+
 def test_a_corrupt_png_is_one_line_with_the_decoders_reason(recording: Path, tmp_path: Path) -> None:
     """libpng prints its own error to file descriptor 2; it goes into our line instead of beside it."""
     folder = tmp_path / "left"
