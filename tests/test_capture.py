@@ -3,6 +3,7 @@ recording at its real rate (drops, jitter, a camera that stops, a desync), check
 
 from __future__ import annotations
 
+import shutil
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -16,7 +17,7 @@ from mmtrack.config import CameraConfig
 from mmtrack.errors import SourceError
 from mmtrack.io.capture import LiveStereoSource, OpenCVCamera, RecordingCamera, apply_settings
 from mmtrack.io.poses import read_pose_csv
-from mmtrack.io.sources import StereoFrame, StereoSource
+from mmtrack.io.sources import StereoFrame, StereoSource, read_stamps
 from mmtrack.sim.record import write_recording
 from mmtrack.sim.testbed import get_scenario
 from mmtrack.tracker import Tracker
@@ -237,12 +238,36 @@ def test_bench_live_tracks_every_pair_the_double_plays() -> None:
     assert "p50" in latency and "p99" in latency
 
 
+def _looped(recording: Path, laps: int, folder: Path) -> Path:
+    """The recording's frames ``laps`` times over (hard links), stamps continuing at its period."""
+    import os
+
+    stamps = read_stamps(recording / "stamps.csv")
+    period = float(stamps[1] - stamps[0])
+    for side in ("left", "right"):
+        (folder / side).mkdir(parents=True)
+        files = sorted((recording / side).iterdir())
+        for lap in range(laps):
+            for k, path in enumerate(files):
+                os.link(path, folder / side / f"{lap * len(files) + k:06d}{path.suffix}")
+    count = laps * len(stamps)
+    (folder / "stamps.csv").write_text("frame,t\n" + "".join(f"{k},{k * period!r}\n" for k in range(count)))
+    for name in ("rig.yaml", "bodies.yaml"):
+        shutil.copy(recording / name, folder / name)
+    return folder
+
+
 def test_ctrl_c_ends_a_live_run_with_everything_recorded_kept(recording: Path, tmp_path: Path) -> None:
-    """SIGINT mid-run: exit 0 with the summary; the recording and the poses agree frame for frame."""
+    """SIGINT mid-run: exit 0 with the summary; the recording and the poses agree frame for frame.
+
+    The cameras play 8 s of frames: on a loaded host the tracker starts late and lags the cameras, and a
+    recording of one second and a half could end by itself before the signal arrives (seen once)."""
     import signal
     import subprocess
     import sys
 
+    laps = 6
+    recording = _looped(recording, laps, tmp_path / "long")
     record, out = tmp_path / "rec", tmp_path / "poses.csv"
     command = [sys.executable, "-m", "mmtrack.cli", "track", "--rig", str(recording / "rig.yaml"), "--bodies",
                str(recording / "bodies.yaml"), "--left", f"play:{recording / 'left'}", "--right",
@@ -259,7 +284,7 @@ def test_ctrl_c_ends_a_live_run_with_everything_recorded_kept(recording: Path, t
     assert "stopped (Ctrl-C)" in stderr and "frames/s" in stdout
     stamps = (record / "stamps.csv").read_text().splitlines()[1:]
     poses = read_pose_csv(out)["plate4"]
-    assert 10 <= len(poses) < FRAMES
+    assert 10 <= len(poses) < laps * FRAMES
     assert len(stamps) - 1 <= len(poses) <= len(stamps)  # at most the frame in flight between the two
     assert len(list((record / "left").iterdir())) >= len(stamps)
     np.testing.assert_array_equal(poses.t[: len(stamps)], [float(row.split(",")[1]) for row in stamps][: len(poses)])
