@@ -260,8 +260,9 @@ def _looped(recording: Path, laps: int, folder: Path) -> Path:
 def test_ctrl_c_ends_a_live_run_with_everything_recorded_kept(recording: Path, tmp_path: Path) -> None:
     """SIGINT mid-run: exit 0 with the summary; the recording and the poses agree frame for frame.
 
-    The cameras play 8 s of frames: on a loaded host the tracker starts late and lags the cameras, and a
-    recording of one second and a half could end by itself before the signal arrives (seen once)."""
+    The cameras play 8 s of frames, so that a slow start on a loaded host cannot let the recording end
+    before the signal. The child gets SIGINT's default action back: a runner started in the background
+    (``cmd &``) ignores SIGINT, its children inherit that, and the signal would be lost (seen twice)."""
     import signal
     import subprocess
     import sys
@@ -272,7 +273,8 @@ def test_ctrl_c_ends_a_live_run_with_everything_recorded_kept(recording: Path, t
     command = [sys.executable, "-m", "mmtrack.cli", "track", "--rig", str(recording / "rig.yaml"), "--bodies",
                str(recording / "bodies.yaml"), "--left", f"play:{recording / 'left'}", "--right",
                f"play:{recording / 'right'}", "--record", str(record), "--out", str(out)]
-    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                           preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:  # until some frames are tracked (the first run may compile kernels)
         if out.exists() and len(out.read_text().splitlines()) > 10:
