@@ -62,6 +62,10 @@ class SmootherConfig:
     acceleration_noise: float = 0.3  # m/s^2/sqrt(Hz): white-noise-on-acceleration PSD, translation
     angular_acceleration_noise: float = 0.5  # rad/s^2/sqrt(Hz), rotation
     landmark_sigma: float = 0.00002  # m: how well bodies.yaml knows the markers (raise for hand-measured ones)
+    # "fixed": the markers are constants of the graph and their uncertainty is added to each estimate's covariance
+    # (updates cost the same whatever the window's length); "estimated": they are variables of the window,
+    # refined by its frames, at a cost that grows with the frames in the lag (~0.02 ms a frame an update)
+    markers: str = "fixed"
 
     @property
     def wants_smoothed(self) -> bool:
@@ -139,6 +143,7 @@ _CHOICES = {
     "matching.method": ("epipolar", "paper"),
     "smoother.estimate": ("filtered", "smoothed"),
     "smoother.robust_kernel": ("cauchy", "huber", "geman_mcclure", "none"),
+    "smoother.markers": ("fixed", "estimated"),
     "identification.method": ("hypotheses", "distances"),
 }
 _PROBABILITIES = {"tracking.gate_probability", "identification.test_probability",

@@ -2,7 +2,16 @@
 
 Per marker, on the measurements of its projected centre
 (:meth:`mmtrack.observation.BodyObservation.centres`: image-centroid shift and
-the right camera's learned row offset removed):
+the right camera's learned row offset removed).
+
+Markers held fixed (:meth:`MeasurementFactors.add_fixed`, the tracker's
+default): one ``KnownLandmarkFactorPose3`` per marker on ``X`` alone, the
+projection factors of the cameras that saw it linearised in the marker's
+camera-frame point (:func:`fixed_marker_information`), and the pose covariance
+the markers' own uncertainty adds (:func:`consider_covariance`).
+
+Markers as variables ``L(i)`` (:meth:`MeasurementFactors.add`: body
+calibration's adjustment, and ``smoother.markers: estimated``):
 
 * seen by both cameras: a ``GenericStereoFactor3D`` with ``Cal3_S2Stereo`` on
   rectified coordinates ``(u_l, u_r, v)``; both cameras measure the row, so ``v``
@@ -22,6 +31,7 @@ from __future__ import annotations
 from typing import Any
 
 import gtsam
+import numba
 import numpy as np
 
 from mmtrack.config import SmootherConfig
@@ -32,6 +42,79 @@ from mmtrack.rig import StereoRig
 
 _ESTIMATORS: dict[str, Any] = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
                "geman_mcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
+
+
+@numba.njit(cache=True, nogil=True)
+def fixed_marker_information(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, rays_left: np.ndarray,
+                             sigma_left: np.ndarray, rays_right: np.ndarray, sigma_right: np.ndarray,
+                             R: np.ndarray, T: np.ndarray, focals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per marker, the information (3, 3) and anchor (3,) of :meth:`MeasurementFactors.add_fixed`.
+
+    ``rays_*``: (K, 2) normalised image coordinates, NaN where that camera did not see the marker;
+    ``focals``: fx, fy of the left camera, then of the right. Compiled: a handful of 3x3 products per
+    marker, where numpy's per-call cost would be the whole of it.
+    """
+    count = model.shape[0]
+    information = np.zeros((count, 3, 3))
+    anchored = np.zeros((count, 3))
+    for n in range(count):
+        near = R0 @ model[n] + t0  # the marker at the start, left frame
+        weighted = near.copy()  # the 1 m prior's share (information I, anchored at the start's point)
+        info = np.eye(3)
+        for side in range(2):
+            ray = rays_left[n] if side == 0 else rays_right[n]
+            if np.isnan(ray[0]):
+                continue
+            sigma = sigma_left[n] if side == 0 else sigma_right[n]
+            fx, fy = focals[2 * side], focals[2 * side + 1]
+            point = near if side == 0 else R @ near + T  # in this camera's frame
+            d = np.array([ray[0], ray[1], 1.0])
+            depth = max((point[0] * d[0] + point[1] * d[1] + point[2]) / (d[0] * d[0] + d[1] * d[1] + 1.0), 1e-6)
+            variance = sigma * sigma
+            J = np.zeros((2, 3))
+            J[0, 0], J[0, 2] = fx / depth, -fx * d[0] / depth
+            J[1, 1], J[1, 2] = fy / depth, -fy * d[1] / depth
+            anchor = d * depth
+            if side == 1:
+                J = J @ R  # with respect to the left-frame point
+                anchor = R.T @ (anchor - T)
+            camera_info = (J.T @ J) / variance
+            info += camera_info
+            weighted += camera_info @ anchor
+        information[n] = info
+        anchored[n] = np.linalg.solve(info, weighted)
+    return information, anchored
+
+
+@numba.njit(cache=True, nogil=True)
+def consider_covariance(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, information: np.ndarray,
+                        marker_sigma: np.ndarray) -> np.ndarray:
+    """The pose covariance the markers' own uncertainty adds, markers held fixed (a "consider" covariance).
+
+    A marker off by ``dm`` (body frame) moves its point by ``R dm``; through one frame's least squares
+    ``H dxi = sum J_i^T W_i R dm_i`` that moves the pose, so
+    ``C = H^-1 (sum J_i^T W_i R S_i R^T W_i J_i) H^-1`` with ``S_i = diag(marker_sigma_i^2)``,
+    ``J_i = [I, -[R m_i]x]`` (the contract's perturbation: position added, rotation about the body's origin
+    in the camera's axes, position first) and ``W_i`` the marker's
+    information. The error is the same in every frame of the window, so the window's averaging does not
+    shrink it: it is added to each estimate's covariance instead of to each frame's noise.
+    """
+    H = np.zeros((6, 6))
+    B = np.zeros((6, 6))
+    for n in range(model.shape[0]):
+        p = R0 @ model[n]  # the lever arm from the body's origin, left-camera axes
+        J = np.zeros((3, 6))
+        J[0, 0] = J[1, 1] = J[2, 2] = 1.0
+        J[0, 4], J[0, 5] = p[2], -p[1]
+        J[1, 3], J[1, 5] = -p[2], p[0]
+        J[2, 3], J[2, 4] = p[1], -p[0]
+        WJ = information[n] @ J
+        H += J.T @ WJ
+        RS = R0 * (marker_sigma[n] ** 2)  # R diag(s^2)
+        M = WJ.T @ (RS @ R0.T) @ WJ
+        B += M
+    H_inv = np.linalg.inv(H)
+    return H_inv @ B @ H_inv
 
 
 class MeasurementFactors:
@@ -49,6 +132,13 @@ class MeasurementFactors:
         self.right_calibration = gtsam.Cal3_S2(rig.right.K[0, 0], rig.right.K[1, 1], 0.0, rig.right.K[0, 2],
                                                rig.right.K[1, 2])
         self.right_in_left = gtsam.Pose3(se3_inverse(se3(rig.R, rig.T)))
+        # a detection's sigma is in raw pixels; rectification zooms by about P/K, and the stereo factor's
+        # coordinates are rectified pixels
+        self._rectified_scale = np.array([rect.P1[0, 0] / rig.left.K[0, 0], rect.P1[1, 1] / rig.left.K[1, 1],
+                                          rect.P2[0, 0] / rig.right.K[0, 0], rect.P2[1, 1] / rig.right.K[1, 1]])
+        self._right_rotation = np.ascontiguousarray(rig.R, dtype=np.float64)
+        self._right_offset = np.ascontiguousarray(np.asarray(rig.T, dtype=np.float64).reshape(3))
+        self._focals = np.array([rig.left.K[0, 0], rig.left.K[1, 1], rig.right.K[0, 0], rig.right.K[1, 1]])
         kernel = settings.robust_kernel
         self.estimator = None if kernel == "none" else _ESTIMATORS[kernel].Create(settings.kernel_width)
 
@@ -83,13 +173,15 @@ class MeasurementFactors:
         sigma_left, sigma_right = centres.sigma_left.tolist(), centres.sigma_right.tolist()
         rect_l, rect_r = rect_left.tolist(), rect_right.tolist()
         kinds = (stereo * 1 + mono_left * 2 + mono_right * 3).tolist()
+        column_scale_left, row_scale_left, column_scale_right, row_scale_right = self._rectified_scale.tolist()
         for j, marker in enumerate(observation.marker_index.tolist()):
             landmark = landmark_key(marker)
             if kinds[j] == 1:
-                w_l, w_r = 1.0 / sigma_left[j] ** 2, 1.0 / sigma_right[j] ** 2
+                w_l, w_r = 1.0 / (sigma_left[j] * row_scale_left) ** 2, 1.0 / (sigma_right[j] * row_scale_right) ** 2
                 row = (w_l * rect_l[j][1] + w_r * rect_r[j][1]) / (w_l + w_r)
                 noise = self._robust(gtsam.noiseModel.Diagonal.Sigmas(
-                    np.array([sigma_left[j], sigma_right[j], (w_l + w_r) ** -0.5])))
+                    np.array([sigma_left[j] * column_scale_left, sigma_right[j] * column_scale_right,
+                              (w_l + w_r) ** -0.5])))
                 graph.add(gtsam.GenericStereoFactor3D(gtsam.StereoPoint2(rect_l[j][0], rect_r[j][0], row), noise,
                                                       pose_key, landmark, self.stereo_calibration, self.left_rectified))
             elif kinds[j] == 2:
@@ -100,3 +192,44 @@ class MeasurementFactors:
                 noise = self._robust(gtsam.noiseModel.Isotropic.Sigma(2, sigma_right[j]))
                 graph.add(gtsam.GenericProjectionFactorCal3_S2(undistorted_right[j], noise, pose_key, landmark,
                                                                self.right_calibration, self.right_in_left))
+
+    def add_fixed(self, graph: gtsam.NonlinearFactorGraph, observation: BodyObservation, pose_key: int,
+                  T_left_body: np.ndarray, marker_sigma: np.ndarray,
+                  centres: StereoObservations | None = None) -> np.ndarray:
+        """The frame's factors on ``pose_key`` alone, each marker held at its body-frame position.
+
+        Per marker, one ``KnownLandmarkFactorPose3`` on ``p = X^-1 m`` (the marker in the left camera's
+        frame): the projection factors of the cameras that saw it, linearised in ``p`` at the point of each
+        camera's ray nearest the marker at ``T_left_body`` (the frame's start). A camera c contributes the
+        information ``A_c^T J_c^T J_c A_c / sigma_c^2`` with J_c the pinhole's Jacobian at that point and A_c
+        the left-to-c rotation; summed, they are anchored at ``pbar = Lambda^-1 sum Lambda_c a_c``, the
+        linearised triangulation. One camera leaves the ray's direction free, held only by a 1 m prior at
+        the start's depth. The error of the linearisation is second order in the distance from the anchor
+        to the fitted point (noise: ~1e-4 of the depth), so this is the projection factor to ~1e-8; what it
+        buys is a graph without landmark variables, whose updates cost the same whatever the window's length
+        (with the markers as variables, each update touches every frame of the window).
+        ``marker_sigma``: (K, 3) body-frame sigmas of the observed markers. Returns the covariance their
+        uncertainty adds to the pose (:func:`consider_covariance`), at ``T_left_body``.
+        """
+        rig = self.rig
+        centres = observation.centres(rig) if centres is None else centres
+        seen_left, seen_right = observation.seen_left, observation.seen_right
+        rays_left = np.full((len(centres.model), 2), np.nan)
+        rays_right = np.full((len(centres.model), 2), np.nan)
+        if seen_left.any():
+            rays_left[seen_left] = rig.left.normalize(centres.uv_left[seen_left])
+        if seen_right.any():
+            rays_right[seen_right] = rig.right.normalize(centres.uv_right[seen_right])
+        information, anchored = fixed_marker_information(
+            np.ascontiguousarray(centres.model, dtype=np.float64), np.ascontiguousarray(T_left_body[:3, :3]),
+            np.ascontiguousarray(T_left_body[:3, 3]), rays_left, np.asarray(centres.sigma_left, dtype=np.float64),
+            rays_right, np.asarray(centres.sigma_right, dtype=np.float64), self._right_rotation, self._right_offset,
+            self._focals)
+        model = centres.model
+        for j in np.flatnonzero(observation.seen_left | observation.seen_right).tolist():
+            noise = self._robust(gtsam.noiseModel.Gaussian.Information(information[j]))
+            graph.add(gtsam.KnownLandmarkFactorPose3(pose_key, model[j], anchored[j], noise))
+        R0 = np.ascontiguousarray(T_left_body[:3, :3])
+        return consider_covariance(np.ascontiguousarray(model, dtype=np.float64), R0,
+                                   np.ascontiguousarray(T_left_body[:3, 3]), information,
+                                   np.ascontiguousarray(marker_sigma, dtype=np.float64))

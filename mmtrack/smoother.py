@@ -7,14 +7,28 @@ lag marginalised out). Variables, per frame k:
   (the inverse of the output ``T_left_body``). This is GTSAM's own setting —
   a moving camera observing landmarks — with the body's frame as the world.
 * ``V(k)``: its velocity, the ``Pose3`` tangent (angular, linear) in X's frame.
-* ``L(i)``: the body-frame position of marker i, held by a tight prior
-  (``landmark_sigma``): the body model is known, but not perfectly.
 
-Factors: the measurement factors of each frame's observation
-(``mmtrack/factors.py``: stereo where both cameras saw a marker, monocular
-where one did, robust kernels) and a **constant-velocity prior**
-(``WnoaMotionFactorPose3``, white noise on acceleration with power spectral
-densities ``q``) between consecutive frames, so timestamps may be irregular.
+The markers (``smoother.markers``):
+
+* ``fixed`` (default): constants, at the body file's positions. Each frame's
+  factors are on X alone (``MeasurementFactors.add_fixed``: the projection
+  factors of both cameras, linearised in the marker's camera-frame point), and
+  the file's uncertainty (``marker_sigma``, else ``landmark_sigma``) is added
+  to each estimate's covariance as a *consider* covariance: it is the same
+  error in every frame, so the window's averaging must not shrink it. Updates
+  cost the same whatever the window's length.
+* ``estimated``: ``L(i)``, the body-frame position of marker i, are variables
+  held by that uncertainty as a prior and refined by the window's frames
+  (``GenericStereoFactor3D`` where both cameras saw a marker, a projection
+  factor where one did). Every frame of the window then shares the markers,
+  and each iSAM2 update re-eliminates them all: its cost grows with the frames
+  in the lag (0.29 / 0.47 / 0.84 / 1.59 ms an update at 30 / 60 / 120 / 240 fps,
+  lag 0.3 s, four markers; 0.2-0.3 ms fixed).
+
+Factors, besides: robust kernels on every measurement, and a **constant-velocity
+prior** (``WnoaMotionFactorPose3``, white noise on acceleration with power
+spectral densities ``q``) between consecutive frames, so timestamps may be
+irregular.
 
 What to do with a frame — extend, coast, restart — is the tracking policy's
 (``mmtrack/tracking.py``); a window only holds one track.
@@ -113,20 +127,28 @@ class BodyWindow:
         self.smoother = gtsam.IncrementalFixedLagSmoother(settings.lag, params)
         self.k, self.t, self.t_seen = 0, t, t
         self._prediction: tuple[int, float, tuple[gtsam.Pose3, np.ndarray]] | None = None
-        self.window: deque[tuple[int, float, np.ndarray]] = deque()  # (k, t, markers) of frames inside the lag
+        self.window: deque[tuple[int, float, np.ndarray, np.ndarray]] = deque()  # (k, t, markers, consider)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         pose, _ = contract_to_gtsam(se3(observation.fit.R, observation.fit.t), observation.fit.covariance)
         values.insert(X(0), pose)
         values.insert(V(0), np.zeros(6))
         graph.add(gtsam.PriorFactorVector(V(0), np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(_FIRST_VELOCITY_SIGMA)))
         stamps: dict[int, float] = {X(0): t, V(0): t}
-        for i, marker in enumerate(body.markers):
-            values.insert(L(i), gtsam.Point3(marker))
-            graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker), landmark_noise(body, i, settings)))
-            stamps[L(i)] = t
-        factors.add(graph, observation, X(0), L)
+        self.marker_sigma = (np.tile(settings.landmark_sigma, (len(body), 3)) if body.marker_sigma is None
+                             else np.asarray(body.marker_sigma, dtype=np.float64))
+        consider = np.zeros((6, 6))
+        if settings.markers == "fixed":
+            consider = factors.add_fixed(graph, observation, X(0), se3(observation.fit.R, observation.fit.t),
+                                         self.marker_sigma[observation.marker_index])
+        else:
+            for i, marker in enumerate(body.markers):
+                values.insert(L(i), gtsam.Point3(marker))
+                graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker), landmark_noise(body, i, settings)))
+                stamps[L(i)] = t
+            factors.add(graph, observation, X(0), L)
         self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
-        self.window.append((0, t, observation.marker_index))
+        self.consider = consider
+        self.window.append((0, t, observation.marker_index, consider))
         self._read_back()
 
     def _read_back(self) -> None:
@@ -175,9 +197,14 @@ class BodyWindow:
         values.insert(V(k), self.velocity)
         graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), self.t),
                                               gtsam.StateData(X(k), V(k), t), self.q))
-        self.factors.add(graph, observation, X(k), L, centres)
         stamps: dict[int, float] = {X(k): t, V(k): t}
-        stamps.update({L(i): t for i in range(len(self.body))})
+        consider = np.zeros((6, 6))
+        if self.settings.markers == "fixed":
+            consider = self.factors.add_fixed(graph, observation, X(k), start.inverse().matrix(),
+                                              self.marker_sigma[observation.marker_index], centres)
+        else:
+            self.factors.add(graph, observation, X(k), L, centres)
+            stamps.update({L(i): t for i in range(len(self.body))})
         self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
         # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started. Where even the
         # robust start misses the detections by more than their noise (an outlier, too few detections to fit),
@@ -186,7 +213,8 @@ class BodyWindow:
         if residual_at_prediction > _ONE_STEP_RESIDUAL:
             self.smoother.update()
         self.k, self.t, self.t_seen = k, t, t
-        self.window.append((k, t, observation.marker_index))
+        self.consider = consider
+        self.window.append((k, t, observation.marker_index, consider))
         self._read_back()
         return smoothed
 
@@ -213,17 +241,18 @@ class BodyWindow:
         if not self.settings.wants_smoothed:
             return []
         out = []
-        for k, t, markers in frames:
+        for k, t, markers, consider in frames:
             R, position, covariance = gtsam_to_contract(self.smoother.calculateEstimatePose3(X(k)),
                                                         self.smoother.marginalCovariance(X(k)))
-            out.append(estimate_from_pose(self.body.name, t, R, position, covariance, True, markers, "smoothed"))
+            out.append(estimate_from_pose(self.body.name, t, R, position, covariance + consider, True, markers,
+                                          "smoothed"))
         return out
 
     def estimate(self, t: float, valid: bool, markers: np.ndarray) -> PoseEstimate:
         """The newest estimate (``valid``) or the prediction at t (coasting)."""
         pose, covariance = (self.pose, self.covariance) if valid else self.predict_gtsam(t)
         R, position, cov = gtsam_to_contract(pose, covariance)
-        return estimate_from_pose(self.body.name, t, R, position, cov, valid, markers,
+        return estimate_from_pose(self.body.name, t, R, position, cov + self.consider, valid, markers,
                                   "filtered" if valid else "predicted")
 
     def close(self) -> list[PoseEstimate]:

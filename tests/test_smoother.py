@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -74,26 +75,35 @@ def test_smoother_beats_per_frame_poses_on_dynamic_trials(name: str, count: int,
     assert r_smooth <= 0.7 * r_frame
 
 
-def test_covariance_is_honest() -> None:
+@pytest.mark.parametrize("markers", ["fixed", "estimated"])
+def test_covariance_is_honest(markers: str) -> None:
     """Mean NEES of the 6-D error, filtered and smoothed: 6 for honest covariances.
 
     On a body that moves as the motion model says (white noise on acceleration, the
-    smoother configured with the same spectral densities), five 3 s runs.
+    smoother configured with the same spectral densities), five 3 s runs, and a body
+    file whose markers are off by the sigma it declares (``landmark_sigma``), as a real
+    file's are: held fixed, that error is the consider covariance's; estimated, the
+    markers' prior's.
     """
-    config = TrackerConfig(smoother=SmootherConfig(acceleration_noise=0.05, angular_acceleration_noise=0.1))
+    sigma = SmootherConfig().landmark_sigma
+    config = TrackerConfig(smoother=SmootherConfig(acceleration_noise=0.05, angular_acceleration_noise=0.1,
+                                                   markers=markers))
     nees = {"filtered": [], "smoothed": []}
     for seed in range(5):
         scenario = wander_scenario(seed, acceleration_noise=0.05, angular_acceleration_noise=0.1)
         frames = list(render_frames(scenario, RIG, seed=seed))
-        filtered, smoothed = run(scenario, frames, config)
+        true_body = scenario.bodies[0]
+        rng = np.random.default_rng(100 + seed)
+        measured = replace(true_body, markers=true_body.markers + rng.normal(0, sigma, true_body.markers.shape))
+        filtered, smoothed = run(replace(scenario, bodies=[measured]), frames, config)
         for label, estimates in (("filtered", filtered), ("smoothed", smoothed)):
             for frame in frames:
                 e = estimates[round(frame.t, 9)]
-                T = frame.truth["plate4"]
+                T = frame.truth[true_body.name]
                 err = np.concatenate([e.position - T[:3, 3], rotation_error(e.rotation, T[:3, :3])])
                 nees[label].append(err @ np.linalg.solve(e.covariance, err))
     for label, values in nees.items():
-        print(f"{label}: mean NEES {np.mean(values):.2f} over {len(values)} frames")
+        print(f"{markers} markers, {label}: mean NEES {np.mean(values):.2f} over {len(values)} frames")
         assert 3.0 <= np.mean(values) <= 12.0
 
 
