@@ -270,6 +270,28 @@ def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
 
 
 @numba.njit(cache=True, nogil=True)
+def stereo_centroid_shifts(K_left, D_left, K_right, D_right, R_rig, T_rig, model, normal, R, t, radius, sphere,
+                           count):
+    """(M, 2) left and right shifts from each marker's projected centre to its image centroid, a body at (R, t).
+
+    :func:`marker_outline_centroids` minus :func:`project` in both cameras, in one call: the tracker asks
+    for it at every followed frame, where six calls' overheads were most of its cost.
+    """
+    centres = model @ R.T + t
+    normals = np.empty_like(centres)
+    direction = R @ normal
+    for i in range(centres.shape[0]):
+        normals[i] = direction
+    left = marker_outline_centroids(K_left, D_left, centres, normals, radius, sphere, count) - project(
+        K_left, D_left, centres)
+    centres_right = centres @ R_rig.T + T_rig
+    normals_right = normals @ R_rig.T
+    right = marker_outline_centroids(K_right, D_right, centres_right, normals_right, radius, sphere, count) - \
+        project(K_right, D_right, centres_right)
+    return left, right
+
+
+@numba.njit(cache=True, nogil=True)
 def stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
                      sigma_right):
     """Sigma-whitened residuals (measured - predicted) of a body's detections in both cameras, and their Jacobian.

@@ -124,6 +124,12 @@ def image_centroid_shift(rig: StereoRig, markers: np.ndarray, normal: np.ndarray
     centre that projection models predict. It varies slowly with the pose, so
     evaluating it at a prediction or a first fit is accurate to second order.
     """
+    if rig.left.kernel_coefficients is not None and rig.right.kernel_coefficients is not None:
+        return camera_kernels.stereo_centroid_shifts(
+            rig.left.kernel_intrinsics, rig.left.kernel_coefficients, rig.right.kernel_intrinsics,
+            rig.right.kernel_coefficients, rig.R, rig.T, np.ascontiguousarray(markers, dtype=np.float64),
+            np.asarray(normal, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
+            np.asarray(t, dtype=np.float64), float(radius), kind == "sphere", OUTLINE_POINTS)
     centres = np.asarray(markers, dtype=np.float64) @ R.T + t
     normals = R @ np.asarray(normal, dtype=np.float64)
     shifts = []

@@ -66,3 +66,25 @@ def test_shift_vanishes_head_on_and_grows_with_obliquity() -> None:
                                    np.array([0.1, 0.0, 0.4]))[0]
     assert np.linalg.norm(head_on) < 0.01
     assert np.linalg.norm(oblique) > 0.05  # a 30 mm disc at 0.4 m, 37 degrees: the paper's lens shows 0.18 px
+
+
+@pytest.mark.parametrize("kind", ["disc", "sphere"])
+def test_the_compiled_stereo_shifts_are_the_per_camera_ones(kind: str) -> None:
+    """``image_centroid_shift``'s one compiled call against the two cameras' outline centroids, random rigs."""
+    from mmtrack.geometry import so3_exp
+    from mmtrack.sim.generalization import random_body, random_rig
+
+    rng = np.random.default_rng(7)
+    for _ in range(5):
+        rig, body = random_rig(rng), random_body(rng, "b", 1)
+        R, t = so3_exp(rng.normal(0, 0.4, 3)), np.array([*rng.normal(0, 0.1, 2), rng.uniform(0.4, 2.0)])
+        normal, radius = np.asarray(body.normal), body.marker_diameter / 2
+        shifts = image_centroid_shift(rig, body.markers, normal, radius, kind, R, t)
+        centres = body.markers @ R.T + t
+        normals = np.broadcast_to(R @ normal, centres.shape)
+        expected_left = project_image_centroids(rig.left, centres, normals, radius, kind) - rig.left.project(centres)
+        right_centres = rig.to_right_frame(centres)
+        expected_right = project_image_centroids(rig.right, right_centres, normals @ rig.R.T, radius, kind) - \
+            rig.right.project(right_centres)
+        np.testing.assert_allclose(shifts[0], expected_left, atol=1e-12)
+        np.testing.assert_allclose(shifts[1], expected_right, atol=1e-12)
