@@ -58,7 +58,9 @@ def test_a_dry_run_scores_as_the_direct_simulation_of_its_trials(tmp_path: Path)
         if score.kind == "angular":
             assert servo.min() < np.radians(-15) and servo.max() > np.radians(15)
         if score.kind == "linear":
-            assert rail.max() - rail.min() > 0.25 and abs(rail[-1] - rail[0]) < 0.01
+            # out and back home: the lowest position is home whenever the first report lands (on a loaded
+            # host the first poll can come after the carriage has left: 14 mm out, once)
+            assert rail.max() - rail.min() > 0.25 and abs(rail[-1] - rail.min()) < 0.01
 
 
 def test_the_live_path_records_a_trial_window_through_the_cameras(tmp_path: Path) -> None:
