@@ -65,8 +65,9 @@ smoother: # the GTSAM sliding-window graph (mmtrack/smoother.py); write `smoothe
   acceleration_noise: 0.3       # m/s^2/sqrt(Hz): constant-velocity prior (white noise on acceleration)
   angular_acceleration_noise: 0.5   # rad/s^2/sqrt(Hz)
   landmark_sigma: 2.0e-05       # metres: how well bodies.yaml knows its markers (0.0005 for hand-measured ones)
-  markers: fixed                # fixed: constants, their uncertainty added to each covariance (cost flat in
-                                # the lag); estimated: variables refined by the window (cost grows with its frames)
+  markers: auto                 # fixed: constants, their uncertainty added to each covariance (cost flat in
+                                # the lag); estimated: variables refined by the window (cost grows with its frames);
+                                # auto: estimated where the body file states its markers' sigmas (define/refine)
 
 tracking:                       # track management (mmtrack/tracking.py)
   coast_time: 0.5               # seconds an unseen body is predicted (valid = 0) before it is dropped

@@ -64,8 +64,9 @@ class SmootherConfig:
     landmark_sigma: float = 0.00002  # m: how well bodies.yaml knows the markers (raise for hand-measured ones)
     # "fixed": the markers are constants of the graph and their uncertainty is added to each estimate's covariance
     # (updates cost the same whatever the window's length); "estimated": they are variables of the window,
-    # refined by its frames, at a cost that grows with the frames in the lag (~0.02 ms a frame an update)
-    markers: str = "fixed"
+    # refined by its frames, at a cost that grows with the frames in the lag (~0.02 ms a frame an update);
+    # "auto": estimated for a body whose file states its markers' sigmas (measured by define/refine), else fixed
+    markers: str = "auto"
 
     @property
     def wants_smoothed(self) -> bool:
@@ -143,7 +144,7 @@ _CHOICES = {
     "matching.method": ("epipolar", "paper"),
     "smoother.estimate": ("filtered", "smoothed"),
     "smoother.robust_kernel": ("cauchy", "huber", "geman_mcclure", "none"),
-    "smoother.markers": ("fixed", "estimated"),
+    "smoother.markers": ("auto", "fixed", "estimated"),
     "identification.method": ("hypotheses", "distances"),
 }
 _PROBABILITIES = {"tracking.gate_probability", "identification.test_probability",

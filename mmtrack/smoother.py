@@ -10,7 +10,9 @@ lag marginalised out). Variables, per frame k:
 
 The markers (``smoother.markers``):
 
-* ``fixed`` (default): constants, at the body file's positions. Each frame's
+* ``auto`` (default): ``estimated`` for a body whose file states its markers'
+  sigmas (measured by ``define``/``refine``), else ``fixed``.
+* ``fixed``: constants, at the body file's positions. Each frame's
   factors are on X alone (``MeasurementFactors.add_fixed``: the projection
   factors of both cameras, linearised in the marker's camera-frame point), and
   the file's uncertainty (``marker_sigma``, else ``landmark_sigma``) is added
@@ -100,6 +102,19 @@ def landmark_noise(body: BodyModel, marker: int, settings: SmootherConfig) -> gt
     return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(body.marker_sigma[marker], dtype=np.float64))
 
 
+def fixed_markers(body: BodyModel, settings: SmootherConfig) -> bool:
+    """Whether a window holds the body's markers fixed (``smoother.markers``).
+
+    ``auto``: a file that states its markers' sigmas had them measured (``mmtrack define`` / ``refine``), and
+    those errors can be a good part of what a frame measures up close (a take refined at 4 m, tracked at
+    0.75 m: 8.8x the exact file's error with them fixed, 1.0-3x refined in the window); a file without them
+    is taken as exact to ``landmark_sigma`` and held fixed, at an update cost flat in the lag.
+    """
+    if settings.markers == "auto":
+        return body.marker_sigma is None
+    return settings.markers == "fixed"
+
+
 class BodyWindow:
     """The fixed-lag window of one tracked body.
 
@@ -136,8 +151,9 @@ class BodyWindow:
         stamps: dict[int, float] = {X(0): t, V(0): t}
         self.marker_sigma = (np.tile(settings.landmark_sigma, (len(body), 3)) if body.marker_sigma is None
                              else np.asarray(body.marker_sigma, dtype=np.float64))
+        self.fixed_markers = fixed_markers(body, settings)
         consider = np.zeros((6, 6))
-        if settings.markers == "fixed":
+        if self.fixed_markers:
             consider = factors.add_fixed(graph, observation, X(0), se3(observation.fit.R, observation.fit.t),
                                          self.marker_sigma[observation.marker_index])
         else:
@@ -199,7 +215,7 @@ class BodyWindow:
                                               gtsam.StateData(X(k), V(k), t), self.q))
         stamps: dict[int, float] = {X(k): t, V(k): t}
         consider = np.zeros((6, 6))
-        if self.settings.markers == "fixed":
+        if self.fixed_markers:
             consider = self.factors.add_fixed(graph, observation, X(k), start.inverse().matrix(),
                                               self.marker_sigma[observation.marker_index], centres)
         else:

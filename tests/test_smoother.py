@@ -285,3 +285,16 @@ def test_the_window_holds_a_bounded_graph_over_a_long_stream() -> None:
         if k % 250 == 0:
             sizes.append(window.smoother.getFactors().size())
     assert max(sizes) == min(sizes), sizes
+
+
+def test_auto_refines_the_markers_of_a_file_that_states_their_sigmas() -> None:
+    """``smoother.markers: auto``: a measured file (define/refine write sigmas) is refined in the window,
+    a file without them is held fixed; ``fixed`` and ``estimated`` hold for every file."""
+    from mmtrack.smoother import fixed_markers
+
+    plain = plate_body()
+    measured = replace(plain, marker_sigma=np.full(plain.markers.shape, 1e-4))
+    assert fixed_markers(plain, SmootherConfig()) and not fixed_markers(measured, SmootherConfig())
+    for body in (plain, measured):
+        assert fixed_markers(body, SmootherConfig(markers="fixed"))
+        assert not fixed_markers(body, SmootherConfig(markers="estimated"))
