@@ -33,12 +33,9 @@ def main() -> int:
         from mmtrack.cli import main as run
 
         return run()
-    except Exception as exc:
+    except BaseException as exc:  # a Ctrl-C, or the ImportError one caused (is_interrupt)
         if not is_interrupt(exc):
             raise
-        sys.stderr.write("interrupted\n")
-        return 130
-    except KeyboardInterrupt:
         sys.stderr.write("interrupted\n")
         return 130
 

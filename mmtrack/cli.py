@@ -822,10 +822,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MmtrackError as exc:
         sys.stderr.write(f"mmtrack {args.command}: error: {exc}\n")
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        sys.stderr.write("interrupted\n")
-        return 130
-    except Exception as exc:
+    except BaseException as exc:  # a Ctrl-C, or the ImportError one caused
         from mmtrack.__main__ import is_interrupt
 
         if not is_interrupt(exc):

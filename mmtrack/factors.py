@@ -220,16 +220,12 @@ class MeasurementFactors:
             rays_left[seen_left] = rig.left.normalize(centres.uv_left[seen_left])
         if seen_right.any():
             rays_right[seen_right] = rig.right.normalize(centres.uv_right[seen_right])
+        model = np.ascontiguousarray(centres.model, dtype=np.float64)
+        R0, t0 = np.ascontiguousarray(T_left_body[:3, :3]), np.ascontiguousarray(T_left_body[:3, 3])
         information, anchored = fixed_marker_information(
-            np.ascontiguousarray(centres.model, dtype=np.float64), np.ascontiguousarray(T_left_body[:3, :3]),
-            np.ascontiguousarray(T_left_body[:3, 3]), rays_left, np.asarray(centres.sigma_left, dtype=np.float64),
-            rays_right, np.asarray(centres.sigma_right, dtype=np.float64), self._right_rotation, self._right_offset,
-            self._focals)
-        model = centres.model
-        for j in np.flatnonzero(observation.seen_left | observation.seen_right).tolist():
+            model, R0, t0, rays_left, np.asarray(centres.sigma_left, dtype=np.float64), rays_right,
+            np.asarray(centres.sigma_right, dtype=np.float64), self._right_rotation, self._right_offset, self._focals)
+        for j in np.flatnonzero(seen_left | seen_right).tolist():
             noise = self._robust(gtsam.noiseModel.Gaussian.Information(information[j]))
             graph.add(gtsam.KnownLandmarkFactorPose3(pose_key, model[j], anchored[j], noise))
-        R0 = np.ascontiguousarray(T_left_body[:3, :3])
-        return consider_covariance(np.ascontiguousarray(model, dtype=np.float64), R0,
-                                   np.ascontiguousarray(T_left_body[:3, 3]), information,
-                                   np.ascontiguousarray(marker_sigma, dtype=np.float64))
+        return consider_covariance(model, R0, t0, information, np.ascontiguousarray(marker_sigma, dtype=np.float64))

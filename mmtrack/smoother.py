@@ -95,11 +95,12 @@ def contract_to_gtsam(T_left_body: np.ndarray, covariance: np.ndarray) -> tuple[
     return gtsam.Pose3(T_left_body).inverse(), M_inverse @ covariance @ M_inverse.T
 
 
-def landmark_noise(body: BodyModel, marker: int, settings: SmootherConfig) -> gtsam.noiseModel.Base:
-    """How well the body file knows a marker: its own sigmas where the file gives them, else ``landmark_sigma``."""
+def marker_sigmas(body: BodyModel, settings: SmootherConfig) -> np.ndarray:
+    """(M, 3) how well the body file knows each marker: its own sigmas where the file gives them, else
+    ``landmark_sigma`` along every axis."""
     if body.marker_sigma is None:
-        return gtsam.noiseModel.Isotropic.Sigma(3, settings.landmark_sigma)
-    return gtsam.noiseModel.Diagonal.Sigmas(np.asarray(body.marker_sigma[marker], dtype=np.float64))
+        return np.full((len(body), 3), settings.landmark_sigma)
+    return np.asarray(body.marker_sigma, dtype=np.float64)
 
 
 def fixed_markers(body: BodyModel, settings: SmootherConfig) -> bool:
@@ -149,23 +150,34 @@ class BodyWindow:
         values.insert(V(0), np.zeros(6))
         graph.add(gtsam.PriorFactorVector(V(0), np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(_FIRST_VELOCITY_SIGMA)))
         stamps: dict[int, float] = {X(0): t, V(0): t}
-        self.marker_sigma = (np.tile(settings.landmark_sigma, (len(body), 3)) if body.marker_sigma is None
-                             else np.asarray(body.marker_sigma, dtype=np.float64))
+        self.marker_sigma = marker_sigmas(body, settings)
         self.fixed_markers = fixed_markers(body, settings)
-        consider = np.zeros((6, 6))
-        if self.fixed_markers:
-            consider = factors.add_fixed(graph, observation, X(0), se3(observation.fit.R, observation.fit.t),
-                                         self.marker_sigma[observation.marker_index])
-        else:
+        if not self.fixed_markers:
             for i, marker in enumerate(body.markers):
                 values.insert(L(i), gtsam.Point3(marker))
-                graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker), landmark_noise(body, i, settings)))
-                stamps[L(i)] = t
-            factors.add(graph, observation, X(0), L)
+                graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker),
+                                                  gtsam.noiseModel.Diagonal.Sigmas(self.marker_sigma[i])))
+        consider = self._add_measurements(graph, stamps, observation, 0, t, se3(observation.fit.R, observation.fit.t))
         self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
-        self.consider = consider
         self.window.append((0, t, observation.marker_index, consider))
         self._read_back()
+
+    def _add_measurements(self, graph: gtsam.NonlinearFactorGraph, stamps: dict[int, float],
+                          observation: BodyObservation, k: int, t: float, T_left_body: np.ndarray,
+                          centres: StereoObservations | None = None) -> np.ndarray:
+        """Frame k's measurement factors (markers fixed, or as variables stamped t); returns the frame's
+        consider covariance (zero where the markers are variables: their prior carries it)."""
+        if self.fixed_markers:
+            return self.factors.add_fixed(graph, observation, X(k), T_left_body,
+                                          self.marker_sigma[observation.marker_index], centres)
+        self.factors.add(graph, observation, X(k), L, centres)
+        stamps.update({L(i): t for i in range(len(self.body))})
+        return np.zeros((6, 6))
+
+    @property
+    def consider(self) -> np.ndarray:
+        """The newest frame's consider covariance (:func:`mmtrack.factors.consider_covariance`)."""
+        return self.window[-1][3]
 
     def _read_back(self) -> None:
         self.pose = self.smoother.calculateEstimatePose3(X(self.k))
@@ -214,13 +226,7 @@ class BodyWindow:
         graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), self.t),
                                               gtsam.StateData(X(k), V(k), t), self.q))
         stamps: dict[int, float] = {X(k): t, V(k): t}
-        consider = np.zeros((6, 6))
-        if self.fixed_markers:
-            consider = self.factors.add_fixed(graph, observation, X(k), start.inverse().matrix(),
-                                              self.marker_sigma[observation.marker_index], centres)
-        else:
-            self.factors.add(graph, observation, X(k), L, centres)
-            stamps.update({L(i): t for i in range(len(self.body))})
+        consider = self._add_measurements(graph, stamps, observation, k, t, start.inverse().matrix(), centres)
         self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
         # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started. Where even the
         # robust start misses the detections by more than their noise (an outlier, too few detections to fit),
@@ -229,7 +235,6 @@ class BodyWindow:
         if residual_at_prediction > _ONE_STEP_RESIDUAL:
             self.smoother.update()
         self.k, self.t, self.t_seen = k, t, t
-        self.consider = consider
         self.window.append((k, t, observation.marker_index, consider))
         self._read_back()
         return smoothed

@@ -22,7 +22,7 @@ from mmtrack.pipeline import FramePipeline
 from mmtrack.pose import kabsch
 from mmtrack.sim.record import render_frames, write_recording
 from mmtrack.sim.testbed import MARKER_DIAMETER, Scenario, angular_motion, paper_rig, static_motion
-from mmtrack.smoother import landmark_noise
+from mmtrack.smoother import marker_sigmas
 from tests.conftest import shared_data
 
 RIG = paper_rig()
@@ -280,8 +280,8 @@ def test_marker_sigmas_round_trip_and_reach_the_smoother(tmp_path: Path) -> None
     save_bodies([body], tmp_path / "b.yaml")
     (loaded,) = load_bodies(tmp_path / "b.yaml")
     np.testing.assert_array_equal(loaded.marker_sigma, body.marker_sigma)
-    np.testing.assert_allclose(landmark_noise(loaded, 1, SmootherConfig()).sigmas(), [1e-4, 2e-4, 3e-4])
-    np.testing.assert_allclose(landmark_noise(replace(loaded, marker_sigma=None), 1, SmootherConfig()).sigmas(),
+    np.testing.assert_allclose(marker_sigmas(loaded, SmootherConfig())[1], [1e-4, 2e-4, 3e-4])
+    np.testing.assert_allclose(marker_sigmas(replace(loaded, marker_sigma=None), SmootherConfig())[1],
                                [SmootherConfig().landmark_sigma] * 3)
     (tmp_path / "bad.yaml").write_text((tmp_path / "b.yaml").read_text().replace("0.0003", "-0.0003"))
     with pytest.raises(InputFileError, match="marker_sigma must list a positive"):
