@@ -61,6 +61,13 @@ MAX_ITERATIONS = 12
 FLAT_ERF = 4.0
 #: a step moving the centre less than this ends the fit: far below any blob's precision
 CONVERGED_PX = 2e-3
+#: ...as does a predicted decrease g^T H^-1 g of the cost (chi2) below this: it is the squared Mahalanobis distance
+#: to the optimum, so the parameters (the centre among them) are within sqrt(1e-3) ~ 0.03 sigma of it. Smaller
+#: decreases drown in the noise the erf approximation (1.5e-7 of the amplitude a pixel) puts into the cost, and
+#: their trials are rejected at random: a fit ran on to its iteration limit there, a tenth of the fits.
+CONVERGED_DECREMENT = 1e-3
+#: the damping up to which the damped step's decrement g^T step stands for the undamped one (within ~1 %)
+DECREMENT_DAMPING = 1e-2
 
 
 @numba.njit(cache=True, nogil=True)
@@ -248,8 +255,12 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
 @numba.njit(cache=True, nogil=True)
 def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                  var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray, J: np.ndarray,
-                 r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> float:
-    """The Gauss–Newton information H = J^T W J (+ priors) and gradient g = J^T W r; returns the cost.
+                 r: np.ndarray, w: np.ndarray, signal: np.ndarray, w_ref: np.ndarray) -> tuple[float, float]:
+    """The Gauss–Newton information H = J^T W J (+ priors) and gradient g = J^T W r.
+
+    Returns the cost (chi2 with the weights at p, plus the priors) and the same
+    residuals' cost under the weights ``w_ref`` (another point's; ``w`` itself
+    gives the cost twice).
 
     Accumulated by hand: a pixel away from every rim has only four non-zero
     derivatives (amplitude and background plane), so its row adds 10 products,
@@ -260,10 +271,11 @@ def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarr
     _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal, shaped)
     H[:, :] = 0.0
     g[:] = 0.0
-    chi2 = 0.0
+    chi2 = chi2_ref = 0.0
     for n in range(pixels):
         wn, rn = w[n], r[n]
         chi2 += wn * rn * rn
+        chi2_ref += w_ref[n] * rn * rn
         if shaped[n]:
             for a in range(N_PARAMS):
                 wa = wn * J[n, a]
@@ -287,7 +299,7 @@ def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarr
         H[a, a] += 1.0 / (width * width)
         g[a] -= p[a] / (width * width)
         prior += (p[a] / width) ** 2
-    return chi2 + prior
+    return chi2 + prior, chi2_ref + prior
 
 
 @numba.njit(cache=True, nogil=True)
@@ -389,12 +401,20 @@ def _start(p: np.ndarray, moment: np.ndarray, background: float, s0: float, swep
 def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                          var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray,
                          J: np.ndarray, r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> tuple[float, float]:
-    """Fit p in place; returns (cost, converged), with H, g, J, r, w, signal evaluated at the solution."""
+    """Fit p in place; returns (cost, converged), with H, g, J, r, w, signal evaluated at the solution.
+
+    A trial is judged by its residuals under the current point's weights, the
+    objective its Gauss–Newton step minimises: the weights follow the model
+    (shot noise), and judged under its own, a step that brings the parameters
+    closer to the fixed point where weights and fit agree can cost more and
+    be refused over and over, which stalled a tenth of the fits short of it.
+    """
     trial = np.empty(N_PARAMS)
     H_trial = np.empty((N_PARAMS, N_PARAMS))
     g_trial = np.empty(N_PARAMS)
+    w_current = np.empty_like(w)
     lam = 1e-3
-    cost = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal)
+    cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w)
     converged = 0.0
     current = True  # r, w, signal were evaluated at p
     for _ in range(MAX_ITERATIONS):
@@ -402,13 +422,18 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
         for a in range(N_PARAMS):
             damped[a, a] += lam * max(H[a, a], 1e-12) + 1e-12
         step = _solve(damped, g)
+        if lam <= DECREMENT_DAMPING and np.dot(g, step) < CONVERGED_DECREMENT:
+            converged = 1.0
+            break
         for a in range(N_PARAMS):
             trial[a] = p[a] + step[a]
         _clamp(trial)
+        if current:
+            w_current[:] = w
         # one pass gives the trial's cost and, if it is taken, the next step's information
-        trial_cost = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H_trial, g_trial, J, r,
-                                  w, signal)
-        if trial_cost <= cost:
+        trial_cost, trial_cost_now = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H_trial,
+                                                  g_trial, J, r, w, signal, w_current)
+        if trial_cost_now <= cost:
             p[:] = trial
             H[:, :] = H_trial
             g[:] = g_trial
@@ -422,7 +447,7 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
             current = False
             lam *= 10.0
     if not current:  # the last pass was a rejected trial's
-        _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal)
+        _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w)
     return cost, converged
 
 
