@@ -49,12 +49,20 @@ N_PARAMS = 12  # u, v, A, b0, bx, by, R, s, e1, e2, l1, l2
 S_PRIOR_SIGMA = 0.35
 E_PRIOR_SIGMA = 0.5
 SWEEP_PRIOR_PX = 10.0
-#: copies of the disc along a sweep are at most this far apart: less than the optics' blur
-SWEEP_SPACING_PX = 0.6
+#: copies of the disc along a sweep are at most this many of the optics' blur sigmas apart. The sum of copies
+#: d apart differs from the continuous sweep by a ripple of relative size ~2 exp(-2 pi^2 s^2 / d^2) (Poisson
+#: summation: the blur's Gaussian filters the comb's harmonics), 2e-5 at d = 1.3 s; symmetric about the centre,
+#: it biases nothing
+SWEEP_SPACING_SIGMAS = 1.3
 MAX_SWEEPS = 25
 #: residual chi2 per pixel above which the model's centre is not trusted and the light's centroid is
 CENTROID_CHI2 = 6.0
 S_BOUNDS = (0.25, 4.0)
+#: Levenberg–Marquardt's first damping (times the information's diagonal): the moments start a disc close to its
+#: fit, a swept disc farther (its sweep and radius trade off), where undamped steps were refused one after another
+#: (a fifth of the swept fits' passes on generated two-body scenes)
+ELLIPSE_DAMPING = 1e-3
+SWEPT_DAMPING = 1e-1
 E_BOUND = 0.95
 MAX_ITERATIONS = 12
 #: |R - rho| / (sqrt2 s) beyond which a pixel is flat template (inside or outside the rim)
@@ -400,8 +408,10 @@ def _start(p: np.ndarray, moment: np.ndarray, background: float, s0: float, swep
 @numba.njit(cache=True, nogil=True)
 def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                          var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray,
-                         J: np.ndarray, r: np.ndarray, w: np.ndarray, signal: np.ndarray) -> tuple[float, float]:
-    """Fit p in place; returns (cost, converged), with H, g, J, r, w, signal evaluated at the solution.
+                         J: np.ndarray, r: np.ndarray, w: np.ndarray, signal: np.ndarray,
+                         damping: float) -> tuple[float, float]:
+    """Fit p in place from the initial damping; returns (cost, converged), with H, g, J, r, w, signal evaluated
+    at the solution.
 
     A trial is judged by its residuals under the current point's weights, the
     objective its Gauss–Newton step minimises: the weights follow the model
@@ -413,7 +423,7 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
     H_trial = np.empty((N_PARAMS, N_PARAMS))
     g_trial = np.empty(N_PARAMS)
     w_current = np.empty_like(w)
-    lam = 1e-3
+    lam = damping
     cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w)
     converged = 0.0
     current = True  # r, w, signal were evaluated at p
@@ -539,20 +549,20 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
             continue  # nothing to fit: the moments stand, unconverged
         sweeps = 1
         cost, converged = _levenberg_marquardt(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w,
-                                               signal)
+                                               signal, ELLIPSE_DAMPING)
         if major > 1.5 * minor:
             # Elongated: an oblique disc (an ellipse) or a disc swept by motion (a stadium). Their moments are
             # alike and each start can stall in the other's shape, so both are fitted and the better kept.
             swept = np.empty(N_PARAMS)
             _start(swept, moments[k], background, s0, True)
             half = math.sqrt(swept[10] ** 2 + swept[11] ** 2)
-            sweep_count = min(1 + 2 * int(math.ceil(half / SWEEP_SPACING_PX)), MAX_SWEEPS)
+            sweep_count = min(1 + 2 * int(math.ceil(half / (SWEEP_SPACING_SIGMAS * s0))), MAX_SWEEPS)
             H_swept, g_swept = np.empty((N_PARAMS, N_PARAMS)), np.empty(N_PARAMS)
             J_swept = np.empty((pixels, N_PARAMS))
             r_swept, w_swept, signal_swept = np.empty(pixels), np.empty(pixels), np.empty(pixels)
             swept_cost, swept_converged = _levenberg_marquardt(swept, xs, ys, values, xc, yc, var_bg, kappa, s0,
                                                                sweep_count, H_swept, g_swept, J_swept, r_swept,
-                                                               w_swept, signal_swept)
+                                                               w_swept, signal_swept, SWEPT_DAMPING)
             if swept_cost < cost:
                 p[:] = swept
                 cost, converged, sweeps = swept_cost, swept_converged, sweep_count
