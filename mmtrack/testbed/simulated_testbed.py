@@ -14,6 +14,7 @@ the plate with the carriage at ``x``, the servo turns the assembly by its angle.
 
 from __future__ import annotations
 
+import bisect
 import threading
 import time
 
@@ -121,9 +122,14 @@ class SimulatedTestbed:
         sample first, rather than holding the last one."""
         if np.max(t) > self.history[-1][0]:
             self._take_sample()
-        with self._lock:
-            history = np.array(self.history)
         times = np.atleast_1d(np.asarray(t, dtype=np.float64))
+        with self._lock:
+            # only the samples around the times asked for: the history grows at 200 Hz for the whole run, and
+            # converting all of it on every mocap frame (240 a second) starved the stream on a slow machine
+            # within a few minutes (Motive's frames 12 ms apart instead of 8.3, gaps of 33 ms)
+            first = max(bisect.bisect_left(self.history, (float(times.min()),)) - 1, 0)
+            last = bisect.bisect_right(self.history, (float(times.max()), np.inf)) + 1
+            history = np.array(self.history[first:last])
         carriage = np.interp(times, history[:, 0], history[:, 1])
         return self.distance_at_zero + carriage, np.interp(times, history[:, 0], history[:, 2])
 
