@@ -3,6 +3,7 @@ recording at its real rate (drops, jitter, a camera that stops, a desync), check
 
 from __future__ import annotations
 
+import re
 import shutil
 import time
 from dataclasses import replace
@@ -174,9 +175,15 @@ def test_settings_are_read_back_and_every_refused_one_named(caplog) -> None:
     assert line == "/dev/video4: did not accept fps 60 (reads 30), gain 4 (reads 0)"
 
 
-def test_cli_live_from_a_played_recording_records_what_it_tracked(recording: Path, tmp_path: Path, capsys) -> None:
+def test_cli_live_from_a_played_recording_records_what_it_tracked(recording: Path, tmp_path: Path, capsys,
+                                                                   caplog) -> None:
     """`mmtrack track --left play:... --record DIR --out -`: CSV on stdout; the recorded folder, tracked offline,
-    gives the same poses."""
+    gives the same poses.
+
+    How many pairs reach the tracker is the host's speed (a slow one drops the newest-but-one frames while the
+    tracker starts, as a live camera must): what must hold on any host is that every pair delivered is tracked,
+    written and recorded, and the source's own count says how many that is.
+    """
     record = tmp_path / "recorded"
     base = ["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml")]
     assert main([*base, "--left", f"play:{recording / 'left'}", "--right", f"play:{recording / 'right'}",
@@ -188,7 +195,9 @@ def test_cli_live_from_a_played_recording_records_what_it_tracked(recording: Pat
     assert main([*base, "--left", str(record / "left"), "--right", str(record / "right"), "--stamps",
                  str(record / "stamps.csv"), "--out", str(tmp_path / "offline.csv")]) == 0
     live, offline = read_pose_csv(live_csv)["plate4"], read_pose_csv(tmp_path / "offline.csv")["plate4"]
-    assert len(live) == len(offline) >= FRAMES - 3
+    delivered = re.findall(r"(\d+) pairs;", captured.err + caplog.text)
+    assert delivered, "the live source reports the pairs it delivered"
+    assert len(live) == len(offline) == int(delivered[-1]) >= 5
     np.testing.assert_array_equal(live.t, offline.t)
     np.testing.assert_allclose(live.position, offline.position, rtol=0, atol=1e-12)  # repr() round trip
     assert (record / "rig.yaml").exists()
