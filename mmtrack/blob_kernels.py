@@ -70,9 +70,8 @@ FLAT_ERF = 4.0
 #: a step moving the centre less than this ends the fit: far below any blob's precision
 CONVERGED_PX = 2e-3
 #: ...as does a predicted decrease g^T H^-1 g of the cost (chi2) below this: it is the squared Mahalanobis distance
-#: to the optimum, so the parameters (the centre among them) are within sqrt(1e-3) ~ 0.03 sigma of it. Smaller
-#: decreases drown in the noise the erf approximation (1.5e-7 of the amplitude a pixel) puts into the cost, and
-#: their trials are rejected at random: a fit ran on to its iteration limit there, a tenth of the fits.
+#: to the optimum, so the parameters (the centre among them) are within sqrt(1e-3) ~ 0.03 sigma of it, where a
+#: further step buys nothing and may be lost in the cost's own rounding (the erf approximation's 1.5e-7)
 CONVERGED_DECREMENT = 1e-3
 #: the damping up to which the damped step's decrement g^T step stands for the undamped one (within ~1 %)
 DECREMENT_DAMPING = 1e-2
@@ -472,7 +471,7 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
     objective its Gauss–Newton step minimises: the weights follow the model
     (shot noise), and judged under its own, a step that brings the parameters
     closer to the fixed point where weights and fit agree can cost more and
-    be refused over and over, which stalled a tenth of the fits short of it.
+    be refused over and over, which stalled one fit in twelve (on generated two-body scenes) short of it.
     """
     trial = np.empty(N_PARAMS)
     H_trial = np.empty((N_PARAMS, N_PARAMS))
