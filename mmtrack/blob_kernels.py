@@ -58,13 +58,13 @@ MAX_SWEEPS = 25
 #: residual chi2 per pixel above which the model's centre is not trusted and the light's centroid is
 CENTROID_CHI2 = 6.0
 S_BOUNDS = (0.25, 4.0)
+E_BOUND = 0.95
+MAX_ITERATIONS = 12
 #: Levenberg–Marquardt's first damping (times the information's diagonal): the moments start a disc close to its
 #: fit, a swept disc farther (its sweep and radius trade off), where undamped steps were refused one after another
 #: (a fifth of the swept fits' passes on generated two-body scenes)
 ELLIPSE_DAMPING = 1e-3
 SWEPT_DAMPING = 1e-1
-E_BOUND = 0.95
-MAX_ITERATIONS = 12
 #: |R - rho| / (sqrt2 s) beyond which a pixel is flat template (inside or outside the rim)
 FLAT_ERF = 4.0
 #: a step moving the centre less than this ends the fit: far below any blob's precision
@@ -73,7 +73,8 @@ CONVERGED_PX = 2e-3
 #: to the optimum, so the parameters (the centre among them) are within sqrt(1e-3) ~ 0.03 sigma of it, where a
 #: further step buys nothing and may be lost in the cost's own rounding (the erf approximation's 1.5e-7)
 CONVERGED_DECREMENT = 1e-3
-#: the damping up to which the damped step's decrement g^T step stands for the undamped one (within ~1 %)
+#: the damping up to which the damped step's decrement g^T step stands for the undamped one (it is smaller by
+#: about the damping's share of each diagonal)
 DECREMENT_DAMPING = 1e-2
 
 
