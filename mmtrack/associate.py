@@ -29,7 +29,14 @@ from scipy.optimize import linear_sum_assignment
 
 from mmtrack.bodies import BodyModel
 from mmtrack.detect import Blobs
-from mmtrack.observation import BodyObservation, MarkerCorrections, RowOffsetModel, marker_corrections, observe
+from mmtrack.observation import (
+    BodyObservation,
+    MarkerCorrections,
+    RowOffsetModel,
+    compiled_marker_images,
+    marker_corrections,
+    observe,
+)
 from mmtrack.pose import project_body
 from mmtrack.rig import StereoRig
 
@@ -149,14 +156,17 @@ def associate(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, cov
               pixel_sigma: Callable[[np.ndarray], np.ndarray], gate: float,
               row_offset: RowOffsetModel | None = None) -> Association:
     """Pair the body's markers with the free detections of each camera (see the module docstring)."""
-    corrections = marker_corrections(rig, body, R, t, row_offset)
-    predicted = predicted_pixels(rig, body, R, t, corrections)
-    blob_left, distance_left = _assign(*predicted["left"], covariance, blobs_left, free_left,
-                                       pixel_sigma(blobs_left.sigma), gate)
-    blob_right, distance_right = _assign(*predicted["right"], covariance, blobs_right, free_right,
-                                         pixel_sigma(blobs_right.sigma), gate)
-    return Association(blob_left, blob_right, distance_left, distance_right, predicted["left"][2],
-                       predicted["right"][2], corrections)
+    compiled = compiled_marker_images(rig, body, R, t, row_offset)
+    if compiled is not None:
+        corrections, (left, right) = compiled
+    else:
+        corrections = marker_corrections(rig, body, R, t, row_offset)
+        predicted = predicted_pixels(rig, body, R, t, corrections)
+        left, right = predicted["left"], predicted["right"]
+    blob_left, distance_left = _assign(*left, covariance, blobs_left, free_left, pixel_sigma(blobs_left.sigma), gate)
+    blob_right, distance_right = _assign(*right, covariance, blobs_right, free_right, pixel_sigma(blobs_right.sigma),
+                                         gate)
+    return Association(blob_left, blob_right, distance_left, distance_right, left[2], right[2], corrections)
 
 
 def associated_observation(rig: StereoRig, body: BodyModel, association: Association, blobs_left: Blobs,

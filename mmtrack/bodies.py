@@ -12,6 +12,7 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +57,15 @@ class BodyModel:
 
     def __len__(self) -> int:
         return len(self.markers)
+
+    @cached_property
+    def kernel_markers(self) -> np.ndarray:
+        """``markers`` as contiguous float64, for the compiled kernels."""
+        return np.ascontiguousarray(self.markers, dtype=np.float64)
+
+    @cached_property
+    def kernel_normal(self) -> np.ndarray:
+        return np.asarray(self.normal, dtype=np.float64).reshape(3)
 
 
 def _congruent_subset(small: np.ndarray, large: np.ndarray, tolerance: float) -> bool:

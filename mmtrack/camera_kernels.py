@@ -292,6 +292,81 @@ def stereo_centroid_shifts(K_left, D_left, K_right, D_right, R_rig, T_rig, model
 
 
 @numba.njit(cache=True, nogil=True)
+def predicted_marker_images(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse,
+                            model, normal, R, t, radius, sphere, disc, count, row_coefficients, width, height):
+    """Where the detector should see each marker of a body at (R, t), in both cameras, in one call.
+
+    Returns ``(shift_left, shift_right, row_offset, uv_left, J_left, in_view_left,
+    uv_right, J_right, in_view_right)``: the centroid shifts of
+    :func:`stereo_centroid_shifts`; the learned right-row offset at each marker
+    (``row_coefficients`` of ``mmtrack.match.LinearRowOffset``, at the marker's
+    rectified left pixel and disparity); each marker's image centroid as the
+    detector reports it (projected centre + shift, the right one moved off its
+    rectified row by the offset) with the projection's Jacobian (M, 2, 6) in the
+    contract's perturbation; and whether it is inside the image, in front of the
+    camera and, for a disc, facing it. ``M_*``: ``P_rect[:, :3] R_rect`` of each
+    camera and the right one's inverse.
+
+    The tracker's association asks for all of this for every followed body and
+    frame; as separate numpy and kernel calls, their overheads were a fifth of a
+    tracked frame's glue.
+    """
+    n = model.shape[0]
+    rotated = np.empty((n, 3))
+    for i in range(n):
+        for r in range(3):
+            rotated[i, r] = R[r, 0] * model[i, 0] + R[r, 1] * model[i, 1] + R[r, 2] * model[i, 2]
+    shift_left, shift_right = stereo_centroid_shifts(K_left, D_left, K_right, D_right, R_rig, T_rig, model, normal,
+                                                     R, t, radius, sphere, count)
+    centres = np.empty((n, 3))
+    centres_right = np.empty((n, 3))
+    for i in range(n):
+        for r in range(3):
+            centres[i, r] = rotated[i, r] + t[r]
+        for r in range(3):
+            centres_right[i, r] = R_rig[r, 0] * centres[i, 0] + R_rig[r, 1] * centres[i, 1] + \
+                R_rig[r, 2] * centres[i, 2] + T_rig[r]
+    row_offset = np.zeros(n)
+    if np.any(row_coefficients != 0.0):
+        c0, c1, c2, c3 = row_coefficients[0], row_coefficients[1], row_coefficients[2], row_coefficients[3]
+        for i in range(n):
+            # a projected point's rectified pixel is M applied to its ray: no distortion to remove
+            p, q = centres[i], centres_right[i]
+            w_left = M_left[2, 0] * p[0] + M_left[2, 1] * p[1] + M_left[2, 2] * p[2]
+            u_left = (M_left[0, 0] * p[0] + M_left[0, 1] * p[1] + M_left[0, 2] * p[2]) / w_left
+            v_left = (M_left[1, 0] * p[0] + M_left[1, 1] * p[1] + M_left[1, 2] * p[2]) / w_left
+            w_right = M_right[2, 0] * q[0] + M_right[2, 1] * q[1] + M_right[2, 2] * q[2]
+            u_right = (M_right[0, 0] * q[0] + M_right[0, 1] * q[1] + M_right[0, 2] * q[2]) / w_right
+            row_offset[i] = (c0 + c1 * (u_left / width - 0.5) + c2 * (v_left / height - 0.5)
+                             + c3 * ((u_left - u_right) / width))
+    uv_left, J_left = project_pose(K_left, D_left, np.eye(3), np.zeros(3), rotated, t)
+    uv_right, J_right = project_pose(K_right, D_right, R_rig, T_rig, rotated, t)
+    uv_left += shift_left
+    uv_right += shift_right
+    if np.abs(row_offset).max() > 1e-6:
+        rectified = rectify(K_right, D_right, M_right, uv_right)
+        for i in range(n):
+            rectified[i, 1] -= row_offset[i]
+        uv_right = unrectify(K_right, D_right, M_right_inverse, rectified)
+    direction = R @ normal
+    direction_right = R_rig @ direction
+    in_view_left = np.empty(n, np.bool_)
+    in_view_right = np.empty(n, np.bool_)
+    for side in range(2):
+        points, uv, direction_side = (centres, uv_left, direction) if side == 0 else \
+            (centres_right, uv_right, direction_right)
+        in_view = in_view_left if side == 0 else in_view_right
+        for i in range(n):
+            visible = (points[i, 2] > 0 and uv[i, 0] >= -0.5 and uv[i, 0] <= width - 0.5 and uv[i, 1] >= -0.5
+                       and uv[i, 1] <= height - 0.5)
+            if disc:  # the disc faces this camera
+                visible = visible and (points[i, 0] * direction_side[0] + points[i, 1] * direction_side[1]
+                                       + points[i, 2] * direction_side[2]) < 0
+            in_view[i] = visible
+    return shift_left, shift_right, row_offset, uv_left, J_left, in_view_left, uv_right, J_right, in_view_right
+
+
+@numba.njit(cache=True, nogil=True)
 def stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
                      sigma_right):
     """Sigma-whitened residuals (measured - predicted) of a body's detections in both cameras, and their Jacobian.

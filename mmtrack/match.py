@@ -89,6 +89,27 @@ def _matches(blobs_left: Blobs, blobs_right: Blobs, pairs: list[tuple[int, int]]
     )
 
 
+@dataclass(frozen=True)
+class LinearRowOffset:
+    """The right camera's residual rectified-row offset the epipolar matcher has learned, at one moment::
+
+        dy = c0 + c1 (u / W - 1/2) + c2 (v / H - 1/2) + c3 d / W
+
+    for a pair at rectified left pixel (u, v) with disparity d, in a W x H image.
+    A value (the coefficients as they were when it was taken), so that later
+    stages can hand it to compiled code.
+    """
+
+    coefficients: np.ndarray
+    width: float
+    height: float
+
+    def __call__(self, rect_left: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        c = self.coefficients  # the model of EpipolarMatcher._design, written out: it runs for every body and frame
+        return (c[0] + c[1] * (rect_left[:, 0] / self.width - 0.5) + c[2] * (rect_left[:, 1] / self.height - 0.5)
+                + c[3] * (np.asarray(disparity) / self.width))
+
+
 def sampson_distance(F: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
     """(N_l, N_r) Sampson distances, in pixels, of every left/right pair under ``u_r^T F u_l = 0``.
 
@@ -139,12 +160,11 @@ class EpipolarMatcher:
         u, v, disparity = np.broadcast_arrays(u, v, disparity)
         return np.stack([np.ones(u.shape), u / width - 0.5, v / height - 0.5, disparity / width], axis=-1)
 
-    def offset(self, rect_left: np.ndarray, disparity: np.ndarray) -> np.ndarray:
-        """The learned row offset for pairs at rectified left positions with these disparities."""
+    @property
+    def row_offset(self) -> LinearRowOffset:
+        """The row offset learned so far (zero until the first pairs are accepted)."""
         width, height = self.rig.image_size
-        c = self.coefficients  # the model of _design, written out: this runs for every tracked body and frame
-        return (c[0] + c[1] * (rect_left[:, 0] / width - 0.5) + c[2] * (rect_left[:, 1] / height - 0.5)
-                + c[3] * (np.asarray(disparity) / width))
+        return LinearRowOffset(self.coefficients, float(width), float(height))
 
     @cached_property
     def min_disparity(self) -> float:

@@ -17,8 +17,10 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from mmtrack import camera_kernels
 from mmtrack.bodies import BodyModel
-from mmtrack.marker_image import image_centroid_shift
+from mmtrack.marker_image import OUTLINE_POINTS, image_centroid_shift
+from mmtrack.match import LinearRowOffset
 from mmtrack.pose import PoseFit, StereoObservations, fit_pose, gauss_newton
 from mmtrack.rig import StereoRig
 
@@ -121,19 +123,54 @@ class MarkerCorrections:
     model_sigma_px: np.ndarray | None = None
 
 
+def _model_sigma_px(rig: StereoRig, body: BodyModel, points_left: np.ndarray) -> np.ndarray | None:
+    """Where the body file gives marker sigmas: what they are in pixels at these left-frame points."""
+    if body.marker_sigma is None:
+        return None
+    # a marker known to sigma (RMS over the axes) moves its image by about f sigma / Z: for the tests and
+    # fits that hold the markers fixed (identification, association, the per-frame pose) it is noise too
+    return float(rig.left.K[0, 0]) * np.sqrt(np.mean(body.marker_sigma**2, axis=1)) / np.maximum(
+        points_left[:, 2], 1e-3)
+
+
+def compiled_marker_images(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray,
+                           row_offset: RowOffsetModel | None) -> tuple[MarkerCorrections, tuple] | None:
+    """Every marker's corrections at (R, t), and the per-camera ``(uv, J, in_view)`` of where the detector
+    should see it, in one compiled call (:func:`mmtrack.camera_kernels.predicted_marker_images`).
+
+    None where the kernels do not apply: a lens model they lack, or a row-offset model that is not the
+    matcher's linear one.
+    """
+    kernel_rig = rig.kernel_stereo
+    if kernel_rig is None or not (row_offset is None or isinstance(row_offset, LinearRowOffset)):
+        return None
+    width, height = rig.image_size
+    coefficients = _NO_ROW_OFFSET if row_offset is None else np.asarray(row_offset.coefficients, dtype=np.float64)
+    (shift_left, shift_right, offsets, uv_left, J_left, in_view_left, uv_right, J_right,
+     in_view_right) = camera_kernels.predicted_marker_images(
+        *kernel_rig, body.kernel_markers, body.kernel_normal, np.ascontiguousarray(R, dtype=np.float64),
+        np.ascontiguousarray(t, dtype=np.float64).reshape(3), float(body.marker_diameter / 2),
+        body.marker_type == "sphere", body.marker_type == "disc", OUTLINE_POINTS, coefficients, float(width),
+        float(height))
+    sigma_px = None if body.marker_sigma is None else _model_sigma_px(rig, body, body.markers @ R.T + t)
+    return (MarkerCorrections(shift_left, shift_right, offsets, sigma_px),
+            ((uv_left, J_left, in_view_left), (uv_right, J_right, in_view_right)))
+
+
+_NO_ROW_OFFSET = np.zeros(4)
+
+
 def marker_corrections(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray,
                        row_offset: RowOffsetModel | None) -> MarkerCorrections:
     """The corrections of every marker of ``body`` at the pose (R, t)."""
+    compiled = compiled_marker_images(rig, body, R, t, row_offset)
+    if compiled is not None:
+        return compiled[0]
     shift_left, shift_right = image_centroid_shift(rig, body.markers, np.asarray(body.normal),
                                                    body.marker_diameter / 2, body.marker_type, R, t)
     points = body.markers @ R.T + t
-    model_sigma_px = None
-    if body.marker_sigma is not None:
-        # a marker known to sigma (RMS over the axes) moves its image by about f sigma / Z: for the tests and
-        # fits that hold the markers fixed (identification, association, the per-frame pose) it is noise too
-        model_sigma_px = float(rig.left.K[0, 0]) * np.sqrt(np.mean(body.marker_sigma**2, axis=1)) / np.maximum(
-            points[:, 2], 1e-3)
-    return MarkerCorrections(shift_left, shift_right, predicted_row_offset(rig, row_offset, points), model_sigma_px)
+    return MarkerCorrections(shift_left, shift_right, predicted_row_offset(rig, row_offset, points),
+                             _model_sigma_px(rig, body, points))
 
 
 def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_left, blobs_right,

@@ -62,7 +62,7 @@ class FramePipeline:
     @property
     def row_offset(self) -> RowOffsetModel | None:
         """The right camera's residual row offset the epipolar matcher has learned (None for Algorithm 1)."""
-        return self.matcher.epipolar.offset if self.config.matching.method == "epipolar" else None
+        return self.matcher.epipolar.row_offset if self.config.matching.method == "epipolar" else None
 
     def detect(self, left: np.ndarray, right: np.ndarray) -> tuple[Blobs, Blobs]:
         return self.detector_left.detect(left), self.detector_right.detect(right)

@@ -193,6 +193,16 @@ class StereoRig:
     def kernel_translation(self) -> np.ndarray:
         return np.ascontiguousarray(self.T, dtype=np.float64).ravel()
 
+    @cached_property
+    def kernel_stereo(self) -> tuple[np.ndarray, ...] | None:
+        """The rig for the compiled kernels: ``(K_left, D_left, K_right, D_right, R, T, M_left, M_right,
+        M_right^-1)`` with ``M = P_rect[:, :3] R_rect``; None where a lens model is not theirs."""
+        if self.left.kernel_coefficients is None or self.right.kernel_coefficients is None:
+            return None
+        return (self.left.kernel_intrinsics, self.left.kernel_coefficients, self.right.kernel_intrinsics,
+                self.right.kernel_coefficients, self.kernel_rotation, self.kernel_translation,
+                self._rectifying_map("left"), self._rectifying_map("right"), self._unrectifying_map("right"))
+
     @property
     def baseline(self) -> float:
         """Distance between the optical centres, metres."""

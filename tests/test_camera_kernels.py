@@ -144,3 +144,45 @@ def test_compiled_gauss_newton_agrees_with_numpy() -> None:
         assert compiled.dof == reference.dof
         np.testing.assert_allclose([compiled.chi2, compiled.reprojection_rms],
                                    [reference.chi2, reference.reprojection_rms], rtol=1e-6)
+
+
+def test_compiled_marker_images_agree_with_the_step_by_step_prediction() -> None:
+    """One call for association's corrections and predicted detections: the same as the stages it fuses
+    (OpenCV and numpy on the same rig), on generated rigs and bodies, with and without a learned row offset."""
+    from mmtrack.associate import predicted_pixels
+    from mmtrack.geometry import so3_exp
+    from mmtrack.match import LinearRowOffset
+    from mmtrack.observation import compiled_marker_images, marker_corrections
+    from mmtrack.sim.generalization import random_body, random_rig
+
+    rng = np.random.default_rng(21)
+    checked = 0
+    for _ in range(12):
+        rig = random_rig(rng)
+        plain_rig = without_kernels(rig)
+        body = random_body(rng, "b", 1)
+        width, height = rig.image_size
+        for _ in range(10):
+            R = so3_exp(rng.normal(0, 0.6, 3))
+            t = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.2, 0.2), rng.uniform(0.4, 4.0)])
+            learned = LinearRowOffset(rng.normal(0, 2.0, 4), float(width), float(height))
+            for row_offset in (None, learned):
+                compiled = compiled_marker_images(rig, body, R, t, row_offset)
+                assert compiled is not None
+                corrections, (left, right) = compiled
+                # a plain callable: the step-by-step path, as for a row-offset model of some other kind
+                step_model = None if row_offset is None else (lambda a, d, m=row_offset: m(a, d))
+                assert compiled_marker_images(plain_rig, body, R, t, step_model) is None
+                expected = marker_corrections(plain_rig, body, R, t, step_model)
+                predicted = predicted_pixels(plain_rig, body, R, t, expected)
+                for got, want in ((corrections.shift_left, expected.shift_left),
+                                  (corrections.shift_right, expected.shift_right),
+                                  (corrections.row_offset, expected.row_offset)):
+                    np.testing.assert_allclose(got, want, atol=1e-7)
+                for got, want in ((left, predicted["left"]), (right, predicted["right"])):
+                    inside = want[2]
+                    np.testing.assert_array_equal(got[2], inside)
+                    np.testing.assert_allclose(got[0][inside], want[0][inside], atol=1e-7)
+                    np.testing.assert_allclose(got[1][inside], want[1][inside], atol=1e-7 * np.abs(want[1]).max())
+                    checked += int(inside.sum())
+    assert checked > 300
