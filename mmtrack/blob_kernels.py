@@ -42,6 +42,8 @@ import math
 import numba
 import numpy as np
 
+from mmtrack.small_linalg import cholesky, cholesky_inverse, cholesky_solve
+
 SQRT2 = math.sqrt(2.0)
 SQRT2PI = math.sqrt(2.0 * math.pi)
 N_PARAMS = 12  # u, v, A, b0, bx, by, R, s, e1, e2, l1, l2
@@ -357,50 +359,6 @@ def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int
 
 
 @numba.njit(cache=True, nogil=True)
-def _cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
-    """Lower-triangular L with L L^T = A, and whether A was positive definite.
-
-    By hand: the fit solves a 12 x 12 system every iteration, and numba's
-    LAPACK call (``np.linalg.inv``/``solve``, with its allocations and checks)
-    cost ~8x this loop there — a fifth of a small blob's fit.
-    """
-    n = A.shape[0]
-    L = np.zeros((n, n))
-    for j in range(n):
-        d = A[j, j]
-        for k in range(j):
-            d -= L[j, k] * L[j, k]
-        if not d > 0.0:
-            return L, False
-        L[j, j] = math.sqrt(d)
-        for i in range(j + 1, n):
-            v = A[i, j]
-            for k in range(j):
-                v -= L[i, k] * L[j, k]
-            L[i, j] = v / L[j, j]
-    return L, True
-
-
-@numba.njit(cache=True, nogil=True)
-def _cholesky_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with L L^T x = b (forward, then back substitution)."""
-    n = L.shape[0]
-    y = np.empty(n)
-    for i in range(n):
-        v = b[i]
-        for k in range(i):
-            v -= L[i, k] * y[k]
-        y[i] = v / L[i, i]
-    x = np.empty(n)
-    for i in range(n - 1, -1, -1):
-        v = y[i]
-        for k in range(i + 1, n):
-            v -= L[k, i] * x[k]
-        x[i] = v / L[i, i]
-    return x
-
-
-@numba.njit(cache=True, nogil=True)
 def _inverse(H: np.ndarray) -> np.ndarray:
     """H^-1; a window with too few usable pixels (saturated, crowded, no light) leaves parameters undetermined,
     which a ridge of 1e-9 of the largest information then pins to their priors."""
@@ -408,25 +366,19 @@ def _inverse(H: np.ndarray) -> np.ndarray:
     ridge = 1e-9 * max(np.max(np.diag(H)), 1e-12)
     for a in range(N_PARAMS):
         ridged[a, a] += ridge
-    L, positive = _cholesky(ridged)
+    L, positive = cholesky(ridged)
     if not positive:
         return np.ascontiguousarray(np.linalg.pinv(ridged))
-    inverse = np.empty((N_PARAMS, N_PARAMS))
-    unit = np.zeros(N_PARAMS)
-    for a in range(N_PARAMS):
-        unit[a] = 1.0
-        inverse[:, a] = _cholesky_solve(L, unit)
-        unit[a] = 0.0
-    return inverse
+    return cholesky_inverse(L)
 
 
 @numba.njit(cache=True, nogil=True)
 def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """A^-1 b for the damped (positive definite) information; through the ridged inverse should rounding say
     otherwise."""
-    L, positive = _cholesky(A)
+    L, positive = cholesky(A)
     if positive:
-        return _cholesky_solve(L, b)
+        return cholesky_solve(L, b)
     return _inverse(A) @ b
 
 

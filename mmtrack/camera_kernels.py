@@ -25,6 +25,8 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from mmtrack.small_linalg import cholesky, cholesky_inverse, cholesky_solve
+
 #: coefficients the kernels take: k1 k2 p1 p2 k3 k4 k5 k6
 MODEL_LENGTH = 8
 _SEED_STEPS = 20
@@ -422,6 +424,19 @@ def _rodrigues(w0, w1, w2):
 
 
 @numba.njit(cache=True, nogil=True)
+def _conditioned_cholesky(H):
+    """H's Cholesky factor and ``det(H) / prod(diag H)``: 1 for orthogonal columns, 0 for dependent ones,
+    at any scale (0 where rounding leaves H not positive definite). The determinant is ``prod(L_ii^2)``."""
+    L, positive = cholesky(H)
+    if not positive:
+        return L, 0.0
+    ratio = 1.0
+    for i in range(H.shape[0]):
+        ratio *= L[i, i] * L[i, i] / H[i, i]
+    return L, ratio
+
+
+@numba.njit(cache=True, nogil=True)
 def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
                  sigma_right, iterations, cauchy_width):
     """Gauss–Newton on the whitened stereo reprojection error from (R, t), left perturbation.
@@ -454,13 +469,11 @@ def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv
             H = J.T @ J
             g = J.T @ r
         # a (nearly) rank-deficient system — too few detections — takes no step: the caller sees it in the
-        # covariance. det(H) / prod(diag H) is 1 for orthogonal columns and 0 for dependent ones, at any scale.
-        scale = 1.0
-        for i in range(6):
-            scale *= max(H[i, i], 1e-300)
-        if np.linalg.det(H) / scale < 1e-14:
+        # covariance
+        L, conditioning = _conditioned_cholesky(H)
+        if conditioning < 1e-14:
             break
-        step = np.linalg.solve(H, g)
+        step = cholesky_solve(L, g)
         t = t + step[:3]
         R = _rodrigues(step[3], step[4], step[5]) @ R
         r, J = stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
@@ -469,10 +482,8 @@ def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv
         if np.abs(step).max() < 1e-6 or abs(previous - cost) < 1e-3:
             break
     H = J.T @ J
-    scale = 1.0
-    for i in range(6):
-        scale *= max(H[i, i], 1e-300)
-    covariance = np.linalg.inv(H) if np.linalg.det(H) / scale > 1e-12 else np.linalg.pinv(H)
+    L, conditioning = _conditioned_cholesky(H)
+    covariance = cholesky_inverse(L) if conditioning > 1e-12 else np.linalg.pinv(H)
     covariance = 0.5 * (covariance + covariance.T)
     squared_px = 0.0  # residuals are whitened: put the sigmas back for the pixel RMS
     row = 0

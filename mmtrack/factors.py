@@ -34,11 +34,13 @@ import gtsam
 import numba
 import numpy as np
 
+from mmtrack import camera_kernels
 from mmtrack.config import SmootherConfig
 from mmtrack.geometry import se3, se3_inverse
 from mmtrack.observation import BodyObservation
 from mmtrack.pose import StereoObservations
 from mmtrack.rig import StereoRig
+from mmtrack.small_linalg import spd_inverse, spd_solve
 
 _ESTIMATORS: dict[str, Any] = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
                "geman_mcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
@@ -57,8 +59,14 @@ def fixed_marker_information(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, 
     count = model.shape[0]
     information = np.zeros((count, 3, 3))
     anchored = np.zeros((count, 3))
+    # written out element by element: numba's small matrix products each allocate and call BLAS
+    near = np.empty(3)
+    point = np.empty(3)
+    rows = np.empty((2, 3))  # the pinhole Jacobian, with respect to the left-frame point
+    anchor = np.empty(3)
     for n in range(count):
-        near = R0 @ model[n] + t0  # the marker at the start, left frame
+        for r in range(3):  # the marker at the start, left frame
+            near[r] = R0[r, 0] * model[n, 0] + R0[r, 1] * model[n, 1] + R0[r, 2] * model[n, 2] + t0[r]
         weighted = near.copy()  # the 1 m prior's share (information I, anchored at the start's point)
         info = np.eye(3)
         for side in range(2):
@@ -67,22 +75,30 @@ def fixed_marker_information(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, 
                 continue
             sigma = sigma_left[n] if side == 0 else sigma_right[n]
             fx, fy = focals[2 * side], focals[2 * side + 1]
-            point = near if side == 0 else R @ near + T  # in this camera's frame
-            d = np.array([ray[0], ray[1], 1.0])
-            depth = max((point[0] * d[0] + point[1] * d[1] + point[2]) / (d[0] * d[0] + d[1] * d[1] + 1.0), 1e-6)
-            variance = sigma * sigma
-            J = np.zeros((2, 3))
-            J[0, 0], J[0, 2] = fx / depth, -fx * d[0] / depth
-            J[1, 1], J[1, 2] = fy / depth, -fy * d[1] / depth
-            anchor = d * depth
-            if side == 1:
-                J = J @ R  # with respect to the left-frame point
-                anchor = R.T @ (anchor - T)
-            camera_info = (J.T @ J) / variance
-            info += camera_info
-            weighted += camera_info @ anchor
+            for r in range(3):  # in this camera's frame
+                point[r] = near[r] if side == 0 else R[r, 0] * near[0] + R[r, 1] * near[1] + R[r, 2] * near[2] + T[r]
+            dx, dy = ray[0], ray[1]
+            depth = max((point[0] * dx + point[1] * dy + point[2]) / (dx * dx + dy * dy + 1.0), 1e-6)
+            j0 = (fx / depth, 0.0, -fx * dx / depth)
+            j1 = (0.0, fy / depth, -fy * dy / depth)
+            ray_point = (dx * depth, dy * depth, depth)
+            for c in range(3):
+                if side == 0:
+                    rows[0, c], rows[1, c], anchor[c] = j0[c], j1[c], ray_point[c]
+                else:  # J R, and the ray's point back in the left frame, R^T (a - T)
+                    rows[0, c] = j0[0] * R[0, c] + j0[1] * R[1, c] + j0[2] * R[2, c]
+                    rows[1, c] = j1[0] * R[0, c] + j1[1] * R[1, c] + j1[2] * R[2, c]
+                    anchor[c] = (R[0, c] * (ray_point[0] - T[0]) + R[1, c] * (ray_point[1] - T[1])
+                                 + R[2, c] * (ray_point[2] - T[2]))
+            inverse_variance = 1.0 / (sigma * sigma)
+            along0 = (rows[0, 0] * anchor[0] + rows[0, 1] * anchor[1] + rows[0, 2] * anchor[2]) * inverse_variance
+            along1 = (rows[1, 0] * anchor[0] + rows[1, 1] * anchor[1] + rows[1, 2] * anchor[2]) * inverse_variance
+            for a in range(3):
+                for b in range(3):
+                    info[a, b] += (rows[0, a] * rows[0, b] + rows[1, a] * rows[1, b]) * inverse_variance
+                weighted[a] += rows[0, a] * along0 + rows[1, a] * along1
         information[n] = info
-        anchored[n] = np.linalg.solve(info, weighted)
+        anchored[n] = spd_solve(info, weighted)
     return information, anchored
 
 
@@ -101,20 +117,62 @@ def consider_covariance(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, infor
     """
     H = np.zeros((6, 6))
     B = np.zeros((6, 6))
+    # written out element by element: numba's small matrix products each allocate and call BLAS
+    J = np.zeros((3, 6))
+    J[0, 0] = J[1, 1] = J[2, 2] = 1.0
+    WJ = np.empty((3, 6))
+    spread = np.empty((3, 3))  # R S R^T, the marker's error in camera axes
+    SWJ = np.empty((3, 6))
     for n in range(model.shape[0]):
-        p = R0 @ model[n]  # the lever arm from the body's origin, left-camera axes
-        J = np.zeros((3, 6))
-        J[0, 0] = J[1, 1] = J[2, 2] = 1.0
-        J[0, 4], J[0, 5] = p[2], -p[1]
-        J[1, 3], J[1, 5] = -p[2], p[0]
-        J[2, 3], J[2, 4] = p[1], -p[0]
-        WJ = information[n] @ J
-        H += J.T @ WJ
-        RS = R0 * (marker_sigma[n] ** 2)  # R diag(s^2)
-        M = WJ.T @ (RS @ R0.T) @ WJ
-        B += M
-    H_inv = np.linalg.inv(H)
+        p0 = R0[0, 0] * model[n, 0] + R0[0, 1] * model[n, 1] + R0[0, 2] * model[n, 2]
+        p1 = R0[1, 0] * model[n, 0] + R0[1, 1] * model[n, 1] + R0[1, 2] * model[n, 2]
+        p2 = R0[2, 0] * model[n, 0] + R0[2, 1] * model[n, 1] + R0[2, 2] * model[n, 2]
+        # the lever arm from the body's origin, left-camera axes: J = [I, -[p]x]
+        J[0, 4], J[0, 5] = p2, -p1
+        J[1, 3], J[1, 5] = -p2, p0
+        J[2, 3], J[2, 4] = p1, -p0
+        W = information[n]
+        for r in range(3):
+            for c in range(6):
+                WJ[r, c] = W[r, 0] * J[0, c] + W[r, 1] * J[1, c] + W[r, 2] * J[2, c]
+        for a in range(6):
+            for b in range(6):
+                H[a, b] += J[0, a] * WJ[0, b] + J[1, a] * WJ[1, b] + J[2, a] * WJ[2, b]
+        s0, s1, s2 = marker_sigma[n, 0] ** 2, marker_sigma[n, 1] ** 2, marker_sigma[n, 2] ** 2
+        for a in range(3):
+            for b in range(3):
+                spread[a, b] = R0[a, 0] * s0 * R0[b, 0] + R0[a, 1] * s1 * R0[b, 1] + R0[a, 2] * s2 * R0[b, 2]
+        for r in range(3):
+            for c in range(6):
+                SWJ[r, c] = spread[r, 0] * WJ[0, c] + spread[r, 1] * WJ[1, c] + spread[r, 2] * WJ[2, c]
+        for a in range(6):
+            for b in range(6):
+                B[a, b] += WJ[0, a] * SWJ[0, b] + WJ[1, a] * SWJ[1, b] + WJ[2, a] * SWJ[2, b]
+    H_inv = spd_inverse(H)
     return H_inv @ B @ H_inv
+
+
+@numba.njit(cache=True, nogil=True)
+def fixed_marker_terms(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R0, t0, uv_left, sigma_left,
+                       uv_right, sigma_right, marker_sigma):
+    """:func:`fixed_marker_information` and :func:`consider_covariance` from the detections' pixels (NaN where
+    a camera missed a marker), their rays undistorted here: one compiled call a frame, where the five it
+    replaces cost more in overhead than in arithmetic."""
+    count = model.shape[0]
+    rays = (np.full((count, 2), np.nan), np.full((count, 2), np.nan))
+    for side in range(2):
+        uv = uv_left if side == 0 else uv_right
+        seen = np.flatnonzero(np.isfinite(uv[:, 0]))
+        if len(seen) == 0:
+            continue
+        K, D = (K_left, D_left) if side == 0 else (K_right, D_right)
+        undistorted = camera_kernels.normalize(K, D, uv[seen])
+        for row in range(len(seen)):
+            rays[side][seen[row]] = undistorted[row]
+    focals = np.array([K_left[0, 0], K_left[1, 1], K_right[0, 0], K_right[1, 1]])
+    information, anchored = fixed_marker_information(model, R0, t0, rays[0], sigma_left, rays[1], sigma_right, R_rig,
+                                                     T_rig, focals)
+    return information, anchored, consider_covariance(model, R0, t0, information, marker_sigma)
 
 
 class MeasurementFactors:
@@ -213,19 +271,29 @@ class MeasurementFactors:
         """
         rig = self.rig
         centres = observation.centres(rig) if centres is None else centres
-        seen_left, seen_right = observation.seen_left, observation.seen_right
-        rays_left = np.full((len(centres.model), 2), np.nan)
-        rays_right = np.full((len(centres.model), 2), np.nan)
-        if seen_left.any():
-            rays_left[seen_left] = rig.left.normalize(centres.uv_left[seen_left])
-        if seen_right.any():
-            rays_right[seen_right] = rig.right.normalize(centres.uv_right[seen_right])
         model = np.ascontiguousarray(centres.model, dtype=np.float64)
         R0, t0 = np.ascontiguousarray(T_left_body[:3, :3]), np.ascontiguousarray(T_left_body[:3, 3])
-        information, anchored = fixed_marker_information(
-            model, R0, t0, rays_left, np.asarray(centres.sigma_left, dtype=np.float64), rays_right,
-            np.asarray(centres.sigma_right, dtype=np.float64), self._right_rotation, self._right_offset, self._focals)
-        for j in np.flatnonzero(seen_left | seen_right).tolist():
+        sigma_left = np.asarray(centres.sigma_left, dtype=np.float64)
+        sigma_right = np.asarray(centres.sigma_right, dtype=np.float64)
+        marker_sigma = np.ascontiguousarray(marker_sigma, dtype=np.float64)
+        kernel_rig = rig.kernel_stereo
+        if kernel_rig is not None:
+            information, anchored, consider = fixed_marker_terms(
+                *kernel_rig[:6], model, R0, t0, np.ascontiguousarray(centres.uv_left, dtype=np.float64), sigma_left,
+                np.ascontiguousarray(centres.uv_right, dtype=np.float64), sigma_right, marker_sigma)
+        else:
+            seen_left, seen_right = observation.seen_left, observation.seen_right
+            rays_left = np.full((len(model), 2), np.nan)
+            rays_right = np.full((len(model), 2), np.nan)
+            if seen_left.any():
+                rays_left[seen_left] = rig.left.normalize(centres.uv_left[seen_left])
+            if seen_right.any():
+                rays_right[seen_right] = rig.right.normalize(centres.uv_right[seen_right])
+            information, anchored = fixed_marker_information(model, R0, t0, rays_left, sigma_left, rays_right,
+                                                             sigma_right, self._right_rotation, self._right_offset,
+                                                             self._focals)
+            consider = consider_covariance(model, R0, t0, information, marker_sigma)
+        for j in np.flatnonzero(observation.seen_left | observation.seen_right).tolist():
             noise = self._robust(gtsam.noiseModel.Gaussian.Information(information[j]))
             graph.add(gtsam.KnownLandmarkFactorPose3(pose_key, model[j], anchored[j], noise))
-        return consider_covariance(model, R0, t0, information, np.ascontiguousarray(marker_sigma, dtype=np.float64))
+        return consider

@@ -27,6 +27,7 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 from scipy.stats import chi2
 
@@ -42,6 +43,7 @@ from mmtrack.observation import BodyObservation
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
 from mmtrack.pose import residuals_and_jacobian
 from mmtrack.rig import StereoRig
+from mmtrack.small_linalg import spd_solve
 from mmtrack.smoother import BodyWindow
 
 #: the decisions that change a track (acquire, restart, drop, a rebuilt window) at INFO; gate rejections at DEBUG
@@ -212,8 +214,7 @@ class TrackManager:
         ``J`` the whitened Jacobian): one linearisation, no fitting.
         """
         r, J = residuals_and_jacobian(self.rig, observation.centres(self.rig), R, position)
-        S = J @ covariance @ J.T + np.eye(len(r))
-        return float(r @ np.linalg.solve(S, r)), float(np.abs(r).max())
+        return _innovation_chi2(r, np.ascontiguousarray(J), np.ascontiguousarray(covariance)), float(np.abs(r).max())
 
     def _agrees(self, found: BodyObservation, R: np.ndarray, position: np.ndarray, covariance: np.ndarray) -> bool:
         """Whether an identified pose lies where the prediction says, within both uncertainties (not a jump)."""
@@ -265,6 +266,16 @@ class TrackManager:
         for name in list(self.windows):
             out += self._drop(name)
         return sorted(out, key=lambda e: (e.t, e.body))
+
+
+@numba.njit(cache=True, nogil=True)
+def _innovation_chi2(r: np.ndarray, J: np.ndarray, covariance: np.ndarray) -> float:
+    """``r^T (J C J^T + I)^-1 r``, compiled: numpy's overhead on a 16x16 system was most of a gate's cost.
+    S is at least the identity: positive definite and well conditioned."""
+    S = J @ covariance @ J.T
+    for i in range(len(r)):
+        S[i, i] += 1.0
+    return float(r @ spd_solve(S, r))
 
 
 def _disagree(found: BodyObservation, followed: BodyObservation, followed_R: np.ndarray) -> bool:

@@ -1,0 +1,86 @@
+"""Small symmetric positive definite systems, solved in compiled code.
+
+The hot path solves systems of 3 to 40 unknowns (a marker's 3x3 information,
+a pose's 6x6, a blob fit's 12x12, a gate's innovation covariance) many times a
+frame. numba's LAPACK calls (``np.linalg.solve``, ``inv``), with their
+allocations, workspace queries and checks, cost ~8 us each on such sizes; the
+Cholesky loop below costs ~1 us. Written by hand for that reason only: every
+caller falls back to LAPACK where the matrix is not positive definite.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Lower-triangular L with L L^T = A, and whether A was positive definite."""
+    n = A.shape[0]
+    L = np.zeros((n, n))
+    for j in range(n):
+        d = A[j, j]
+        for k in range(j):
+            d -= L[j, k] * L[j, k]
+        if not d > 0.0:
+            return L, False
+        L[j, j] = math.sqrt(d)
+        for i in range(j + 1, n):
+            v = A[i, j]
+            for k in range(j):
+                v -= L[i, k] * L[j, k]
+            L[i, j] = v / L[j, j]
+    return L, True
+
+
+@numba.njit(cache=True, nogil=True)
+def cholesky_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with L L^T x = b (forward, then back substitution)."""
+    n = L.shape[0]
+    y = np.empty(n)
+    for i in range(n):
+        v = b[i]
+        for k in range(i):
+            v -= L[i, k] * y[k]
+        y[i] = v / L[i, i]
+    x = np.empty(n)
+    for i in range(n - 1, -1, -1):
+        v = y[i]
+        for k in range(i + 1, n):
+            v -= L[k, i] * x[k]
+        x[i] = v / L[i, i]
+    return x
+
+
+@numba.njit(cache=True, nogil=True)
+def spd_solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A^-1 b for a symmetric A expected positive definite; LAPACK's general solve where it is not."""
+    L, positive = cholesky(A)
+    if positive:
+        return cholesky_solve(L, b)
+    return np.linalg.solve(A, b)
+
+
+@numba.njit(cache=True, nogil=True)
+def spd_inverse(A: np.ndarray) -> np.ndarray:
+    """A^-1 for a symmetric A expected positive definite; LAPACK's general inverse where it is not."""
+    L, positive = cholesky(A)
+    if not positive:
+        return np.ascontiguousarray(np.linalg.inv(A))
+    return cholesky_inverse(L)
+
+
+@numba.njit(cache=True, nogil=True)
+def cholesky_inverse(L: np.ndarray) -> np.ndarray:
+    """(L L^T)^-1, column by column."""
+    n = L.shape[0]
+    inverse = np.empty((n, n))
+    unit = np.zeros(n)
+    for a in range(n):
+        unit[a] = 1.0
+        inverse[:, a] = cholesky_solve(L, unit)
+        unit[a] = 0.0
+    return inverse
