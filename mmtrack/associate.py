@@ -107,29 +107,45 @@ def predicted_pixels(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarr
 
 
 @numba.njit(cache=True, nogil=True)
-def _gated_distances(predicted, J, in_view, covariance, uv, sigmas, gate):
-    """(M, N) Mahalanobis d^2 of every marker-detection pair and the assignment's cost (``_OUTSIDE`` past the gate).
+def _gated_distances(predicted, J, in_view, covariance, uv, sigmas, free, gate):
+    """Mahalanobis d^2 of every marker and free detection, the assignment's cost (``_OUTSIDE`` past the gate),
+    the free detections' indices, and whether the gate leaves any choice.
 
-    Compiled: it runs for every tracked body, camera and frame, on a handful of
-    markers, where numpy's per-call overhead is the whole cost.
+    No choice (each marker with at most one detection in its gate, each detection in at most one marker's)
+    is the usual case, and its assignment is the in-gate pairs themselves. Compiled: it runs for every
+    tracked body, camera and frame, on a handful of markers, where numpy's per-call overhead is the whole cost.
     """
-    markers, detections = predicted.shape[0], uv.shape[0]
+    markers = predicted.shape[0]
+    candidates = np.flatnonzero(free)
+    detections = candidates.shape[0]
     d2 = np.empty((markers, detections))
     cost = np.empty((markers, detections))
+    per_detection = np.zeros(detections, np.int64)
+    choice = False
     for m in range(markers):
         # the pose's share of the innovation covariance, J C J^T (2 x 2)
         JC = J[m] @ covariance
         p00 = JC[0] @ J[m, 0]
         p01 = JC[0] @ J[m, 1]
         p11 = JC[1] @ J[m, 1]
+        inside = 0
         for n in range(detections):
-            variance = sigmas[n] * sigmas[n]
+            j = candidates[n]
+            variance = sigmas[j] * sigmas[j]
             a, b, d = p00 + variance, p01, p11 + variance
-            ex, ey = uv[n, 0] - predicted[m, 0], uv[n, 1] - predicted[m, 1]
+            ex, ey = uv[j, 0] - predicted[m, 0], uv[j, 1] - predicted[m, 1]
             distance = (d * ex * ex - 2.0 * b * ex * ey + a * ey * ey) / (a * d - b * b)
             d2[m, n] = distance
-            cost[m, n] = distance if (distance <= gate and in_view[m]) else _OUTSIDE
-    return d2, cost
+            if distance <= gate and in_view[m]:
+                cost[m, n] = distance
+                inside += 1
+                per_detection[n] += 1
+            else:
+                cost[m, n] = _OUTSIDE
+        choice = choice or inside > 1
+    for n in range(detections):
+        choice = choice or per_detection[n] > 1
+    return d2, cost, candidates, choice
 
 
 def _assign(predicted: np.ndarray, J: np.ndarray, in_view: np.ndarray, covariance: np.ndarray, blobs: Blobs,
@@ -138,13 +154,14 @@ def _assign(predicted: np.ndarray, J: np.ndarray, in_view: np.ndarray, covarianc
     markers = len(predicted)
     blob = np.full(markers, -1)
     distance = np.full(markers, np.inf)
-    candidates = np.flatnonzero(free)
-    if len(candidates) == 0 or not in_view.any():
+    if not free.any() or not in_view.any():
         return blob, distance
-    d2, cost = _gated_distances(np.ascontiguousarray(predicted), np.ascontiguousarray(J), in_view,
-                                np.ascontiguousarray(covariance), np.ascontiguousarray(blobs.uv[candidates]),
-                                np.ascontiguousarray(sigmas[candidates]), float(gate))
-    rows, cols = linear_sum_assignment(cost)
+    d2, cost, candidates, choice = _gated_distances(predicted, J, in_view, covariance, blobs.uv, sigmas, free,
+                                                    float(gate))
+    if choice:
+        rows, cols = linear_sum_assignment(cost)
+    else:
+        rows, cols = np.nonzero(cost < _OUTSIDE)
     keep = cost[rows, cols] < _OUTSIDE
     blob[rows[keep]] = candidates[cols[keep]]
     distance[rows[keep]] = d2[rows[keep], cols[keep]]

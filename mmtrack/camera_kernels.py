@@ -136,10 +136,14 @@ def outline_centroids(K, D, middles, e1, e2, rings, count):
     out = np.empty((n, 2))
     us = np.empty(count)
     vs = np.empty(count)
+    cosines = np.empty(count)  # the same phases for every circle: the trigonometry was half the work
+    sines = np.empty(count)
+    for k in range(count):
+        phase = 2.0 * np.pi * k / count
+        cosines[k], sines[k] = np.cos(phase), np.sin(phase)
     for i in range(n):
         for k in range(count):
-            phase = 2.0 * np.pi * k / count
-            c, s = np.cos(phase) * rings[i], np.sin(phase) * rings[i]
+            c, s = cosines[k] * rings[i], sines[k] * rings[i]
             px = middles[i, 0] + c * e1[i, 0] + s * e2[i, 0]
             py = middles[i, 1] + c * e1[i, 1] + s * e2[i, 1]
             pz = middles[i, 2] + c * e1[i, 2] + s * e2[i, 2]

@@ -61,3 +61,21 @@ def test_the_gate_widens_with_the_prediction_uncertainty() -> None:
     uncertain = run(left, right, np.diag([0.003**2] * 3 + [1e-6] * 3), shift)
     assert (certain.blob_left < 0).all()
     assert (uncertain.blob_left >= 0).all()
+
+
+def test_where_the_gate_leaves_a_choice_the_assignment_is_global() -> None:
+    """Two markers 1 px apart, two detections in both their gates: the nearest detection for the first marker
+    (0.55 px) would leave the second 1.6 px from its only one; the one-to-one optimum pairs them crosswise."""
+    from mmtrack.associate import _assign
+
+    predicted = np.array([[100.0, 100.0], [101.0, 100.0]])
+    detections = blobs(np.array([[100.55, 100.0], [99.4, 100.0], [300.0, 300.0]]))
+    sigmas = np.ones(3)  # the pose certain: d^2 is the squared distance in pixels
+    blob, distance = _assign(predicted, np.zeros((2, 2, 6)), np.ones(2, bool), np.zeros((6, 6)), detections,
+                             np.ones(3, bool), sigmas, 10.0)
+    assert blob.tolist() == [1, 0]
+    np.testing.assert_allclose(distance, [0.36, 0.2025])
+    # a detection already claimed by another body is not offered
+    blob, _ = _assign(predicted, np.zeros((2, 2, 6)), np.ones(2, bool), np.zeros((6, 6)), detections,
+                      np.array([True, False, True]), sigmas, 10.0)
+    assert blob.tolist() == [-1, 0]  # to the marker it is nearer
