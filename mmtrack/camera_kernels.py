@@ -232,6 +232,16 @@ def unrectify(K, D, M_inverse, uv_rect):
 
 
 @numba.njit(cache=True, nogil=True)
+def shift_rectified_rows(K, D, M, M_inverse, uv, rows):
+    """Distorted pixels moved by ``rows`` along their rectified row coordinate (v_rect + rows), back as
+    distorted pixels: how a learned right-row offset is put on (or, negated, taken off) a detection."""
+    rectified = rectify(K, D, M, uv)
+    for i in range(rectified.shape[0]):
+        rectified[i, 1] += rows[i]
+    return unrectify(K, D, M_inverse, rectified)
+
+
+@numba.njit(cache=True, nogil=True)
 def outline_circles(centres, normals, radius, sphere):
     """The circle each marker's image outlines, camera frame: (middles, e1, e2, rings), the circle
     ``middle + ring (cos p e1 + sin p e2)``.
@@ -350,10 +360,7 @@ def predicted_marker_images(K_left, D_left, K_right, D_right, R_rig, T_rig, M_le
     uv_left += shift_left
     uv_right += shift_right
     if np.abs(row_offset).max() > 1e-6:
-        rectified = rectify(K_right, D_right, M_right, uv_right)
-        for i in range(n):
-            rectified[i, 1] -= row_offset[i]
-        uv_right = unrectify(K_right, D_right, M_right_inverse, rectified)
+        uv_right = shift_rectified_rows(K_right, D_right, M_right, M_right_inverse, uv_right, -row_offset)
     direction = R @ normal
     direction_right = R_rig @ direction
     in_view_left = np.empty(n, np.bool_)

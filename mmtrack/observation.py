@@ -13,7 +13,7 @@ that the per-frame pose and the factor graph fit.
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -82,24 +82,32 @@ class BodyObservation:
 
         Kept once computed (the gate, the robust start and the factors all ask for them).
         """
-        cached = self.__dict__.get("_centres")
+        cached = self.__dict__.get("_cached_centres")
         if cached is not None and cached[0] is rig:
             return cached[1]
         centres = self._centres(rig)
-        object.__setattr__(self, "_centres", (rig, centres))  # a cache, not state: the dataclass stays frozen
+        object.__setattr__(self, "_cached_centres", (rig, centres))  # a cache, not state: the dataclass stays frozen
         return centres
 
     def _centres(self, rig: StereoRig) -> StereoObservations:
+        # the inverse of the prediction (detection = the projected centre plus its shift, then moved off its
+        # rectified row by the offset): the row first, then the shift
         obs = self.observations
-        uv_left = obs.uv_left - self.shift_left
-        uv_right = obs.uv_right - self.shift_right
+        uv_right = obs.uv_right
         seen = self.seen_right
         if seen.any() and np.abs(self.row_offset[seen]).max() > 1e-6:
-            rectified = rig.rectify_points(uv_right[seen], "right")
-            rectified[:, 1] += self.row_offset[seen]
             uv_right = uv_right.copy()
-            uv_right[seen] = rig.unrectify_points(rectified, "right")
-        return replace(obs, uv_left=uv_left, uv_right=uv_right)
+            kernel_rig = rig.kernel_stereo
+            if kernel_rig is not None:
+                K, D, M, M_inverse = kernel_rig[2], kernel_rig[3], kernel_rig[7], kernel_rig[8]
+                uv_right[seen] = camera_kernels.shift_rectified_rows(K, D, M, M_inverse, uv_right[seen],
+                                                                     self.row_offset[seen])
+            else:
+                rectified = rig.rectify_points(uv_right[seen], "right")
+                rectified[:, 1] += self.row_offset[seen]
+                uv_right[seen] = rig.unrectify_points(rectified, "right")
+        return StereoObservations(obs.model, obs.uv_left - self.shift_left, uv_right - self.shift_right,
+                                  obs.sigma_left, obs.sigma_right)
 
 
 def predicted_row_offset(rig: StereoRig, row_offset: RowOffsetModel | None, points_left: np.ndarray) -> np.ndarray:

@@ -47,6 +47,7 @@ from __future__ import annotations
 from collections import deque
 
 import gtsam
+import numba
 import numpy as np
 from gtsam.symbol_shorthand import L, V, X
 
@@ -81,12 +82,34 @@ def _tangent_map(t: np.ndarray) -> np.ndarray:
 _TANGENT_MAP_BASE = np.block([[np.zeros((3, 3)), -np.eye(3)], [-np.eye(3), np.zeros((3, 3))]])
 
 
+@numba.njit(cache=True, nogil=True)
+def _contract_covariance(t: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``M C M^T`` with ``M = [[[t]x, -I], [-I, 0]]`` (:func:`_tangent_map`), block by block: with
+    ``S = [t]x`` and C's blocks (omega, v), ``cov(dt) = S Cww S^T - S Cwv - Cvw S^T + Cvv``,
+    ``cov(dt, dtheta) = Cvw - S Cww``, ``cov(dtheta) = Cww``. Compiled: two 6x6 products through numpy
+    cost more than the rest of a frame's read-back."""
+    S = np.zeros((3, 3))
+    S[0, 1], S[0, 2], S[1, 0], S[1, 2], S[2, 0], S[2, 1] = -t[2], t[1], t[2], -t[0], -t[1], t[0]
+    A = np.empty((3, 6))  # the first three rows of M C: S [Cww, Cwv] - [Cvw, Cvv]
+    for r in range(3):
+        for c in range(6):
+            A[r, c] = S[r, 0] * C[0, c] + S[r, 1] * C[1, c] + S[r, 2] * C[2, c] - C[3 + r, c]
+    out = np.empty((6, 6))
+    for r in range(3):
+        for c in range(3):
+            # (M C M^T)[r, c] = (M C)[r] . M[c]: M's row c is (S[c], -e_c)
+            out[r, c] = A[r, 0] * S[c, 0] + A[r, 1] * S[c, 1] + A[r, 2] * S[c, 2] - A[r, 3 + c]
+            out[r, 3 + c] = -A[r, c]  # M's row 3 + c is (-e_c, 0)
+            out[3 + c, r] = out[r, 3 + c]
+            out[3 + r, 3 + c] = C[r, c]
+    return out
+
+
 def gtsam_to_contract(T_body_left: gtsam.Pose3, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """X = T_body_left with its GTSAM marginal → (R, t, covariance) of T_left_body in the contract's convention."""
     T = T_body_left.inverse()
     t = T.translation()
-    M = _tangent_map(t)
-    return T.rotation().matrix(), t, M @ covariance @ M.T
+    return T.rotation().matrix(), t, _contract_covariance(t, np.ascontiguousarray(covariance, dtype=np.float64))
 
 
 def contract_to_gtsam(T_left_body: np.ndarray, covariance: np.ndarray) -> tuple[gtsam.Pose3, np.ndarray]:

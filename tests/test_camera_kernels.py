@@ -146,13 +146,20 @@ def test_compiled_gauss_newton_agrees_with_numpy() -> None:
                                    [reference.chi2, reference.reprojection_rms], rtol=1e-6)
 
 
+def blobs_at(uv: np.ndarray):
+    from mmtrack.detect import Blobs
+
+    n = len(uv)
+    return Blobs(uv, np.full(n, 3.0), np.full(n, 20.0), np.full(n, 100.0), np.full(n, 900.0), np.full(n, 0.03))
+
+
 def test_compiled_marker_images_agree_with_the_step_by_step_prediction() -> None:
     """One call for association's corrections and predicted detections: the same as the stages it fuses
     (OpenCV and numpy on the same rig), on generated rigs and bodies, with and without a learned row offset."""
     from mmtrack.associate import predicted_pixels
     from mmtrack.geometry import so3_exp
     from mmtrack.match import LinearRowOffset
-    from mmtrack.observation import compiled_marker_images, marker_corrections
+    from mmtrack.observation import compiled_marker_images, marker_corrections, observe
     from mmtrack.sim.generalization import random_body, random_rig
 
     rng = np.random.default_rng(21)
@@ -185,4 +192,14 @@ def test_compiled_marker_images_agree_with_the_step_by_step_prediction() -> None
                     np.testing.assert_allclose(got[0][inside], want[0][inside], atol=1e-7)
                     np.testing.assert_allclose(got[1][inside], want[1][inside], atol=1e-7 * np.abs(want[1]).max())
                     checked += int(inside.sum())
+                # and back: the detections where predicted, their centres with the shifts and row offset removed
+                detected_left, detected_right = blobs_at(left[0]), blobs_at(right[0])
+                markers = np.arange(len(body))
+                observation = observe(rig, body, markers, detected_left, detected_right, markers, markers,
+                                      corrections, lambda s: np.asarray(s), "predicted")
+                centres, step_centres = observation.centres(rig), observation.centres(plain_rig)
+                projected_left, projected_right = plain_rig.project(body.markers @ R.T + t)
+                np.testing.assert_allclose(centres.uv_left, projected_left, atol=1e-7)
+                np.testing.assert_allclose(centres.uv_right, step_centres.uv_right, atol=1e-9)
+                np.testing.assert_allclose(centres.uv_right, projected_right, atol=1e-7)
     assert checked > 300
