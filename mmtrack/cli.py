@@ -163,7 +163,9 @@ class _Progress:
             sys.stderr.write("\n")
 
 
-def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool):
+def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool, before_cameras=None):
+    """(config, rig, bodies, source) of a tracking command. ``before_cameras(config, rig, bodies)`` is called
+    just before live cameras are opened (not for recordings)."""
     from mmtrack.bodies import load_bodies
     from mmtrack.config import load_config
     from mmtrack.io.capture import LiveStereoSource, is_live, open_live
@@ -180,6 +182,8 @@ def _load_tracking_inputs(args: argparse.Namespace, with_bodies: bool):
         if args.stamps:
             raise MmtrackError("--stamps is for recordings; live frames are stamped when they are captured")
         camera = config.camera if args.fps is None else dataclasses.replace(config.camera, fps=_positive_fps(args))
+        if before_cameras is not None:
+            before_cameras(config, rig, bodies)
         source = open_live(args.left, args.right, args.stereo, camera, rig.image_size)
     else:
         if not args.left or not args.right:
@@ -245,7 +249,10 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     if args.out is None and not args.publish and args.view is None:
         raise MmtrackError("give --out FILE (or --out - for standard output), --publish, --view, or several")
-    config, rig, bodies, source = _load_tracking_inputs(args, with_bodies=True)
+    config, rig, bodies, source = _load_tracking_inputs(
+        args, with_bodies=True,
+        # live cameras would drop their first frames while the compiled kernels load on their first calls
+        before_cameras=lambda config, rig, bodies: Tracker(rig, bodies, config).warm_up())
     if args.estimate is not None:
         config = dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, estimate=args.estimate))
     tracker = Tracker(rig, bodies, config)

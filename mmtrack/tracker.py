@@ -106,6 +106,23 @@ class Tracker:
         filtered, self.smoothed, self.last_measurement = self.tracks.update_detected(blobs_left, blobs_right, t)
         return filtered
 
+    #: synthetic frames :meth:`warm_up` tracks: an acquisition, then enough followed frames to reach the smoother
+    WARM_UP_FRAMES = 8
+
+    def warm_up(self) -> int:
+        """Run every stage on synthetic frames of this tracker's own bodies; returns the valid estimates made.
+
+        numba loads each compiled kernel from its cache on the first call (a second or more on a small
+        computer), and a live camera drops its frames meanwhile: calling this before the cameras start keeps
+        them. A twin tracker does the work, so this one's state (tracks, noise estimates, the matcher's
+        learned row offset) is untouched.
+        """
+        twin = Tracker(self.rig, self.bodies, self.config)
+        valid = 0
+        for k, (left, right) in enumerate(_warm_up_frames(self.rig, self.bodies, self.WARM_UP_FRAMES)):
+            valid += sum(e.valid for e in twin.process(left, right, k / 30.0))
+        return valid
+
     def _checked(self, frames: Iterable[StereoFrame]) -> Iterator[StereoFrame]:
         for frame in frames:
             self.check_images(frame.left, frame.right)
@@ -164,3 +181,47 @@ class Tracker:
                 yield index, filtered
         if estimate == "smoothed" and self.tracks is not None:
             yield index, self.finish()
+
+
+def _warm_up_frames(rig: StereoRig, bodies: Sequence[BodyModel], count: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """Stereo frames of the bodies one above the other (rows apart, so that stereo matching cannot confuse
+    them), facing the cameras, drifting slowly: bright soft-edged discs on a dark background, as a minimal
+    exposure sees retroreflectors."""
+    from mmtrack.geometry import so3_exp
+
+    width, height = rig.image_size
+    focal = float(rig.left.K[0, 0])
+    toward_cameras = np.array([0.0, 0.0, -1.0])
+    placed = []
+    for i, body in enumerate(bodies):
+        centred = body.markers - body.markers.mean(axis=0)
+        extent = max(float(np.ptp(centred, axis=0).max()), body.marker_diameter)
+        band = min(0.25 * width, 0.6 * height / len(bodies))  # pixels the body may span
+        depth = max(focal * extent / band, 0.3)
+        normal = np.asarray(body.normal, dtype=np.float64)
+        axis = np.cross(normal, toward_cameras)  # turn the body's normal towards the cameras
+        angle = float(np.arctan2(np.linalg.norm(axis), normal @ toward_cameras))
+        if np.linalg.norm(axis) > 1e-9:
+            R = so3_exp(axis / np.linalg.norm(axis) * angle)
+        else:
+            R = np.eye(3) if angle < np.pi / 2 else so3_exp(np.array([np.pi, 0.0, 0.0]))
+        down = ((i + 0.5) / len(bodies) - 0.5) * height * depth / focal
+        centre = np.array([0.0, down, depth]) - R @ body.markers.mean(axis=0)
+        placed.append((body, R, centre, depth))
+    rows, columns = np.mgrid[0:height, 0:width]
+    for k in range(count):
+        images = [np.full((height, width), 12.0), np.full((height, width), 12.0)]
+        for body, R, centre, depth in placed:
+            drift = np.array([0.002 * k, 0.001 * k, 0.0]) * depth
+            points = body.markers @ R.T + centre + drift
+            radius = max(focal * body.marker_diameter / 2 / depth, 2.0)
+            for image, uv in zip(images, rig.project(points), strict=True):
+                for u, v in uv:
+                    if not (np.isfinite(u) and np.isfinite(v) and 0 <= u < width and 0 <= v < height):
+                        continue
+                    # a disc with soft edges, exactly centred: sub-pixel accurate, as the detector's model expects
+                    box = (slice(max(int(v - radius - 4), 0), int(v + radius + 5)),
+                           slice(max(int(u - radius - 4), 0), int(u + radius + 5)))
+                    distance = np.hypot(columns[box] - u, rows[box] - v)
+                    image[box] += 200.0 / (1.0 + np.exp((distance - radius) / 0.5))
+        yield tuple(np.clip(image, 0, 255).astype(np.uint8) for image in images)  # type: ignore[misc]

@@ -50,3 +50,25 @@ def test_images_that_are_no_frames_are_refused(recording: Path) -> None:
         tracker.process(frame.left[:100], frame.right, 0.0)
     with pytest.raises(ValueError):
         tracker.process(frame.left, frame.right, float("nan"))
+
+
+def test_a_warm_up_tracks_its_own_bodies_and_leaves_the_tracker_as_it_was(recording: Path) -> None:
+    """The warm-up (run before live cameras start) must reach the smoother, on rigs and bodies it was not made
+    for, and must not touch the tracker it warms: the same frames give the same estimates, bit for bit."""
+    from mmtrack.config import TrackerConfig
+    from mmtrack.sim.generalization import random_body, random_rig
+
+    rng = np.random.default_rng(12)
+    for _ in range(4):
+        rig = random_rig(rng)
+        bodies = [random_body(rng, "a", 1)]
+        bodies.append(random_body(rng, "b", 2, bodies))
+        # one body acquired and followed through the frames, at least (one frame may be lost to acquisition)
+        assert Tracker(rig, bodies, TrackerConfig()).warm_up() >= Tracker.WARM_UP_FRAMES - 1
+    cold = Tracker.from_files(rig=recording / "rig.yaml", bodies=recording / "bodies.yaml")
+    warm = Tracker.from_files(rig=recording / "rig.yaml", bodies=recording / "bodies.yaml")
+    assert warm.warm_up() >= Tracker.WARM_UP_FRAMES - 1  # the first frame is the acquisition, a per-frame fit at worst
+    for frame in _source(recording):
+        expected, got = cold.process(frame.left, frame.right, frame.t), warm.process(frame.left, frame.right, frame.t)
+        assert [(e.body, e.t, e.position.tobytes(), e.covariance.tobytes()) for e in got] == \
+            [(e.body, e.t, e.position.tobytes(), e.covariance.tobytes()) for e in expected]
