@@ -196,14 +196,14 @@ class TrackManager:
         row_offset = self.pipeline.row_offset
         association = associate(self.rig, window.body, R, position, covariance, blobs_left, blobs_right, free_left,
                                 free_right, pixel_sigma, self.marker_gate, row_offset)
-        markers = int(np.sum((association.blob_left >= 0) | (association.blob_right >= 0)))
-        if markers < self.config.identification.min_markers or association.count < 4:
+        seen_left, seen_right = association.blob_left >= 0, association.blob_right >= 0
+        claimed = int(np.count_nonzero(seen_left)) + int(np.count_nonzero(seen_right))  # detections, both cameras
+        if int(np.count_nonzero(seen_left | seen_right)) < self.config.identification.min_markers or claimed < 4:
             return Followed(None, False, np.inf, np.inf)
         observation = associated_observation(self.rig, window.body, association, blobs_left, blobs_right, pixel_sigma,
                                              "predicted")
         innovation, residual = self._innovation(observation, R, position, covariance)
-        dof = 2 * (int(observation.seen_left.sum()) + int(observation.seen_right.sum()))
-        return Followed(observation, innovation <= self._gate_level(dof), innovation, residual)
+        return Followed(observation, innovation <= self._gate_level(2 * claimed), innovation, residual)
 
     def _innovation(self, observation: BodyObservation, R: np.ndarray, position: np.ndarray,
                     covariance: np.ndarray) -> tuple[float, float]:
