@@ -24,6 +24,9 @@ from mmtrack.match import LinearRowOffset
 from mmtrack.pose import PoseFit, StereoObservations, fit_pose, gauss_newton
 from mmtrack.rig import StereoRig
 
+#: where the detector should see each of a body's markers in one camera: pixels (M, 2), their Jacobian in the
+#: pose (M, 2, 6), and whether each is in view (M,)
+PredictedImage = tuple[np.ndarray, np.ndarray, np.ndarray]
 #: the matcher's learned residual rectified-row offset: (rectified left pixels (N, 2), disparity (N,)) -> (N,)
 RowOffsetModel = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -142,7 +145,8 @@ def _model_sigma_px(rig: StereoRig, body: BodyModel, points_left: np.ndarray) ->
 
 
 def compiled_marker_images(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray,
-                           row_offset: RowOffsetModel | None) -> tuple[MarkerCorrections, tuple] | None:
+                           row_offset: RowOffsetModel | None,
+                           ) -> tuple[MarkerCorrections, tuple[PredictedImage, PredictedImage]] | None:
     """Every marker's corrections at (R, t), and the per-camera ``(uv, J, in_view)`` of where the detector
     should see it, in one compiled call (:func:`mmtrack.camera_kernels.predicted_marker_images`).
 

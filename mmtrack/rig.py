@@ -194,7 +194,8 @@ class StereoRig:
         return np.ascontiguousarray(self.T, dtype=np.float64).ravel()
 
     @cached_property
-    def kernel_stereo(self) -> tuple[np.ndarray, ...] | None:
+    def kernel_stereo(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray,
+                                     np.ndarray, np.ndarray] | None:
         """The rig for the compiled kernels: ``(K_left, D_left, K_right, D_right, R, T, M_left, M_right,
         M_right^-1)`` with ``M = P_rect[:, :3] R_rect``; None where a lens model is not theirs."""
         if self.left.kernel_coefficients is None or self.right.kernel_coefficients is None:

@@ -224,4 +224,4 @@ def _warm_up_frames(rig: StereoRig, bodies: Sequence[BodyModel], count: int) -> 
                            slice(max(int(u - radius - 4), 0), int(u + radius + 5)))
                     distance = np.hypot(columns[box] - u, rows[box] - v)
                     image[box] += 200.0 / (1.0 + np.exp((distance - radius) / 0.5))
-        yield tuple(np.clip(image, 0, 255).astype(np.uint8) for image in images)  # type: ignore[misc]
+        yield np.clip(images[0], 0, 255).astype(np.uint8), np.clip(images[1], 0, 255).astype(np.uint8)
