@@ -95,9 +95,7 @@ def predicted_pixels(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarr
         uv, J = projected[side]
         uv = uv + shift
         if side == "right" and np.abs(corrections.row_offset).max(initial=0.0) > 1e-6:
-            rectified = rig.rectify_points(uv, "right")
-            rectified[:, 1] -= corrections.row_offset
-            uv = rig.unrectify_points(rectified, "right")
+            uv = rig.shift_rectified_rows(uv, -corrections.row_offset, "right")
         in_view = (points[:, 2] > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] <= width - 0.5) & (uv[:, 1] >= -0.5) & (
             uv[:, 1] <= height - 0.5)
         if body.marker_type == "disc":

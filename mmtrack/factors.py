@@ -102,6 +102,22 @@ def fixed_marker_information(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, 
     return information, anchored
 
 
+@numba.njit(cache=True, inline="always")
+def _times_3x6(A: np.ndarray, X: np.ndarray, out: np.ndarray) -> None:
+    """``out = A X`` for a 3x3 A and a 3x6 X, written out: numba's product would allocate and call BLAS."""
+    for r in range(3):
+        for c in range(6):
+            out[r, c] = A[r, 0] * X[0, c] + A[r, 1] * X[1, c] + A[r, 2] * X[2, c]
+
+
+@numba.njit(cache=True, inline="always")
+def _add_transpose_times(X: np.ndarray, Y: np.ndarray, out: np.ndarray) -> None:
+    """``out += X^T Y`` for 3x6 X and Y."""
+    for a in range(6):
+        for b in range(6):
+            out[a, b] += X[0, a] * Y[0, b] + X[1, a] * Y[1, b] + X[2, a] * Y[2, b]
+
+
 @numba.njit(cache=True, nogil=True)
 def consider_covariance(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, information: np.ndarray,
                         marker_sigma: np.ndarray) -> np.ndarray:
@@ -117,7 +133,6 @@ def consider_covariance(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, infor
     """
     H = np.zeros((6, 6))
     B = np.zeros((6, 6))
-    # written out element by element: numba's small matrix products each allocate and call BLAS
     J = np.zeros((3, 6))
     J[0, 0] = J[1, 1] = J[2, 2] = 1.0
     WJ = np.empty((3, 6))
@@ -131,23 +146,14 @@ def consider_covariance(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, infor
         J[0, 4], J[0, 5] = p2, -p1
         J[1, 3], J[1, 5] = -p2, p0
         J[2, 3], J[2, 4] = p1, -p0
-        W = information[n]
-        for r in range(3):
-            for c in range(6):
-                WJ[r, c] = W[r, 0] * J[0, c] + W[r, 1] * J[1, c] + W[r, 2] * J[2, c]
-        for a in range(6):
-            for b in range(6):
-                H[a, b] += J[0, a] * WJ[0, b] + J[1, a] * WJ[1, b] + J[2, a] * WJ[2, b]
+        _times_3x6(information[n], J, WJ)
+        _add_transpose_times(J, WJ, H)
         s0, s1, s2 = marker_sigma[n, 0] ** 2, marker_sigma[n, 1] ** 2, marker_sigma[n, 2] ** 2
         for a in range(3):
             for b in range(3):
                 spread[a, b] = R0[a, 0] * s0 * R0[b, 0] + R0[a, 1] * s1 * R0[b, 1] + R0[a, 2] * s2 * R0[b, 2]
-        for r in range(3):
-            for c in range(6):
-                SWJ[r, c] = spread[r, 0] * WJ[0, c] + spread[r, 1] * WJ[1, c] + spread[r, 2] * WJ[2, c]
-        for a in range(6):
-            for b in range(6):
-                B[a, b] += WJ[0, a] * SWJ[0, b] + WJ[1, a] * SWJ[1, b] + WJ[2, a] * SWJ[2, b]
+        _times_3x6(spread, WJ, SWJ)
+        _add_transpose_times(WJ, SWJ, B)
     H_inv = spd_inverse(H)
     return H_inv @ B @ H_inv
 

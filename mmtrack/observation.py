@@ -100,15 +100,7 @@ class BodyObservation:
         seen = self.seen_right
         if seen.any() and np.abs(self.row_offset[seen]).max() > 1e-6:
             uv_right = uv_right.copy()
-            kernel_rig = rig.kernel_stereo
-            if kernel_rig is not None:
-                K, D, M, M_inverse = kernel_rig[2], kernel_rig[3], kernel_rig[7], kernel_rig[8]
-                uv_right[seen] = camera_kernels.shift_rectified_rows(K, D, M, M_inverse, uv_right[seen],
-                                                                     self.row_offset[seen])
-            else:
-                rectified = rig.rectify_points(uv_right[seen], "right")
-                rectified[:, 1] += self.row_offset[seen]
-                uv_right[seen] = rig.unrectify_points(rectified, "right")
+            uv_right[seen] = rig.shift_rectified_rows(uv_right[seen], self.row_offset[seen], "right")
         return StereoObservations(obs.model, obs.uv_left - self.shift_left, uv_right - self.shift_right,
                                   obs.sigma_left, obs.sigma_right)
 

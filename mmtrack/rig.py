@@ -301,5 +301,22 @@ class StereoRig:
         rays_rect = np.hstack([uv_rect, np.ones((len(uv_rect), 1))]) @ np.linalg.inv(P_rect[:, :3]).T
         return self.camera(side).project(rays_rect @ R_rect)  # R^T applied to each row
 
+    def shift_rectified_rows(self, uv: np.ndarray, rows: np.ndarray, side: str) -> np.ndarray:
+        """Raw pixels of one camera moved by ``rows`` (N,) along their rectified row (``v_rect + rows``), back
+        as raw pixels: how the matcher's learned row offset is taken off a detection (or, negated, put on a
+        prediction)."""
+        uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+        rows = np.ascontiguousarray(rows, dtype=np.float64).reshape(-1)
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        camera = self.camera(side)
+        if camera.kernel_coefficients is not None:
+            return camera_kernels.shift_rectified_rows(camera.kernel_intrinsics, camera.kernel_coefficients,
+                                                       self._rectifying_map(side), self._unrectifying_map(side),
+                                                       np.ascontiguousarray(uv), rows)
+        rectified = self.rectify_points(uv, side)
+        rectified[:, 1] += rows
+        return self.unrectify_points(rectified, side)
+
     def to_right_frame(self, points_left: np.ndarray) -> np.ndarray:
         return np.asarray(points_left, dtype=np.float64).reshape(-1, 3) @ self.R.T + self.T

@@ -142,9 +142,7 @@ def point_covariance(rig: StereoRig, points: np.ndarray, sigma_left: np.ndarray,
 
 def remove_epipolar_offset(rig: StereoRig, uv_right: np.ndarray, offset: np.ndarray) -> np.ndarray:
     """Move right detections by the learned rectified-row offset, so the pair's rays meet."""
-    rect = rig.rectify_points(uv_right, "right")
-    rect[:, 1] += offset
-    return rig.unrectify_points(rect, "right")
+    return rig.shift_rectified_rows(uv_right, offset, "right")
 
 
 def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection_px: float = 2.0,
