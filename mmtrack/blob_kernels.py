@@ -194,14 +194,14 @@ def _erf(x: float, exp_minus_x2: float) -> float:
 @numba.njit(cache=True, fastmath=True, nogil=True)
 def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
               var_bg: float, kappa: float, sweeps: int, J: np.ndarray, r: np.ndarray, w: np.ndarray,
-              signal: np.ndarray, shaped: np.ndarray) -> None:
+              signal: np.ndarray) -> None:
     """Residuals, weights, template signal and d(model)/d(params) at the window's pixels.
 
     The template is the mean of ``sweeps`` copies of the elliptical disc spread
     along the motion ``(l1, l2)`` (half the sweep): a disc moving during the
     exposure. Its derivative with respect to the sweep is that of the centre,
-    weighted by each copy's place along it. ``shaped[n]``: whether pixel n is
-    near some copy's rim (elsewhere only amplitude and background move it).
+    weighted by each copy's place along it. ``J`` is (N_PARAMS, pixels), one
+    parameter's derivatives contiguous, for the information's dot products.
     """
     u, v, A, b0, bx, by, R, s, e1, e2, l1, l2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], \
         p[11]
@@ -211,7 +211,6 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
     for n in range(xs.shape[0]):
         x, y = xs[n], ys[n]
         T = dT_du = dT_dv = dT_dR = dT_ds = dT_de1 = dT_de2 = dT_dl1 = dT_dl2 = 0.0
-        edge = False  # whether any copy's edge passes near this pixel
         for q in range(sweeps):
             f = (2.0 * q + 1.0) / sweeps - 1.0 if sweeps > 1 else 0.0
             dx, dy = x - u - f * l1, y - v - f * l2
@@ -225,36 +224,43 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
                 if a > 0.0:
                     T += 1.0
                 continue
-            edge = True
+            ea = math.exp(-a * a)
             b = (R + rho) * inv
-            ea, eb = math.exp(-a * a), math.exp(-b * b)
-            k = (eb - ea) * norm / rho
+            if b > FLAT_ERF:
+                # the rim's far side, as flat to the same accuracy: erf(b) = 1, exp(-b^2) = 0 (all but the
+                # smallest blobs' pixels)
+                T += 0.5 * (_erf(a, ea) + 1.0)
+                k = -ea * norm / rho
+                dT_dR += ea * norm
+                dT_ds -= (R - rho) * ea * norm / s
+            else:
+                eb = math.exp(-b * b)
+                T += 0.5 * (_erf(a, ea) + _erf(b, eb))
+                k = (eb - ea) * norm / rho
+                dT_dR += (ea + eb) * norm
+                dT_ds -= ((R - rho) * ea + (R + rho) * eb) * norm / s
             du = -k * ((1.0 + e1) * dx + e2 * dy)
             dv = -k * (e2 * dx + (1.0 - e1) * dy)
-            T += 0.5 * (_erf(a, ea) + _erf(b, eb))
             dT_du += du
             dT_dv += dv
             dT_dl1 += f * du
             dT_dl2 += f * dv
-            dT_dR += (ea + eb) * norm
-            dT_ds -= ((R - rho) * ea + (R + rho) * eb) * norm / s
             dT_de1 += 0.5 * k * (dx * dx - dy * dy)
             dT_de2 += k * dx * dy
         T *= weight
         Aw = A * weight
-        shaped[n] = edge
-        J[n, 0] = Aw * dT_du
-        J[n, 1] = Aw * dT_dv
-        J[n, 2] = T
-        J[n, 3] = 1.0
-        J[n, 4] = x - xc
-        J[n, 5] = y - yc
-        J[n, 6] = Aw * dT_dR
-        J[n, 7] = Aw * dT_ds
-        J[n, 8] = Aw * dT_de1
-        J[n, 9] = Aw * dT_de2
-        J[n, 10] = Aw * dT_dl1
-        J[n, 11] = Aw * dT_dl2
+        J[0, n] = Aw * dT_du
+        J[1, n] = Aw * dT_dv
+        J[2, n] = T
+        J[3, n] = 1.0
+        J[4, n] = x - xc
+        J[5, n] = y - yc
+        J[6, n] = Aw * dT_dR
+        J[7, n] = Aw * dT_ds
+        J[8, n] = Aw * dT_de1
+        J[9, n] = Aw * dT_de2
+        J[10, n] = Aw * dT_dl1
+        J[11, n] = Aw * dT_dl2
         light = A * T
         signal[n] = light
         model = b0 + bx * (x - xc) + by * (y - yc) + light
@@ -262,45 +268,42 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
         r[n] = values[n] - model
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                  var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray, J: np.ndarray,
-                 r: np.ndarray, w: np.ndarray, signal: np.ndarray, w_ref: np.ndarray) -> tuple[float, float]:
+                 r: np.ndarray, w: np.ndarray, signal: np.ndarray, w_ref: np.ndarray,
+                 weighted: np.ndarray) -> tuple[float, float]:
     """The Gauss–Newton information H = J^T W J (+ priors) and gradient g = J^T W r.
 
     Returns the cost (chi2 with the weights at p, plus the priors) and the same
     residuals' cost under the weights ``w_ref`` (another point's; ``w`` itself
-    gives the cost twice).
+    gives the cost twice). ``weighted`` is scratch of J's shape.
 
-    Accumulated by hand: a pixel away from every rim has only four non-zero
-    derivatives (amplitude and background plane), so its row adds 10 products,
-    not 78 — on a big blob most pixels are such.
+    Each entry of H is a dot product over the pixels of two contiguous rows,
+    which the compiler turns into vector instructions (fastmath lets it reorder
+    the sums): 3-4x faster than accumulating the 78 products pixel by pixel,
+    even with a pixel away from every rim (all of whose shape derivatives are
+    zero) skipped.
     """
     pixels = xs.shape[0]
-    shaped = np.empty(pixels, np.bool_)
-    _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal, shaped)
-    H[:, :] = 0.0
-    g[:] = 0.0
+    _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal)
     chi2 = chi2_ref = 0.0
     for n in range(pixels):
-        wn, rn = w[n], r[n]
-        chi2 += wn * rn * rn
-        chi2_ref += w_ref[n] * rn * rn
-        if shaped[n]:
-            for a in range(N_PARAMS):
-                wa = wn * J[n, a]
-                g[a] += wa * rn
-                for b in range(a, N_PARAMS):
-                    H[a, b] += wa * J[n, b]
-        else:
-            for a in range(2, 6):
-                wa = wn * J[n, a]
-                g[a] += wa * rn
-                for b in range(a, 6):
-                    H[a, b] += wa * J[n, b]
+        chi2 += w[n] * r[n] * r[n]
+        chi2_ref += w_ref[n] * r[n] * r[n]
     for a in range(N_PARAMS):
-        for b in range(a + 1, N_PARAMS):
-            H[b, a] = H[a, b]
+        total = 0.0
+        for n in range(pixels):
+            weighted[a, n] = w[n] * J[a, n]
+            total += weighted[a, n] * r[n]
+        g[a] = total
+    for a in range(N_PARAMS):
+        for b in range(a, N_PARAMS):
+            total = 0.0
+            for n in range(pixels):
+                total += weighted[a, n] * J[b, n]
+            H[a, b] = total
+            H[b, a] = total
     ds = (p[7] - s0) / S_PRIOR_SIGMA
     H[7, 7] += 1.0 / (S_PRIOR_SIGMA * S_PRIOR_SIGMA)
     g[7] -= ds / S_PRIOR_SIGMA
@@ -430,8 +433,9 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
     H_trial = np.empty((N_PARAMS, N_PARAMS))
     g_trial = np.empty(N_PARAMS)
     w_current = np.empty_like(w)
+    weighted = np.empty_like(J)
     lam = damping
-    cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w)
+    cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
     converged = 0.0
     current = True  # r, w, signal were evaluated at p
     for _ in range(MAX_ITERATIONS):
@@ -449,7 +453,7 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
             w_current[:] = w
         # one pass gives the trial's cost and, if it is taken, the next step's information
         trial_cost, trial_cost_now = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H_trial,
-                                                  g_trial, J, r, w, signal, w_current)
+                                                  g_trial, J, r, w, signal, w_current, weighted)
         if trial_cost_now <= cost:
             p[:] = trial
             H[:, :] = H_trial
@@ -464,7 +468,7 @@ def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: 
             current = False
             lam *= 10.0
     if not current:  # the last pass was a rejected trial's
-        _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w)
+        _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
     return cost, converged
 
 
@@ -543,7 +547,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         y1 = int(min(moments[k, 11] + margin, height - 1))
         xs, ys, values = _window_pixels(grey, owner, k, x0, y0, x1, y1, saturation)
         pixels = xs.shape[0]
-        J = np.empty((pixels, N_PARAMS))
+        J = np.empty((N_PARAMS, pixels))
         r, w, signal = np.empty(pixels), np.empty(pixels), np.empty(pixels)
         xc, yc = moments[k, 3], moments[k, 4]
         mu20, mu02, mu11 = moments[k, 5], moments[k, 6], moments[k, 7]
@@ -565,7 +569,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
             half = math.sqrt(swept[10] ** 2 + swept[11] ** 2)
             sweep_count = min(1 + 2 * int(math.ceil(half / (SWEEP_SPACING_SIGMAS * s0))), MAX_SWEEPS)
             H_swept, g_swept = np.empty((N_PARAMS, N_PARAMS)), np.empty(N_PARAMS)
-            J_swept = np.empty((pixels, N_PARAMS))
+            J_swept = np.empty((N_PARAMS, pixels))
             r_swept, w_swept, signal_swept = np.empty(pixels), np.empty(pixels), np.empty(pixels)
             swept_cost, swept_converged = _levenberg_marquardt(swept, xs, ys, values, xc, yc, var_bg, kappa, s0,
                                                                sweep_count, H_swept, g_swept, J_swept, r_swept,
@@ -592,8 +596,8 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         # The same covariance from the residuals themselves (the sandwich H^-1 J^T W diag(r^2) W J H^-1):
         # where the noise model falls short (shot noise not yet learned, a saturated edge) it is the larger,
         # and then it is the one reported; where the model holds the two agree, up to the sandwich's own noise.
-        scaled = J * (w * r)[:, None]
-        sandwich = covariance @ (scaled.T @ scaled) @ covariance
+        scaled = J * (w * r)[None, :]
+        sandwich = covariance @ (scaled @ scaled.T) @ covariance
         if sandwich[0, 0] + sandwich[1, 1] > covariance[0, 0] + covariance[1, 1]:
             covariance = sandwich
         stats[n, 0] = covariance[0, 0]
