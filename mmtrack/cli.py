@@ -249,13 +249,21 @@ def cmd_track(args: argparse.Namespace) -> int:
 
     if args.out is None and not args.publish and args.view is None:
         raise MmtrackError("give --out FILE (or --out - for standard output), --publish, --view, or several")
-    config, rig, bodies, source = _load_tracking_inputs(
-        args, with_bodies=True,
+    def with_estimate(config):
+        if args.estimate is None:
+            return config
+        return dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, estimate=args.estimate))
+
+    warmed: list[Tracker] = []
+
+    def warm_up(config, rig, bodies) -> None:
         # live cameras would drop their first frames while the compiled kernels load on their first calls
-        before_cameras=lambda config, rig, bodies: Tracker(rig, bodies, config).warm_up())
-    if args.estimate is not None:
-        config = dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, estimate=args.estimate))
-    tracker = Tracker(rig, bodies, config)
+        warmed.append(Tracker(rig, bodies, with_estimate(config)))
+        warmed[0].warm_up()
+
+    config, rig, bodies, source = _load_tracking_inputs(args, with_bodies=True, before_cameras=warm_up)
+    config = with_estimate(config)
+    tracker = warmed[0] if warmed else Tracker(rig, bodies, config)
     frames = tracked = 0
     progress = _Progress(source.count)
     start = time.perf_counter()

@@ -266,6 +266,22 @@ def detect(image: np.ndarray, config: DetectorConfig | None = None) -> Blobs:
     return BlobDetector(config).detect(image)
 
 
+def warm_up(config: DetectorConfig | None = None) -> int:
+    """Detect a synthetic frame with throwaway detectors, so that every compiled kernel of this process is loaded
+    before the first real frame (numba loads each from its cache on its first call: a second or more on a
+    small computer). Returns the blobs found: two, a round disc and one swept by motion (both fits run).
+    """
+    rows, columns = np.mgrid[0:64, 0:96]
+    image = np.full((64, 96), 12.0)
+    for u, v, sweep in ((24.0, 32.0, 0.0), (68.0, 32.0, 6.0)):
+        # a disc of radius 4 with soft edges, swept along the rows: the distance to its segment
+        along = np.clip(columns - u, -sweep, sweep)
+        distance = np.hypot(columns - u - along, rows - v)
+        image += 200.0 / (1.0 + np.exp((distance - 4.0) / 0.5))
+    grey = np.clip(image, 0, 255).astype(np.uint8)
+    return len(BlobDetector(config).detect(grey))
+
+
 def _to_blobs(rows: list, config: DetectorConfig, background: float, noise: float) -> Blobs:
     if not rows:
         return Blobs.empty(background, noise)

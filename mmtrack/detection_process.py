@@ -18,6 +18,7 @@ import pickle
 import subprocess
 import sys
 import threading
+import weakref
 from collections import deque
 from collections.abc import Iterable, Iterator
 from multiprocessing import shared_memory
@@ -25,7 +26,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from mmtrack.config import DetectorConfig
-from mmtrack.detect import BlobDetector, Blobs
+from mmtrack.detect import BlobDetector, Blobs, warm_up
 from mmtrack.io.sources import StereoFrame
 
 #: a request whose slot is this carries its images in the message
@@ -33,15 +34,28 @@ _INLINE = -1
 
 
 def serve(requests, results) -> None:
-    """The worker's loop: its settings first, then each requested pair, in order, until None.
+    """The worker's loop: its settings first, then the frames' layout, then each requested pair, in order,
+    until None.
 
     Messages are pickles on the worker's stdin and stdout (a separate program,
     started with ``python -c``: nothing of the caller's ``__main__`` is re-run).
+    Between the settings and the layout it loads its compiled kernels
+    (:func:`mmtrack.detect.warm_up`), so that a worker launched before the
+    cameras open (:meth:`DetectionProcess.launch`) keeps up from their first frame.
     """
     import cv2
 
     cv2.setNumThreads(1)  # one core is this process's share; OpenCV's own pool would compete with tracking
-    config, memory_name, slots, shape, dtype = pickle.load(requests)
+    try:
+        config = pickle.load(requests)
+        pickle.dump(("ready", warm_up(config)), results, protocol=pickle.HIGHEST_PROTOCOL)
+        results.flush()
+        layout = pickle.load(requests)
+    except EOFError:  # the caller is gone
+        return
+    if layout is None:  # launched, closed before any frame
+        return
+    memory_name, slots, shape, dtype = layout
     memory = shared_memory.SharedMemory(name=memory_name)
     # The caller owns the segment. Python < 3.13 registers every attachment with a resource tracker that
     # would unlink it when this process ends (and warn of a leak): only the creator's tracker should.
@@ -80,8 +94,9 @@ class DetectionProcess:
     """A worker process that detects stereo frames ``depth`` frames ahead of the caller.
 
     Use as a context manager; :meth:`detected` yields each frame with its blobs,
-    in order. The worker starts on the first frame (its shape sizes the slots)
-    and stops when the context ends, whatever happened.
+    in order. The worker starts on the first frame, or before it with
+    :meth:`launch`; the first frame's shape sizes the slots. It stops when
+    the context ends, whatever happened.
     """
 
     def __init__(self, config: DetectorConfig, depth: int = 2) -> None:
@@ -91,6 +106,8 @@ class DetectionProcess:
         self._process: subprocess.Popen | None = None
         self._memory: shared_memory.SharedMemory | None = None
         self._ring: np.ndarray | None = None
+        self._abandoned: weakref.finalize | None = None
+        self._warm_up_blobs: int | None = None  # reported by the worker once its kernels are loaded
 
     def __enter__(self) -> DetectionProcess:
         return self
@@ -98,13 +115,34 @@ class DetectionProcess:
     def __exit__(self, *_exc) -> None:
         self.close()
 
+    def launch(self) -> None:
+        """Start the worker now, ahead of the first frame: it starts its interpreter and loads its kernels
+        while the caller opens its cameras (a second or more; otherwise the first frames wait for it)."""
+        if self._process is None:
+            self._process = subprocess.Popen(
+                [sys.executable, "-c", "from mmtrack.detection_process import main; main()"],
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+            # a worker launched and then dropped without close() (a tracker warmed up, never run) ends with it
+            self._abandoned = weakref.finalize(self, _abandon, self._process)
+            self._put(self.config)
+
+    def wait_ready(self) -> int:
+        """Launch the worker if need be and wait until its kernels are loaded; returns the blobs its warm-up
+        frame gave (two)."""
+        self.launch()
+        if self._warm_up_blobs is None:
+            message = self._read()
+            if not (isinstance(message, tuple) and len(message) == 2 and message[0] == "ready"):
+                raise RuntimeError(f"the detection process answered {message!r} where it should report ready")
+            self._warm_up_blobs = int(message[1])
+        return self._warm_up_blobs
+
     def _start(self, frame: StereoFrame) -> None:
+        self.launch()
         shape, dtype = frame.left.shape, frame.left.dtype
         self._memory = shared_memory.SharedMemory(create=True, size=self.slots * 2 * frame.left.nbytes)
         self._ring = np.ndarray((self.slots, 2, *shape), dtype=dtype, buffer=self._memory.buf)
-        self._process = subprocess.Popen([sys.executable, "-c", "from mmtrack.detection_process import main; main()"],
-                                         stdin=subprocess.PIPE, stdout=subprocess.PIPE)
-        self._put((self.config, self._memory.name, self.slots, shape, dtype.str))
+        self._put((self._memory.name, self.slots, shape, dtype.str))
 
     def _put(self, message) -> None:
         assert self._process is not None and self._process.stdin is not None
@@ -123,12 +161,16 @@ class DetectionProcess:
         self._put((slot, None))
         return slot
 
-    def _receive(self) -> tuple[Blobs, Blobs]:
+    def _read(self):
         assert self._process is not None and self._process.stdout is not None
         try:
-            left, right, error = pickle.load(self._process.stdout)
+            return pickle.load(self._process.stdout)
         except EOFError:
             raise RuntimeError(f"the detection process stopped (exit status {self._process.poll()})") from None
+
+    def _receive(self) -> tuple[Blobs, Blobs]:
+        self.wait_ready()
+        left, right, error = self._read()
         if error is not None:
             raise RuntimeError(f"detection failed in the worker process: {error}")
         return left, right
@@ -138,7 +180,7 @@ class DetectionProcess:
         pending: deque[StereoFrame] = deque()
         slot = 0
         for frame in frames:
-            if self._process is None:
+            if self._ring is None:
                 self._start(frame)
             self._send(slot, frame)
             slot = (slot + 1) % self.slots
@@ -151,6 +193,9 @@ class DetectionProcess:
     def close(self) -> None:
         if self._process is not None:
             process, self._process = self._process, None
+            self._warm_up_blobs = None
+            if self._abandoned is not None:
+                self._abandoned.detach()
             try:
                 assert process.stdin is not None  # started with stdin=PIPE
                 pickle.dump(None, process.stdin)
@@ -165,6 +210,16 @@ class DetectionProcess:
             self._memory.close()
             self._memory.unlink()
             self._memory = None
+
+
+def _abandon(process: subprocess.Popen) -> None:
+    """End a worker no one closed: at the end of its requests it stops by itself."""
+    try:
+        assert process.stdin is not None  # started with stdin=PIPE
+        process.stdin.close()
+    except OSError:
+        process.kill()
+    threading.Thread(target=_reap, args=(process,), daemon=True).start()
 
 
 def _reap(process: subprocess.Popen) -> None:

@@ -52,6 +52,7 @@ class Tracker:
         self.last_measurement: FrameMeasurement | None = None
         #: lag-delayed smoothed estimates that became final during the last call
         self.smoothed: list[PoseEstimate] = []
+        self._launched: DetectionProcess | None = None  # the pipelined mode's worker, started by warm_up
 
     @classmethod
     def from_files(cls, rig: str | Path, bodies: str | Path, config: str | Path | None = None) -> Tracker:
@@ -116,11 +117,19 @@ class Tracker:
         computer), and a live camera drops its frames meanwhile: calling this before the cameras start keeps
         them. A twin tracker does the work, so this one's state (tracks, noise estimates, the matcher's
         learned row offset) is untouched.
+
+        With ``tracking.pipelined``, the detection worker is started first and loads its own kernels
+        meanwhile; :meth:`track` then uses it (and closes it, whichever mode it runs in).
         """
+        if self.config.tracking.pipelined and self._launched is None:
+            self._launched = DetectionProcess(self.config.detection, self.PIPELINE_DEPTH)
+            self._launched.launch()
         twin = Tracker(self.rig, self.bodies, self.config)
         valid = 0
         for k, (left, right) in enumerate(_warm_up_frames(self.rig, self.bodies, self.WARM_UP_FRAMES)):
             valid += sum(e.valid for e in twin.process(left, right, k / 30.0))
+        if self._launched is not None:
+            self._launched.wait_ready()  # a new interpreter and its imports: it may take longer than this did
         return valid
 
     def _checked(self, frames: Iterable[StereoFrame]) -> Iterator[StereoFrame]:
@@ -139,7 +148,8 @@ class Tracker:
         are those this process would have found (``mmtrack/detection_process.py``).
         Frames are read here, in the caller's thread.
         """
-        with DetectionProcess(self.config.detection, self.PIPELINE_DEPTH) as worker:
+        launched, self._launched = self._launched, None
+        with launched or DetectionProcess(self.config.detection, self.PIPELINE_DEPTH) as worker:
             yield from worker.detected(frames)
 
     def keep_smoothed(self) -> None:
@@ -169,6 +179,9 @@ class Tracker:
         if estimate == "smoothed":
             self.keep_smoothed()
         pipelined = self.config.tracking.pipelined if pipelined is None else pipelined
+        if not pipelined and self._launched is not None:  # warmed up for the pipelined mode, asked for the other
+            self._launched.close()
+            self._launched = None
         index = -1
         for frame, (blobs_left, blobs_right) in (self._detected_ahead(self._checked(frames)) if pipelined else
                                                  ((f, self.pipeline.detect(f.left, f.right))

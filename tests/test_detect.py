@@ -196,3 +196,12 @@ def test_a_cluttered_frame_is_measured_by_centroids_keeping_the_brightest() -> N
     everything = BlobDetector(DetectorConfig(max_blobs=100000, cluttered_blobs=100000, method="centroid")).detect(image)
     assert blobs.score.min() >= np.sort(everything.score)[-config.max_blobs]  # the brightest were kept
     assert BlobDetector(config).detect(image[:40, :40]).cluttered == 0
+
+
+@pytest.mark.parametrize("method", ["fit", "centroid", "paper"])
+def test_the_warm_up_frame_has_its_two_blobs(method: str) -> None:
+    """The synthetic frame a detection worker loads its kernels on holds a round disc and a swept one: both
+    found, whatever the method (the fit's swept model is among the kernels loaded only if the second is)."""
+    from mmtrack.detect import warm_up
+
+    assert warm_up(DetectorConfig(method=method)) == 2

@@ -227,14 +227,41 @@ def test_pipelined_tracking_gives_the_same_estimates_bit_for_bit() -> None:
     scenario = get_scenario("two-bodies")
     frames = [StereoFrame(f.index, f.t, f.left, f.right) for f in render_frames(scenario, RIG, seed=2, frames=40)]
 
-    def outputs(pipelined: bool) -> list:
-        tracker = Tracker(RIG, scenario.bodies, TrackerConfig())
+    def outputs(pipelined: bool, warmed: bool = False) -> list:
+        config = TrackerConfig()
+        config = replace(config, tracking=replace(config.tracking, pipelined=pipelined))
+        tracker = Tracker(RIG, scenario.bodies, config)
+        if warmed:  # as a live run is: the worker launched and warmed up before the first frame
+            tracker.warm_up()
+            assert tracker._launched is not None
         return [(index, [(e.body, e.t, e.valid, e.position.tobytes(), e.quaternion.tobytes(), e.covariance.tobytes())
-                         for e in estimates]) for index, estimates in tracker.track(frames, pipelined=pipelined)]
+                         for e in estimates]) for index, estimates in tracker.track(frames)]
 
     serial = outputs(False)
     assert sum(len(estimates) for _, estimates in serial) >= 70  # both bodies tracked through most frames
     assert outputs(True) == serial
+    assert outputs(True, warmed=True) == serial
+
+
+def test_a_launched_detection_worker_ends_however_it_is_left() -> None:
+    """A worker launched ahead of frames that never came: closed, or dropped without a close (a tracker warmed
+    up for a live run whose cameras failed to open), its process exits rather than lingering."""
+    import gc
+
+    from mmtrack.detection_process import DetectionProcess
+
+    closed = DetectionProcess(TrackerConfig().detection)
+    closed.launch()
+    process = closed._process
+    assert closed.wait_ready() == 2  # its warm-up frame's blobs, found in the worker
+    closed.close()
+    assert process.wait(timeout=60) == 0
+    dropped = DetectionProcess(TrackerConfig().detection)
+    dropped.launch()
+    process = dropped._process
+    del dropped
+    gc.collect()
+    assert process.wait(timeout=60) == 0
 
 
 def test_smoothed_estimates_only_when_asked_for() -> None:
