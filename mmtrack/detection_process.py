@@ -18,6 +18,7 @@ import pickle
 import subprocess
 import sys
 import threading
+import time
 import weakref
 from collections import deque
 from collections.abc import Iterable, Iterator
@@ -176,17 +177,36 @@ class DetectionProcess:
         return left, right
 
     def detected(self, frames: Iterable[StereoFrame]) -> Iterator[tuple[StereoFrame, tuple[Blobs, Blobs]]]:
-        """Each frame with its (left, right) blobs, in order."""
+        """Each frame with its (left, right) blobs, in order.
+
+        Up to ``depth`` frames are detected ahead while the caller works, as
+        long as the source keeps up. A source that made us wait longer for a
+        frame than the caller took over the last one (live cameras at their frame rate) gains nothing from
+        looking ahead: each frame is then handed on as soon as it is detected,
+        instead of ``depth`` frame periods later. Which of the two happens
+        changes when a frame is yielded, never what is yielded.
+        """
         pending: deque[StereoFrame] = deque()
         slot = 0
-        for frame in frames:
+        iterator = iter(frames)
+        caller = 0.0  # seconds the caller took over the last frame yielded
+        while True:
+            asked = time.perf_counter()
+            frame = next(iterator, None)
+            if frame is None:
+                break
+            waited = time.perf_counter() - asked
             if self._ring is None:
                 self._start(frame)
             self._send(slot, frame)
             slot = (slot + 1) % self.slots
             pending.append(frame)
-            if len(pending) > self.depth:
-                yield pending.popleft(), self._receive()
+            starved = waited > caller
+            while pending and (starved or len(pending) > self.depth):
+                blobs = self._receive()
+                handed = time.perf_counter()
+                yield pending.popleft(), blobs
+                caller = time.perf_counter() - handed
         while pending:
             yield pending.popleft(), self._receive()
 

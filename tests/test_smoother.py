@@ -243,6 +243,31 @@ def test_pipelined_tracking_gives_the_same_estimates_bit_for_bit() -> None:
     assert outputs(True, warmed=True) == serial
 
 
+def test_pipelined_tracking_of_a_slow_source_hands_each_frame_on_before_the_next_is_read() -> None:
+    """Looking ahead only pays while the source keeps up: frames that arrive slower than they are tracked (a
+    camera at its frame rate) are yielded as soon as they are detected, not two frame periods later."""
+    import time
+
+    from mmtrack.io.sources import StereoFrame
+
+    scenario = get_scenario("occlusion")
+    frames = [StereoFrame(f.index, f.t, f.left, f.right) for f in render_frames(scenario, RIG, seed=4, frames=6)]
+    config = TrackerConfig()
+    tracker = Tracker(RIG, scenario.bodies, replace(config, tracking=replace(config.tracking, pipelined=True)))
+    tracker.warm_up()
+    events = []
+
+    def camera():
+        for frame in frames:
+            time.sleep(0.5)  # ~100x what tracking a frame takes once warmed up
+            events.append(("read", frame.index))
+            yield frame
+
+    for index, _ in tracker.track(camera()):
+        events.append(("out", index))
+    assert events == [(kind, i) for i in range(len(frames)) for kind in ("read", "out")], events
+
+
 def test_a_launched_detection_worker_ends_however_it_is_left() -> None:
     """A worker launched ahead of frames that never came: closed, or dropped without a close (a tracker warmed
     up for a live run whose cameras failed to open), its process exits rather than lingering."""
