@@ -291,14 +291,18 @@ def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarr
     for n in range(pixels):
         chi2 += w[n] * r[n] * r[n]
         chi2_ref += w_ref[n] * r[n] * r[n]
-    for a in range(N_PARAMS):
+    # an unswept disc's sweep derivatives are zero: its last two rows and columns hold the priors alone
+    moving = N_PARAMS if sweeps > 1 else 10
+    H[:, :] = 0.0
+    g[:] = 0.0
+    for a in range(moving):
         total = 0.0
         for n in range(pixels):
             weighted[a, n] = w[n] * J[a, n]
             total += weighted[a, n] * r[n]
         g[a] = total
-    for a in range(N_PARAMS):
-        for b in range(a, N_PARAMS):
+    for a in range(moving):
+        for b in range(a, moving):
             total = 0.0
             for n in range(pixels):
                 total += weighted[a, n] * J[b, n]
