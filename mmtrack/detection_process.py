@@ -180,28 +180,30 @@ class DetectionProcess:
         """Each frame with its (left, right) blobs, in order.
 
         Up to ``depth`` frames are detected ahead while the caller works, as
-        long as the source keeps up. A source that made us wait longer for a
-        frame than the caller took over the last one (live cameras at their frame rate) gains nothing from
-        looking ahead: each frame is then handed on as soon as it is detected,
-        instead of ``depth`` frame periods later. Which of the two happens
-        changes when a frame is yielded, never what is yielded.
+        long as the source keeps up. A source that left this thread idle
+        longer, waiting for a frame, than the caller took over the last one (live cameras at their
+        frame rate) gains nothing from looking ahead: each frame is then
+        handed on as soon as it is detected, instead of ``depth`` frame
+        periods later. Reading a recording is work, not idleness (this
+        thread's CPU time counts it), and keeps the look-ahead. Which of the
+        two happens changes when a frame is yielded, never what is yielded.
         """
         pending: deque[StereoFrame] = deque()
         slot = 0
         iterator = iter(frames)
         caller = 0.0  # seconds the caller took over the last frame yielded
         while True:
-            asked = time.perf_counter()
+            asked, asked_cpu = time.perf_counter(), time.thread_time()
             frame = next(iterator, None)
             if frame is None:
                 break
-            waited = time.perf_counter() - asked
+            idle = (time.perf_counter() - asked) - (time.thread_time() - asked_cpu)
             if self._ring is None:
                 self._start(frame)
             self._send(slot, frame)
             slot = (slot + 1) % self.slots
             pending.append(frame)
-            starved = waited > caller
+            starved = idle > caller
             while pending and (starved or len(pending) > self.depth):
                 blobs = self._receive()
                 handed = time.perf_counter()

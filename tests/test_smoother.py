@@ -268,6 +268,35 @@ def test_pipelined_tracking_of_a_slow_source_hands_each_frame_on_before_the_next
     assert events == [(kind, i) for i in range(len(frames)) for kind in ("read", "out")], events
 
 
+def test_pipelined_tracking_looks_ahead_while_reading_the_source_is_work() -> None:
+    """A recording decoded in the caller's thread is work, not a camera's idle wait: detection keeps running
+    ahead of it (the look-ahead that overlaps decoding with detection)."""
+    import time
+
+    from mmtrack.io.sources import StereoFrame
+
+    scenario = get_scenario("occlusion")
+    frames = [StereoFrame(f.index, f.t, f.left, f.right) for f in render_frames(scenario, RIG, seed=4, frames=6)]
+    config = TrackerConfig()
+    tracker = Tracker(RIG, scenario.bodies, replace(config, tracking=replace(config.tracking, pipelined=True)))
+    tracker.warm_up()
+    events = []
+
+    def decoder():
+        for frame in frames:
+            busy = time.thread_time() + 0.3  # 0.3 s of this thread's CPU, as decoding is: longer than the caller
+            while time.thread_time() < busy:
+                pass
+            events.append(("read", frame.index))
+            yield frame
+
+    for index, _ in tracker.track(decoder()):
+        events.append(("out", index))
+        time.sleep(0.1)  # the caller's work, far longer than the idle share of a busy read (preemption)
+    assert [i for kind, i in events if kind == "out"] == list(range(len(frames)))
+    assert events.index(("read", 3)) < events.index(("out", 1)), events  # looked two frames ahead
+
+
 def test_a_launched_detection_worker_ends_however_it_is_left() -> None:
     """A worker launched ahead of frames that never came: closed, or dropped without a close (a tracker warmed
     up for a live run whose cameras failed to open), its process exits rather than lingering."""
