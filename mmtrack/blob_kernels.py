@@ -229,16 +229,14 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
             if b > FLAT_ERF:
                 # the rim's far side, as flat to the same accuracy: erf(b) = 1, exp(-b^2) = 0 (all but the
                 # smallest blobs' pixels)
-                T += 0.5 * (_erf(a, ea) + 1.0)
-                k = -ea * norm / rho
-                dT_dR += ea * norm
-                dT_ds -= (R - rho) * ea * norm / s
+                eb, erf_b = 0.0, 1.0
             else:
                 eb = math.exp(-b * b)
-                T += 0.5 * (_erf(a, ea) + _erf(b, eb))
-                k = (eb - ea) * norm / rho
-                dT_dR += (ea + eb) * norm
-                dT_ds -= ((R - rho) * ea + (R + rho) * eb) * norm / s
+                erf_b = _erf(b, eb)
+            T += 0.5 * (_erf(a, ea) + erf_b)
+            k = (eb - ea) * norm / rho
+            dT_dR += (ea + eb) * norm
+            dT_ds -= ((R - rho) * ea + (R + rho) * eb) * norm / s
             du = -k * ((1.0 + e1) * dx + e2 * dy)
             dv = -k * (e2 * dx + (1.0 - e1) * dy)
             dT_du += du

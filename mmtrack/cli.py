@@ -254,16 +254,18 @@ def cmd_track(args: argparse.Namespace) -> int:
             return config
         return dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, estimate=args.estimate))
 
-    warmed: list[Tracker] = []
+    tracker: Tracker | None = None
 
     def warm_up(config, rig, bodies) -> None:
         # live cameras would drop their first frames while the compiled kernels load on their first calls
-        warmed.append(Tracker(rig, bodies, with_estimate(config)))
-        warmed[0].warm_up()
+        nonlocal tracker
+        tracker = Tracker(rig, bodies, with_estimate(config))
+        tracker.warm_up()
 
     config, rig, bodies, source = _load_tracking_inputs(args, with_bodies=True, before_cameras=warm_up)
     config = with_estimate(config)
-    tracker = warmed[0] if warmed else Tracker(rig, bodies, config)
+    if tracker is None:  # a recording: nothing to warm up before
+        tracker = Tracker(rig, bodies, config)
     frames = tracked = 0
     progress = _Progress(source.count)
     start = time.perf_counter()

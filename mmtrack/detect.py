@@ -266,6 +266,12 @@ def detect(image: np.ndarray, config: DetectorConfig | None = None) -> Blobs:
     return BlobDetector(config).detect(image)
 
 
+def synthetic_marker_light(distance: np.ndarray, radius: float) -> np.ndarray:
+    """Grey levels of a retroreflector as a minimal exposure sees it, at ``distance`` pixels from its centre: a
+    disc of ``radius`` 200 levels bright with a soft edge (half a pixel), which the blob model fits exactly."""
+    return 200.0 / (1.0 + np.exp((distance - radius) / 0.5))
+
+
 def warm_up(config: DetectorConfig | None = None) -> int:
     """Detect a synthetic frame with throwaway detectors, so that every compiled kernel of this process is loaded
     before the first real frame (numba loads each from its cache on its first call: a second or more on a
@@ -277,7 +283,7 @@ def warm_up(config: DetectorConfig | None = None) -> int:
         # a disc of radius 4 with soft edges, swept along the rows: the distance to its segment
         along = np.clip(columns - u, -sweep, sweep)
         distance = np.hypot(columns - u - along, rows - v)
-        image += 200.0 / (1.0 + np.exp((distance - 4.0) / 0.5))
+        image += synthetic_marker_light(distance, 4.0)
     grey = np.clip(image, 0, 255).astype(np.uint8)
     return len(BlobDetector(config).detect(grey))
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from mmtrack.bodies import BodyModel, load_bodies
 from mmtrack.config import TrackerConfig, load_config
-from mmtrack.detect import Blobs
+from mmtrack.detect import Blobs, synthetic_marker_light
 from mmtrack.detection_process import DetectionProcess
 from mmtrack.errors import FrameError, MmtrackError
 from mmtrack.estimate import PoseEstimate, estimate_from_pose
@@ -236,5 +236,5 @@ def _warm_up_frames(rig: StereoRig, bodies: Sequence[BodyModel], count: int) -> 
                     box = (slice(max(int(v - radius - 4), 0), int(v + radius + 5)),
                            slice(max(int(u - radius - 4), 0), int(u + radius + 5)))
                     distance = np.hypot(columns[box] - u, rows[box] - v)
-                    image[box] += 200.0 / (1.0 + np.exp((distance - radius) / 0.5))
+                    image[box] += synthetic_marker_light(distance, radius)
         yield np.clip(images[0], 0, 255).astype(np.uint8), np.clip(images[1], 0, 255).astype(np.uint8)

@@ -243,11 +243,9 @@ def test_pipelined_tracking_gives_the_same_estimates_bit_for_bit() -> None:
     assert outputs(True, warmed=True) == serial
 
 
-def test_pipelined_tracking_of_a_slow_source_hands_each_frame_on_before_the_next_is_read() -> None:
-    """Looking ahead only pays while the source keeps up: frames that arrive slower than they are tracked (a
-    camera at its frame rate) are yielded as soon as they are detected, not two frame periods later."""
-    import time
-
+def _pipelined_events(read_frame, after_each=lambda: None) -> list[tuple[str, int]]:
+    """Track six frames pipelined, warmed up first, from a source that calls ``read_frame()`` before handing on
+    each frame and a caller that calls ``after_each()`` after each result: the order of the reads and results."""
     from mmtrack.io.sources import StereoFrame
 
     scenario = get_scenario("occlusion")
@@ -257,15 +255,25 @@ def test_pipelined_tracking_of_a_slow_source_hands_each_frame_on_before_the_next
     tracker.warm_up()
     events = []
 
-    def camera():
+    def source():
         for frame in frames:
-            time.sleep(0.5)  # ~100x what tracking a frame takes once warmed up
+            read_frame()
             events.append(("read", frame.index))
             yield frame
 
-    for index, _ in tracker.track(camera()):
+    for index, _ in tracker.track(source()):
         events.append(("out", index))
-    assert events == [(kind, i) for i in range(len(frames)) for kind in ("read", "out")], events
+        after_each()
+    return events
+
+
+def test_pipelined_tracking_of_a_slow_source_hands_each_frame_on_before_the_next_is_read() -> None:
+    """Looking ahead only pays while the source keeps up: frames that arrive slower than they are tracked (a
+    camera at its frame rate) are yielded as soon as they are detected, not two frame periods later."""
+    import time
+
+    events = _pipelined_events(lambda: time.sleep(0.5))  # ~100x what tracking a frame takes once warmed up
+    assert events == [(kind, i) for i in range(6) for kind in ("read", "out")], events
 
 
 def test_pipelined_tracking_looks_ahead_while_reading_the_source_is_work() -> None:
@@ -273,27 +281,14 @@ def test_pipelined_tracking_looks_ahead_while_reading_the_source_is_work() -> No
     ahead of it (the look-ahead that overlaps decoding with detection)."""
     import time
 
-    from mmtrack.io.sources import StereoFrame
+    def decode() -> None:
+        busy = time.thread_time() + 0.3  # 0.3 s of this thread's CPU, as decoding is: longer than the caller
+        while time.thread_time() < busy:
+            pass
 
-    scenario = get_scenario("occlusion")
-    frames = [StereoFrame(f.index, f.t, f.left, f.right) for f in render_frames(scenario, RIG, seed=4, frames=6)]
-    config = TrackerConfig()
-    tracker = Tracker(RIG, scenario.bodies, replace(config, tracking=replace(config.tracking, pipelined=True)))
-    tracker.warm_up()
-    events = []
-
-    def decoder():
-        for frame in frames:
-            busy = time.thread_time() + 0.3  # 0.3 s of this thread's CPU, as decoding is: longer than the caller
-            while time.thread_time() < busy:
-                pass
-            events.append(("read", frame.index))
-            yield frame
-
-    for index, _ in tracker.track(decoder()):
-        events.append(("out", index))
-        time.sleep(0.1)  # the caller's work, far longer than the idle share of a busy read (preemption)
-    assert [i for kind, i in events if kind == "out"] == list(range(len(frames)))
+    # the caller's work (0.1 s) is far longer than the idle share of a busy read (preemption)
+    events = _pipelined_events(decode, lambda: time.sleep(0.1))
+    assert [i for kind, i in events if kind == "out"] == list(range(6))
     assert events.index(("read", 3)) < events.index(("out", 1)), events  # looked two frames ahead
 
 
