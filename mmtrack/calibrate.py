@@ -117,7 +117,7 @@ class BoardFinder:
         corners, ids, _, _ = self._detector.detectBoard(grey)
         if ids is None or len(ids) < MIN_CHARUCO_CORNERS:
             return None
-        ids = ids.ravel()
+        ids = np.asarray(ids, dtype=np.int64).ravel()
         # CharucoDetector already refines corners from the surrounding markers;
         # a cornerSubPix pass on the saddle points sharpens them further.
         corners = cv2.cornerSubPix(grey, corners.astype(np.float32), (5, 5), (-1, -1), _SUBPIX_CRITERIA)

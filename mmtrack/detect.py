@@ -196,8 +196,8 @@ class BlobDetector:
     def __init__(self, config: DetectorConfig | None = None) -> None:
         self.config = config or DetectorConfig()
         # sized by the first frame: a threshold buffer and the fit's pixel-owner map (-1 everywhere between calls)
-        self._binary = np.empty((0, 0), np.uint8)
-        self._owner = np.empty((0, 0), np.int64)
+        self._binary: np.ndarray = np.empty((0, 0), np.uint8)
+        self._owner: np.ndarray = np.empty((0, 0), np.int64)
         self._shot_sums = np.zeros(2)
         self.kappa = 0.0
 
