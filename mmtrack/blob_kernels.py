@@ -182,6 +182,38 @@ def component_moments(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, 
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def choose_components(moments: np.ndarray, min_area: float, max_area: float, min_peak: float,
+                      max_elongation: float, max_blobs: int, cluttered_blobs: int) -> tuple[np.ndarray, int]:
+    """The components of :func:`component_moments` that may be markers, brightest first, at most ``max_blobs``;
+    and their number when it exceeds ``cluttered_blobs`` (else 0).
+
+    A marker's image has an area in range, a peak above ``min_peak``, light above the background and an
+    elongation ``sqrt(major / minor)`` of its second moments within ``max_elongation`` (a blob of one or two
+    pixels has no minor axis to speak of). Compiled: as a dozen numpy operations on a few components, it
+    cost a tenth of a detection.
+    """
+    count = moments.shape[0]
+    keep = np.empty(count, np.int64)
+    n = 0
+    for k in range(count):
+        area, flux, peak = moments[k, 0], moments[k, 1], moments[k, 2]
+        mu20, mu02, mu11 = moments[k, 5], moments[k, 6], moments[k, 7]
+        spread = math.sqrt(((mu20 - mu02) / 2) ** 2 + mu11 ** 2)
+        major, minor = (mu20 + mu02) / 2 + spread, (mu20 + mu02) / 2 - spread
+        elongation = math.sqrt(max(major, 0.0) / max(minor, 1e-12))
+        if (min_area <= area <= max_area and peak >= min_peak and flux > 0 and (minor > 0 or area <= 2)
+                and elongation <= max_elongation):
+            keep[n] = k
+            n += 1
+    chosen = keep[:n]
+    flux = np.empty(n)
+    for i in range(n):
+        flux[i] = -moments[chosen[i], 1]
+    order = np.argsort(flux, kind="mergesort")  # stable: equal fluxes keep raster order
+    return chosen[order[:max_blobs]], n if n > cluttered_blobs else 0
+
+
 @numba.njit(cache=True, fastmath=True, nogil=True)
 def _erf(x: float, exp_minus_x2: float) -> float:
     """erf from the exp(-x^2) the template computes anyway (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7)."""

@@ -221,16 +221,10 @@ class BlobDetector:
         labels, count = blob_kernels.label_foreground(points)
         moments = blob_kernels.component_moments(grey, points, labels, count, background)
         area, flux, peak = moments[:, 0], moments[:, 1], moments[:, 2]
-        mu20, mu02, mu11 = moments[:, 5], moments[:, 6], moments[:, 7]
-        spread = np.sqrt(((mu20 - mu02) / 2) ** 2 + mu11**2)
-        major, minor = (mu20 + mu02) / 2 + spread, (mu20 + mu02) / 2 - spread
-        elongation = np.sqrt(np.maximum(major, 0.0) / np.maximum(minor, 1e-12))
-        keep = (area >= config.min_area) & (area <= config.max_area) & (peak >= config.min_peak) & (flux > 0)
-        keep &= (minor > 0) | (area <= 2)  # a blob of one or two pixels has no second moment to speak of
-        keep &= elongation <= config.max_elongation
-        chosen = np.flatnonzero(keep)
-        cluttered = len(chosen) if len(chosen) > config.cluttered_blobs else 0
-        chosen = chosen[np.argsort(-flux[chosen], kind="stable")][: config.max_blobs]
+        mu20, mu02 = moments[:, 5], moments[:, 6]
+        chosen, cluttered = blob_kernels.choose_components(
+            moments, float(config.min_area), float(config.max_area), float(config.min_peak),
+            float(config.max_elongation), int(config.max_blobs), int(config.cluttered_blobs))
         if len(chosen) == 0:
             return Blobs.empty(background, noise)
         saturated = peak[chosen] + background >= 255
