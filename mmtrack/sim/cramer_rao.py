@@ -158,21 +158,21 @@ def pose_cramer_rao(renderer: NirRenderer, scene_body: SceneBody, t: float, leve
         return renderer.render_signal(Scene([SceneBody(scene_body.name, scene_body.markers, moved)]), t)
 
     background = renderer.background_level()
-    means = [m + background for m in signal(np.zeros(6))]
-    weights = [pixel_information_weight(m, settings.noise_sigma, settings.shot_noise, settings.saturation)
-               for m in means]
+    means = signal(np.zeros(6))
     derivatives: list[list[np.ndarray]] = [[], []]
     for axis in range(6):
         delta = np.zeros(6)
         delta[axis] = step if axis < 3 else step / max(lever, 0.02)
         plus, minus = signal(delta), signal(-delta)
         for side in range(2):
-            derivatives[side].append((plus[side].astype(np.float64) - minus[side]) / (2 * delta[axis]))
+            derivatives[side].append(((plus[side].astype(np.float64) - minus[side]) / (2 * delta[axis])).ravel())
     information = np.zeros((6, 6))
     for side in range(2):
-        # only the pixels any derivative touches matter: a few thousand of a million
-        stacked = np.stack([d.ravel() for d in derivatives[side]])
-        touched = np.flatnonzero(np.any(stacked != 0, axis=0))
-        columns = stacked[:, touched]
-        information += (columns * weights[side].ravel()[touched]) @ columns.T
+        # only the pixels some derivative touches matter, a few thousand of a million: they alone are gathered
+        # and weighed (the weight's normal tails over a whole frame cost more than the rest of the bound)
+        touched = np.flatnonzero(np.logical_or.reduce([d != 0 for d in derivatives[side]]))
+        columns = np.stack([d[touched] for d in derivatives[side]])
+        weight = pixel_information_weight((means[side] + background).ravel()[touched], settings.noise_sigma,
+                                          settings.shot_noise, settings.saturation)
+        information += (columns * weight) @ columns.T
     return np.linalg.inv(information)
