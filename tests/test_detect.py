@@ -78,6 +78,20 @@ def test_filters_and_blob_cap() -> None:
     assert len(detect(frame.left, DetectorConfig(max_blobs=2))) == 2
 
 
+def test_components_are_chosen_brightest_first_ties_in_raster_order() -> None:
+    from mmtrack.blob_kernels import choose_components
+
+    moments = np.zeros((7, 14))
+    moments[:, 0], moments[:, 1], moments[:, 2] = 10.0, [5, 7, 5, 7, 5, 1, 9], 50.0  # area, flux, peak
+    moments[:, 5] = moments[:, 6] = 1.0  # round: mu20 = mu02
+    moments[5, 2] = 0.5  # too faint a peak
+    moments[6, 5], moments[6, 6] = 16.0, 1.0  # elongation 4
+    chosen, cluttered = choose_components(moments, 1.0, 100.0, 1.0, 3.0, 3, 4)
+    assert chosen.tolist() == [1, 3, 0] and cluttered == 5
+    chosen, cluttered = choose_components(moments, 1.0, 100.0, 1.0, 5.0, 10, 10)
+    assert chosen.tolist() == [6, 1, 3, 0, 2, 4] and cluttered == 0
+
+
 def test_background_and_noise_estimates() -> None:
     rng = np.random.default_rng(0)
     image = np.clip(rng.normal(20.0, 4.0, (480, 640)), 0, 255).astype(np.uint8)
