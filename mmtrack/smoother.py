@@ -61,9 +61,16 @@ from mmtrack.pose import StereoObservations, gauss_newton, residuals_and_jacobia
 
 #: prior on the first velocity of a track: the body may already be moving
 _FIRST_VELOCITY_SIGMA = np.array([2.0, 2.0, 2.0, 3.0, 3.0, 3.0])  # rad/s, m/s
-#: iSAM2 relinearises a variable whose update moved it further than this (tangent units): poses and markers, whose
-#: factors (the projections) are as nonlinear as a camera is
-_RELINEARIZE = 1e-4
+#: iSAM2 relinearises a variable whose update moved it further than this (tangent units). A pose: its factors
+#: are kept linear in it meanwhile, wrong by their second order, (1/2) |d2u/dp2| delta^2: ~1e-5 px for a marker
+#: 1 m away and a pose moved 3e-4 m, a thousandth of the finest detection's sigma, and poses move that far within
+#: a window only where their own sigma is as large (far bodies, whose curvature is smaller still). What the
+#: threshold costs is the robust weights, held where a frame was last linearised: at 1e-3 the smoothed error
+#: rose 3 % on the generalization suite; at 3e-4 its figures and the experiment's tables print as at 1e-4,
+#: while an update relinearises 5.6 variables instead of 7.4 and re-eliminates 9.8 instead of 11.3.
+_RELINEARIZE = 3e-4
+#: ...a marker of the body (``smoother.markers: estimated``), shared by every frame of the window
+_RELINEARIZE_MARKER = 1e-4
 #: ...and velocities (rad/s, m/s). The motion prior is linear in them: only its Jacobians in the poses depend on a
 #: velocity, by half of it (d(J_r^-1(xi) v)/dxi), so a velocity 0.1 off its linearisation point misweights a pose
 #: step of 1e-3 by 5e-5 rad/s, a ten-thousandth of the prior's own sigma over a frame. At 1e-4, an update
@@ -166,7 +173,7 @@ class BodyWindow:
         params = gtsam.ISAM2Params()
         thresholds = gtsam.ISAM2ThresholdMap()
         for symbol, threshold, dimension in (("x", _RELINEARIZE, 6), ("v", _RELINEARIZE_VELOCITY, 6),
-                                             ("l", _RELINEARIZE, 3)):
+                                             ("l", _RELINEARIZE_MARKER, 3)):
             thresholds.insert((symbol, np.full(dimension, threshold)))
         params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = 1
