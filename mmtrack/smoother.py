@@ -68,7 +68,7 @@ _FIRST_VELOCITY_SIGMA = np.array([2.0, 2.0, 2.0, 3.0, 3.0, 3.0])  # rad/s, m/s
 #: threshold costs is the robust weights, held where a frame was last linearised: at 1e-3 the smoothed error
 #: rose 3 % on the generalization suite; at 3e-4 its figures and the experiment's tables print as at 1e-4,
 #: while an update relinearises 5.6 variables instead of 7.4 and re-eliminates 9.8 instead of 11.3.
-_RELINEARIZE = 3e-4
+_RELINEARIZE_POSE = 3e-4
 #: ...a marker of the body (``smoother.markers: estimated``), shared by every frame of the window
 _RELINEARIZE_MARKER = 1e-4
 #: ...and velocities (rad/s, m/s). The motion prior is linear in them: only its Jacobians in the poses depend on a
@@ -172,7 +172,7 @@ class BodyWindow:
         self.q = np.array([settings.angular_acceleration_noise**2] * 3 + [settings.acceleration_noise**2] * 3)
         params = gtsam.ISAM2Params()
         thresholds = gtsam.ISAM2ThresholdMap()
-        for symbol, threshold, dimension in (("x", _RELINEARIZE, 6), ("v", _RELINEARIZE_VELOCITY, 6),
+        for symbol, threshold, dimension in (("x", _RELINEARIZE_POSE, 6), ("v", _RELINEARIZE_VELOCITY, 6),
                                              ("l", _RELINEARIZE_MARKER, 3)):
             thresholds.insert((symbol, np.full(dimension, threshold)))
         params.setRelinearizeThreshold(thresholds)
