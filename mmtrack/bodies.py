@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 
+import numba
 import numpy as np
 import yaml
 
@@ -254,47 +255,102 @@ def candidate_assignments(model: np.ndarray, observed: np.ndarray, allowed: np.n
     assignments with the most markers, then the smallest distance RMS, are
     returned as ``(markers, points, distance_rms)``.
     """
-    m = len(model)
-    distances, tolerances, expected = observed.tolist(), tolerance.tolist(), model.tolist()
-    free = [int(i) for i in np.flatnonzero(allowed)]
-    leaves: list[tuple[list[int], list[int], float]] = []
-    visits = [0]
-
-    def search(k: int, markers: list[int], points: list[int], squared: float) -> None:
-        visits[0] += 1
-        if visits[0] > max_visits:
-            return
-        if k == m:
-            if len(markers) >= min_markers:
-                pairs = len(markers) * (len(markers) - 1) / 2
-                leaves.append((list(markers), list(points), float(np.sqrt(squared / pairs))))
-            return
-        row_expected = expected[k]
-        for p in free:
-            if p in points:
-                continue
-            row, limit_row = distances[p], tolerances[p]
-            total = squared
-            for marker, point in zip(markers, points, strict=True):
-                error = row[point] - row_expected[marker]
-                if abs(error) > limit_row[point]:
-                    break
-                total += error * error
-            else:
-                markers.append(k)
-                points.append(p)
-                search(k + 1, markers, points, total)
-                markers.pop()
-                points.pop()
-        if len(markers) + (m - k - 1) >= min_markers:
-            search(k + 1, markers, points, squared)
-
-    search(0, [], [], 0.0)
-    pairs_of = [set(zip(markers, points, strict=True)) for markers, points, _ in leaves]
-    maximal = [leaf for leaf, pairs in zip(leaves, pairs_of, strict=True)
-               if not any(pairs < other for other in pairs_of)]
+    free = np.flatnonzero(allowed).astype(np.int64)
+    chosen, rms = _assignment_leaves(np.ascontiguousarray(model, dtype=np.float64),
+                                     np.ascontiguousarray(observed, dtype=np.float64),
+                                     np.ascontiguousarray(tolerance, dtype=np.float64), free, int(min_markers),
+                                     int(max_visits))
+    maximal = [(np.flatnonzero(row >= 0).tolist(), row[row >= 0].tolist(), float(value))
+               for row, value in zip(chosen, rms, strict=True)]
     maximal.sort(key=lambda leaf: (-len(leaf[0]), leaf[2]))
     return maximal[:limit]
+
+
+@numba.njit(cache=True, nogil=True)
+def _assignment_leaves(expected: np.ndarray, distances: np.ndarray, tolerances: np.ndarray, free: np.ndarray,
+                       min_markers: int, max_visits: int) -> tuple[np.ndarray, np.ndarray]:
+    """The depth-first search of :func:`candidate_assignments`, compiled, its recursion kept as a stack.
+
+    Level k decides model marker k: each free point in turn (if unused and its distances to the points chosen
+    at the levels above agree with the model's), then skipping the marker (if enough levels remain to reach
+    ``min_markers``). Leaves come in the order the recursive search visits them and a visit is counted per
+    node entered, so the bound of ``max_visits`` stops it where that did. Returns (L, M) the point of each
+    marker (-1: skipped) and (L,) the distance RMS of each leaf with at least ``min_markers`` markers that is
+    not contained in another (a subset of its marker-point pairs), in the order found.
+    In Python the search cost ~50 us a body and frame for four markers and points, and grows with clutter.
+    """
+    m, options = expected.shape[0], free.shape[0]
+    chosen = np.full(m, -1, np.int64)
+    next_option = np.zeros(m + 1, np.int64)  # per level: points 0..options-1, then the skip, then done
+    squared = np.zeros(m + 1)
+    count = np.zeros(m + 1, np.int64)  # markers chosen above each level
+    used = np.zeros(distances.shape[0], np.bool_)
+    leaves = np.empty((16, m), np.int64)
+    rms = np.empty(16)
+    found = 0
+    visits = 1
+    level = 0
+    while level >= 0 and visits <= max_visits:
+        if level == m:
+            if count[m] >= min_markers:
+                if found == leaves.shape[0]:
+                    leaves = np.concatenate((leaves, np.empty_like(leaves)))
+                    rms = np.concatenate((rms, np.empty_like(rms)))
+                leaves[found] = chosen
+                rms[found] = np.sqrt(squared[m] / (count[m] * (count[m] - 1) / 2))
+                found += 1
+            level -= 1
+            continue
+        if chosen[level] >= 0:  # back from the subtree of this level's last choice
+            used[chosen[level]] = False
+            chosen[level] = -1
+        option = next_option[level]
+        next_option[level] = option + 1
+        if option < options:
+            p = free[option]
+            if used[p]:
+                continue
+            total = squared[level]
+            agrees = True
+            for marker in range(level):
+                point = chosen[marker]
+                if point < 0:
+                    continue
+                error = distances[p, point] - expected[level, marker]
+                if abs(error) > tolerances[p, point]:
+                    agrees = False
+                    break
+                total += error * error
+            if not agrees:
+                continue
+            chosen[level] = p
+            used[p] = True
+            squared[level + 1] = total
+            count[level + 1] = count[level] + 1
+        elif option == options and count[level] + (m - level - 1) >= min_markers:
+            squared[level + 1] = squared[level]
+            count[level + 1] = count[level]
+        else:
+            level -= 1
+            continue
+        visits += 1
+        level += 1
+        next_option[level] = 0
+    maximal = np.ones(found, np.bool_)  # not contained in another leaf: each of its pairs is the other's too
+    for a in range(found):
+        for b in range(found):
+            if a == b:
+                continue
+            contained, smaller = True, False
+            for k in range(m):
+                if leaves[a, k] >= 0 and leaves[a, k] != leaves[b, k]:
+                    contained = False
+                    break
+                smaller = smaller or (leaves[a, k] < 0 and leaves[b, k] >= 0)
+            if contained and smaller:
+                maximal[a] = False
+                break
+    return leaves[:found][maximal], rms[:found][maximal]
 
 
 def distance_tolerance(points: np.ndarray, tolerance: float, covariance: np.ndarray | None = None,

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-from collections import deque
 from dataclasses import dataclass
 from functools import cached_property
 
@@ -67,10 +66,15 @@ def _empty(n_left: int, n_right: int, ambiguous: bool = False) -> StereoMatches:
                          np.zeros(0), np.arange(n_left), np.arange(n_right), ambiguous)
 
 
-def _matches(blobs_left: Blobs, blobs_right: Blobs, pairs: list[tuple[int, int]], costs: list[float],
-             ambiguous: bool = False, offsets: np.ndarray | None = None) -> StereoMatches:
-    left_index = np.array([i for i, _ in pairs], dtype=int)
-    right_index = np.array([j for _, j in pairs], dtype=int)
+def _matches(blobs_left: Blobs, blobs_right: Blobs, pairs: list[tuple[int, int]] | tuple[np.ndarray, np.ndarray],
+             costs: list[float] | np.ndarray, ambiguous: bool = False,
+             offsets: np.ndarray | None = None) -> StereoMatches:
+    """The matches of ``pairs``: (left, right) index pairs, or the arrays of their left and right indices."""
+    if isinstance(pairs, tuple):
+        left_index, right_index = (np.asarray(index, dtype=int) for index in pairs)
+    else:
+        left_index = np.array([i for i, _ in pairs], dtype=int)
+        right_index = np.array([j for _, j in pairs], dtype=int)
     free_left = np.ones(len(blobs_left), dtype=bool)
     free_right = np.ones(len(blobs_right), dtype=bool)
     free_left[left_index] = False
@@ -85,7 +89,7 @@ def _matches(blobs_left: Blobs, blobs_right: Blobs, pairs: list[tuple[int, int]]
         unmatched_left=np.flatnonzero(free_left),
         unmatched_right=np.flatnonzero(free_right),
         ambiguous=ambiguous,
-        epipolar_offset=np.zeros(len(pairs)) if offsets is None else np.asarray(offsets, dtype=np.float64),
+        epipolar_offset=np.zeros(len(left_index)) if offsets is None else np.asarray(offsets, dtype=np.float64),
     )
 
 
@@ -150,7 +154,10 @@ class EpipolarMatcher:
     def __init__(self, rig: StereoRig, config: MatcherConfig | None = None) -> None:
         self.rig = rig
         self.config = config or MatcherConfig()
-        self._samples: deque[tuple[float, float, float, float]] = deque(maxlen=self.config.learning_window)
+        # the last learning_window pairs' (u, v, disparity, dy), a ring: a refit reads them as one array (a
+        # deque of tuples cost 0.6 ms to convert at 3000 samples, every 30 new ones)
+        self._ring = np.empty((max(self.config.learning_window, 1), 4))
+        self._written = 0
         self.coefficients = np.zeros(4)
         self.scale: float | None = None  # robust sigma of the residual row offset, px; None until learned
         self._new_samples = 0
@@ -159,6 +166,12 @@ class EpipolarMatcher:
         width, height = self.rig.image_size
         u, v, disparity = np.broadcast_arrays(u, v, disparity)
         return np.stack([np.ones(u.shape), u / width - 0.5, v / height - 0.5, disparity / width], axis=-1)
+
+    def _offsets(self, u: np.ndarray, v: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        """``_design(u, v, disparity) @ coefficients``, broadcast, without building the design (every frame)."""
+        width, height = self.rig.image_size
+        c = self.coefficients
+        return c[0] + c[1] * (u / width - 0.5) + c[2] * (v / height - 0.5) + c[3] * (disparity / width)
 
     @property
     def row_offset(self) -> LinearRowOffset:
@@ -190,8 +203,7 @@ class EpipolarMatcher:
         rect_left = self.rig.rectify_points(blobs_left.uv, "left")
         rect_right = self.rig.rectify_points(blobs_right.uv, "right")
         disparity = rect_left[:, :1] - rect_right[None, :, 0]
-        design = self._design(rect_left[:, :1], rect_left[:, 1:2], disparity)
-        offset = design @ self.coefficients  # (N_l, N_r)
+        offset = self._offsets(rect_left[:, :1], rect_left[:, 1:2], disparity)  # (N_l, N_r)
         row_error = rect_left[:, 1:2] - rect_right[None, :, 1] - offset
         gated = (np.abs(row_error) <= self.gate) & (disparity >= self.min_disparity) & (disparity <= self.max_disparity)
         if not gated.any():
@@ -201,17 +213,30 @@ class EpipolarMatcher:
         keep = gated[rows, cols]
         rows, cols = rows[keep], cols[keep]
         if config.learn_rectification and len(rows):
-            for i, j in zip(rows, cols, strict=True):
-                self._samples.append((rect_left[i, 0], rect_left[i, 1], disparity[i, j],
-                                      rect_left[i, 1] - rect_right[j, 1]))
-            self._new_samples += len(rows)
-            if len(self._samples) < self.MIN_SAMPLES or self._new_samples >= 30:
+            self._learn(np.column_stack([rect_left[rows, 0], rect_left[rows, 1], disparity[rows, cols],
+                                         rect_left[rows, 1] - rect_right[cols, 1]]))
+            if min(self._written, len(self._ring)) < self.MIN_SAMPLES or self._new_samples >= 30:
                 self._refit()
-                offset = self._design(rect_left[:, :1], rect_left[:, 1:2], disparity) @ self.coefficients
+                offset = self._offsets(rect_left[:, :1], rect_left[:, 1:2], disparity)
                 row_error = rect_left[:, 1:2] - rect_right[None, :, 1] - offset
-        pairs = list(zip(rows.tolist(), cols.tolist(), strict=True))
-        return _matches(blobs_left, blobs_right, pairs, np.abs(row_error[rows, cols]).tolist(),
+        return _matches(blobs_left, blobs_right, (rows, cols), np.abs(row_error[rows, cols]),
                         offsets=offset[rows, cols])
+
+    def _learn(self, samples: np.ndarray) -> None:
+        """Keep (K, 4) new samples, the oldest dropped past ``learning_window``."""
+        size, arrived = len(self._ring), len(samples)
+        kept = samples[-size:]
+        self._ring[(self._written + arrived - len(kept) + np.arange(len(kept))) % size] = kept
+        self._written += arrived
+        self._new_samples += arrived
+
+    def _samples(self) -> np.ndarray:
+        """The kept samples, oldest first."""
+        size = len(self._ring)
+        if self._written <= size:
+            return self._ring[:self._written]
+        start = self._written % size
+        return np.concatenate([self._ring[start:], self._ring[:start]])
 
     def _refit(self) -> None:
         """Robust fit of the row offsets: least squares, then again without the > 3-sigma ones.
@@ -220,7 +245,7 @@ class EpipolarMatcher:
         the gate stays open.
         """
         self._new_samples = 0
-        samples = np.array(self._samples)
+        samples = self._samples()
         dy = samples[:, 3]
         if len(samples) < self.MIN_SAMPLES:
             self.coefficients = np.array([float(np.median(dy)), 0.0, 0.0, 0.0])

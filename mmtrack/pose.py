@@ -24,6 +24,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from mmtrack import camera_kernels
@@ -38,15 +39,34 @@ def kabsch(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndar
     """R, t minimising ``sum |measured - (R model + t)|^2`` (Arun et al. 1987).
 
     With centred point sets and ``H = sum m_i p_i^T = U S V^T``, ``R = V diag(1, 1, d) U^T``,
-    ``d = sign(det(V U^T))`` (no reflections). Written out rather than through
+    ``d = sign(det(V U^T))`` (no reflections). Written out and compiled rather than through
     scipy's ``Rotation.align_vectors``, whose input checks cost ~10x the SVD on
-    this per-frame path.
+    this per-frame path (and numpy's dozen small calls ~70 us, ten times the compiled one).
     """
-    model_centre, measured_centre = model.mean(axis=0), measured.mean(axis=0)
-    H = (model - model_centre).T @ (measured - measured_centre)
+    return _kabsch(np.ascontiguousarray(model, dtype=np.float64), np.ascontiguousarray(measured, dtype=np.float64))
+
+
+@numba.njit(cache=True, nogil=True)
+def _kabsch(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    n = model.shape[0]
+    model_centre, measured_centre = np.zeros(3), np.zeros(3)
+    for i in range(n):
+        model_centre += model[i]
+        measured_centre += measured[i]
+    model_centre /= n
+    measured_centre /= n
+    H = np.zeros((3, 3))
+    for i in range(n):
+        a, b = model[i] - model_centre, measured[i] - measured_centre
+        for r in range(3):
+            for c in range(3):
+                H[r, c] += a[r] * b[c]
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T)) or 1.0
-    R = Vt.T @ np.diag([1.0, 1.0, d]) @ U.T
+    V = np.ascontiguousarray(Vt.T)
+    d = 1.0 if np.linalg.det(V @ U.T) >= 0.0 else -1.0
+    for r in range(3):
+        V[r, 2] *= d
+    R = V @ np.ascontiguousarray(U.T)
     return R, measured_centre - R @ model_centre
 
 
@@ -204,25 +224,60 @@ def _fit(obs: StereoObservations, R: np.ndarray, t: np.ndarray, r: np.ndarray, J
 
 
 def is_planar(model: np.ndarray) -> bool:
-    singular = np.linalg.svd(model - model.mean(axis=0), compute_uv=False)
-    return len(model) == 3 or singular[-1] < PLANAR_RATIO * singular[0]
+    """Whether the markers lie in a plane: three do, more when the centred set's smallest singular value is
+    under ``PLANAR_RATIO`` of its largest."""
+    return bool(_is_planar(np.ascontiguousarray(model, dtype=np.float64), PLANAR_RATIO))
+
+
+@numba.njit(cache=True, nogil=True)
+def _is_planar(model: np.ndarray, ratio: float) -> bool:
+    if model.shape[0] == 3:
+        return True
+    centred = model - _column_means(model)
+    singular = np.linalg.svd(centred)[1]
+    return singular[-1] < ratio * singular[0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _column_means(points: np.ndarray) -> np.ndarray:
+    centre = np.zeros(points.shape[1])
+    for i in range(points.shape[0]):
+        centre += points[i]
+    return centre / points.shape[0]
 
 
 def mirrored_start(model: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The planar target's mirror pose: its normal reflected about the line of sight to it."""
-    centred = model - model.mean(axis=0)
-    normal_body = np.linalg.svd(centred)[2][-1]
-    centre = R @ model.mean(axis=0) + t
-    sight = centre / np.linalg.norm(centre)
+    """The planar target's mirror pose: its normal reflected about the line of sight to it.
+
+    The rotation taking the normal n to its mirror m = 2 (n.s) s - n (s the unit
+    line of sight to the centre) is about ``n x m`` by ``atan2(|n x m|, n.m)``;
+    it turns the body about its centre. Compiled: numpy's two dozen small calls
+    cost ~110 us a hypothesis.
+    """
+    return _mirrored_start(np.ascontiguousarray(model, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
+                           np.ascontiguousarray(t, dtype=np.float64))
+
+
+@numba.njit(cache=True, nogil=True)
+def _mirrored_start(model: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    model_centre = _column_means(model)
+    normal_body = np.ascontiguousarray(np.linalg.svd(model - model_centre)[2][-1])
+    centre = R @ model_centre + t
+    sight = centre / np.sqrt(centre @ centre)
     normal = R @ normal_body
-    mirrored = 2 * (normal @ sight) * sight - normal
-    axis = np.cross(normal, mirrored)
-    if np.linalg.norm(axis) < 1e-9:
-        return R, t  # seen exactly head-on: the two minima coincide
-    angle = np.arctan2(np.linalg.norm(axis), normal @ mirrored)
-    flip = so3_exp(axis / np.linalg.norm(axis) * angle)
+    mirrored = 2.0 * (normal @ sight) * sight - normal
+    axis = np.array([normal[1] * mirrored[2] - normal[2] * mirrored[1],
+                     normal[2] * mirrored[0] - normal[0] * mirrored[2],
+                     normal[0] * mirrored[1] - normal[1] * mirrored[0]])
+    sine = np.sqrt(axis @ axis)
+    if sine < 1e-9:
+        return R.copy(), t.copy()  # seen exactly head-on: the two minima coincide
+    angle = np.arctan2(sine, normal @ mirrored)
+    k = axis / sine
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    flip = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)  # Rodrigues
     R_m = flip @ R
-    return R_m, centre - R_m @ model.mean(axis=0)
+    return R_m, centre - R_m @ model_centre
 
 
 def fit_pose_candidates(rig: StereoRig, obs: StereoObservations, R0: np.ndarray, t0: np.ndarray) -> list[PoseFit]:

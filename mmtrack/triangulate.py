@@ -7,7 +7,7 @@ algebraic residuals, which are the image residuals scaled by the unknown depth
 ``w = p3·X``. Iterative-LS (Hartley & Sturm 1997, "Iterative-LS", as the paper
 uses) re-weights each view's rows by ``1 / w`` from the previous solution and
 solves again, converging to (nearly) the reprojection-error minimiser. It is
-written here, vectorised over all points, because OpenCV's
+written here, compiled, point by point, because OpenCV's
 ``triangulatePoints`` is the unweighted DLT.
 
 Points whose reprojection error exceeds a gate are outliers (a wrong stereo
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from mmtrack.match import StereoMatches
@@ -34,28 +35,50 @@ def iterative_ls(
     The projections map the points' frame to the coordinates in ``xy_*``
     (normalised coordinates with ``[I|0]``/``[R|T]`` give the best conditioning).
     """
-    xy_left = np.asarray(xy_left, dtype=np.float64).reshape(-1, 2)
-    xy_right = np.asarray(xy_right, dtype=np.float64).reshape(-1, 2)
-    n = len(xy_left)
-    if n == 0:
-        return np.zeros((0, 3))
-    rows = np.empty((n, 4, 4))
-    for view, (P, xy) in enumerate(((P_left, xy_left), (P_right, xy_right))):
-        rows[:, 2 * view] = xy[:, :1] * P[2] - P[0]
-        rows[:, 2 * view + 1] = xy[:, 1:] * P[2] - P[1]
-    weights = np.ones((n, 2))
+    xy_left = np.ascontiguousarray(np.asarray(xy_left, dtype=np.float64).reshape(-1, 2))
+    xy_right = np.ascontiguousarray(np.asarray(xy_right, dtype=np.float64).reshape(-1, 2))
+    return _iterative_ls(np.ascontiguousarray(P_left, dtype=np.float64),
+                         np.ascontiguousarray(P_right, dtype=np.float64), xy_left, xy_right, MAX_ITERATIONS)
+
+
+@numba.njit(cache=True, nogil=True)
+def _iterative_ls(P_left: np.ndarray, P_right: np.ndarray, xy_left: np.ndarray, xy_right: np.ndarray,
+                  iterations: int) -> np.ndarray:
+    """Point by point: the four rows ``x p3 - p1``, ``y p3 - p2`` of both views, each view's rows weighted by
+    ``1 / w`` of the last solution, the 3x3 normal equations of their first three columns against the fourth,
+    until every depth settles to 1e-9. Compiled: numpy's einsum and batched solve, ten times over, cost
+    ~140 us a frame for a handful of points."""
+    n = xy_left.shape[0]
     points = np.zeros((n, 3))
-    for _ in range(MAX_ITERATIONS):
-        A = rows * np.repeat(weights, 2, axis=1)[:, :, None]
-        AtA = np.einsum("nki,nkj->nij", A[:, :, :3], A[:, :, :3])
-        Atb = -np.einsum("nki,nk->ni", A[:, :, :3], A[:, :, 3])
-        points = np.linalg.solve(AtA, Atb[:, :, None])[:, :, 0]
-        depth = np.stack([points @ P_left[2, :3] + P_left[2, 3], points @ P_right[2, :3] + P_right[2, 3]], axis=1)
-        new_weights = 1.0 / np.where(np.abs(depth) < 1e-12, 1e-12, depth)
-        settled = np.max(np.abs(new_weights / weights - 1.0)) < 1e-9  # depths settled to 1e-9
-        weights = new_weights
-        if settled:
-            break
+    rows = np.empty((4, 4))
+    for p in range(n):
+        for c in range(4):
+            rows[0, c] = xy_left[p, 0] * P_left[2, c] - P_left[0, c]
+            rows[1, c] = xy_left[p, 1] * P_left[2, c] - P_left[1, c]
+            rows[2, c] = xy_right[p, 0] * P_right[2, c] - P_right[0, c]
+            rows[3, c] = xy_right[p, 1] * P_right[2, c] - P_right[1, c]
+        weight_left, weight_right = 1.0, 1.0
+        for _ in range(iterations):
+            AtA = np.zeros((3, 3))
+            Atb = np.zeros(3)
+            for k in range(4):
+                w = weight_left if k < 2 else weight_right
+                w2 = w * w
+                for i in range(3):
+                    Atb[i] -= w2 * rows[k, i] * rows[k, 3]
+                    for j in range(3):
+                        AtA[i, j] += w2 * rows[k, i] * rows[k, j]
+            point = np.linalg.solve(AtA, Atb)
+            depth_left = point[0] * P_left[2, 0] + point[1] * P_left[2, 1] + point[2] * P_left[2, 2] + P_left[2, 3]
+            depth_right = (point[0] * P_right[2, 0] + point[1] * P_right[2, 1] + point[2] * P_right[2, 2]
+                           + P_right[2, 3])
+            new_left = 1.0 / (1e-12 if abs(depth_left) < 1e-12 else depth_left)
+            new_right = 1.0 / (1e-12 if abs(depth_right) < 1e-12 else depth_right)
+            settled = max(abs(new_left / weight_left - 1.0), abs(new_right / weight_right - 1.0)) < 1e-9
+            weight_left, weight_right = new_left, new_right
+            points[p] = point
+            if settled:
+                break
     return points
 
 

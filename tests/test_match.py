@@ -103,3 +103,15 @@ def test_matcher_learns_a_rigs_residual_rectification() -> None:
     assert counts[-30:] == [3] * 30
     assert matcher.scale is not None and matcher.gate < 1.5
     assert np.concatenate(residuals[-30:]).max() < 0.5  # with the learned offset removed, the rays meet
+
+
+def test_matcher_keeps_its_last_learning_window_of_pairs_oldest_first() -> None:
+    """The row-offset fit sees the newest ``learning_window`` pairs in arrival order, however they arrived."""
+    matcher = EpipolarMatcher(RIG, MatcherConfig(learning_window=7))
+    arrived = np.arange(4 * 23, dtype=np.float64).reshape(23, 4)
+    for chunk in np.split(arrived, [3, 4, 9, 10, 18]):  # batches of 3, 1, 5, 1, 8 and 5 pairs
+        matcher._learn(chunk)
+        kept = min(matcher._written, 7)
+        np.testing.assert_array_equal(matcher._samples(), arrived[:matcher._written][-kept:])
+    matcher._learn(arrived)  # more at once than the window holds
+    np.testing.assert_array_equal(matcher._samples(), arrived[-7:])
