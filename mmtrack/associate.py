@@ -107,7 +107,8 @@ def predicted_pixels(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarr
 @numba.njit(cache=True, nogil=True)
 def _gated_distances(predicted, J, in_view, covariance, uv, sigmas, free, gate):
     """Mahalanobis d^2 of every marker and free detection, the assignment's cost (``_OUTSIDE`` past the gate),
-    the free detections' indices, and whether the gate leaves any choice.
+    the free detections' indices, whether the gate leaves any choice, and the assignment where it leaves none:
+    each marker's detection (-1: none) and d^2 (inf).
 
     No choice (each marker with at most one detection in its gate, each detection in at most one marker's)
     is the usual case, and its assignment is the in-gate pairs themselves. Compiled: it runs for every
@@ -143,26 +144,26 @@ def _gated_distances(predicted, J, in_view, covariance, uv, sigmas, free, gate):
         choice = choice or inside > 1
     for n in range(detections):
         choice = choice or per_detection[n] > 1
-    return d2, cost, candidates, choice
+    blob = np.full(markers, -1, np.int64)
+    distance = np.full(markers, np.inf)
+    if not choice:
+        for m in range(markers):
+            for n in range(detections):
+                if cost[m, n] < _OUTSIDE:
+                    blob[m], distance[m] = candidates[n], d2[m, n]
+    return d2, cost, candidates, choice, blob, distance
 
 
 def _assign(predicted: np.ndarray, J: np.ndarray, in_view: np.ndarray, covariance: np.ndarray, blobs: Blobs,
             free: np.ndarray, sigmas: np.ndarray, gate: float) -> tuple[np.ndarray, np.ndarray]:
     """Global one-to-one assignment of markers to free detections of one camera inside the gate."""
-    markers = len(predicted)
-    blob = np.full(markers, -1)
-    distance = np.full(markers, np.inf)
-    if not free.any() or not in_view.any():
-        return blob, distance
-    d2, cost, candidates, choice = _gated_distances(predicted, J, in_view, covariance, blobs.uv, sigmas, free,
-                                                    float(gate))
+    d2, cost, candidates, choice, blob, distance = _gated_distances(predicted, J, in_view, covariance, blobs.uv,
+                                                                    sigmas, free, float(gate))
     if choice:
         rows, cols = linear_sum_assignment(cost)
-    else:
-        rows, cols = np.nonzero(cost < _OUTSIDE)
-    keep = cost[rows, cols] < _OUTSIDE
-    blob[rows[keep]] = candidates[cols[keep]]
-    distance[rows[keep]] = d2[rows[keep], cols[keep]]
+        keep = cost[rows, cols] < _OUTSIDE
+        blob[rows[keep]] = candidates[cols[keep]]
+        distance[rows[keep]] = d2[rows[keep], cols[keep]]
     return blob, distance
 
 

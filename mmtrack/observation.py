@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from mmtrack import camera_kernels
@@ -177,6 +178,19 @@ def marker_corrections(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.nda
                              _model_sigma_px(rig, body, points))
 
 
+@numba.njit(cache=True, nogil=True)
+def _gather_detections(blob: np.ndarray, uv: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) pixels and (K,) sigmas of detections ``blob`` (NaN where -1). Compiled: as numpy's masked
+    copies it was a third of assembling an observation, which every followed frame and hypothesis does."""
+    pixels = np.full((blob.shape[0], 2), np.nan)
+    sigmas = np.full(blob.shape[0], np.nan)
+    for i in range(blob.shape[0]):
+        if blob[i] >= 0:
+            pixels[i, 0], pixels[i, 1] = uv[blob[i], 0], uv[blob[i], 1]
+            sigmas[i] = sigma[blob[i]]
+    return pixels, sigmas
+
+
 def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_left, blobs_right,
             blob_left: np.ndarray, blob_right: np.ndarray, corrections: MarkerCorrections,
             pixel_sigma: Callable[[np.ndarray], np.ndarray], source: str,
@@ -188,14 +202,9 @@ def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_lef
     for what the calibration leaves, say).
     """
     marker_index = np.asarray(marker_index, dtype=int)
-    nan2 = np.full((len(marker_index), 2), np.nan)
-    uv_left, uv_right = nan2.copy(), nan2.copy()
-    sigma_left, sigma_right = np.full(len(marker_index), np.nan), np.full(len(marker_index), np.nan)
-    seen_left, seen_right = blob_left >= 0, blob_right >= 0
-    uv_left[seen_left], sigma_left[seen_left] = blobs_left.uv[blob_left[seen_left]], blobs_left.sigma[
-        blob_left[seen_left]]
-    uv_right[seen_right], sigma_right[seen_right] = blobs_right.uv[blob_right[seen_right]], blobs_right.sigma[
-        blob_right[seen_right]]
+    blob_left, blob_right = np.asarray(blob_left, dtype=np.int64), np.asarray(blob_right, dtype=np.int64)
+    uv_left, sigma_left = _gather_detections(blob_left, blobs_left.uv, blobs_left.sigma)
+    uv_right, sigma_right = _gather_detections(blob_right, blobs_right.uv, blobs_right.sigma)
     sigma_left, sigma_right = pixel_sigma(sigma_left), pixel_sigma(sigma_right)
     if corrections.model_sigma_px is not None:
         model_sigma = corrections.model_sigma_px[marker_index]
