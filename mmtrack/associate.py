@@ -159,11 +159,8 @@ def _assign(predicted: np.ndarray, J: np.ndarray, in_view: np.ndarray, covarianc
     """Global one-to-one assignment of markers to free detections of one camera inside the gate."""
     if not free.any() or not in_view.any():
         return np.full(len(predicted), -1), np.full(len(predicted), np.inf)
-    # one memory layout whatever the blobs came from (a detector's slice, a pipe, an empty frame): each other
-    # layout is another compiled version, loaded from numba's cache the first time it appears (~10 ms)
-    d2, cost, candidates, choice, blob, distance = _gated_distances(predicted, J, in_view, covariance,
-                                                                    np.ascontiguousarray(blobs.uv), sigmas, free,
-                                                                    float(gate))
+    d2, cost, candidates, choice, blob, distance = _gated_distances(predicted, J, in_view, covariance, blobs.uv,
+                                                                    sigmas, free, float(gate))
     if choice:
         rows, cols = linear_sum_assignment(cost)
         keep = cost[rows, cols] < _OUTSIDE

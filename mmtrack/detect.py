@@ -104,6 +104,12 @@ class Blobs:
     noise: float = 0.0
     cluttered: int = 0
 
+    def __post_init__(self) -> None:
+        # one memory layout whatever made the blobs (a fit's table, a centroid's, a pipe, an empty frame): each
+        # other layout is another compiled version of every kernel downstream, loaded the first time it appears
+        for name in ("uv", "radius", "area", "peak", "score", "sigma"):
+            object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.float64))
+
     def __len__(self) -> int:
         return len(self.uv)
 
@@ -241,9 +247,7 @@ class BlobDetector:
             # the kernel then reports the light's centroid with its disagreement from the model's centre added to
             # the uncertainty, and it is the gates downstream that tell a merged blob from its markers' predictions.
             self._learn_shot_noise(stats)
-            # contiguous, as the centroid path's and an unpickled frame's are: each memory layout is another
-            # compiled version of every kernel downstream, loaded the first time one appears
-            uv = np.ascontiguousarray(params[:, :2])
+            uv = params[:, :2]
             sigma = np.sqrt(0.5 * (stats[:, 0] + stats[:, 1]) + floor**2)
             radius = 2.0 * np.sqrt(params[:, 6] ** 2 / 4 + params[:, 7] ** 2)
         return Blobs(uv, radius, area[chosen], peak[chosen], flux[chosen], sigma, background, noise, cluttered)
@@ -289,8 +293,7 @@ def _to_blobs(rows: list, config: DetectorConfig, background: float, noise: floa
         return Blobs.empty(background, noise)
     table = np.array(rows, dtype=np.float64)
     table = table[np.argsort(-table[:, 5])][: config.max_blobs]
-    return Blobs(np.ascontiguousarray(table[:, :2]), table[:, 2], table[:, 3], table[:, 4], table[:, 5], table[:, 6],
-                 background, noise)
+    return Blobs(table[:, :2], table[:, 2], table[:, 3], table[:, 4], table[:, 5], table[:, 6], background, noise)
 
 
 def _detect_paper(grey: np.ndarray, config: DetectorConfig) -> Blobs:

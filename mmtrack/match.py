@@ -66,15 +66,15 @@ def _empty(n_left: int, n_right: int, ambiguous: bool = False) -> StereoMatches:
                          np.zeros(0), np.arange(n_left), np.arange(n_right), ambiguous)
 
 
-def _matches(blobs_left: Blobs, blobs_right: Blobs, pairs: list[tuple[int, int]] | tuple[np.ndarray, np.ndarray],
+def _index_arrays(pairs: list[tuple[int, int]]) -> tuple[np.ndarray, np.ndarray]:
+    """(left, right) index pairs as their left and right index arrays."""
+    return np.array([i for i, _ in pairs], dtype=int), np.array([j for _, j in pairs], dtype=int)
+
+
+def _matches(blobs_left: Blobs, blobs_right: Blobs, left_index: np.ndarray, right_index: np.ndarray,
              costs: list[float] | np.ndarray, ambiguous: bool = False,
              offsets: np.ndarray | None = None) -> StereoMatches:
-    """The matches of ``pairs``: (left, right) index pairs, or the arrays of their left and right indices."""
-    if isinstance(pairs, tuple):
-        left_index, right_index = (np.asarray(index, dtype=int) for index in pairs)
-    else:
-        left_index = np.array([i for i, _ in pairs], dtype=int)
-        right_index = np.array([j for _, j in pairs], dtype=int)
+    left_index, right_index = np.asarray(left_index, dtype=int), np.asarray(right_index, dtype=int)
     free_left = np.ones(len(blobs_left), dtype=bool)
     free_right = np.ones(len(blobs_right), dtype=bool)
     free_left[left_index] = False
@@ -109,9 +109,12 @@ class LinearRowOffset:
     height: float
 
     def __call__(self, rect_left: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        return self.at(rect_left[:, 0], rect_left[:, 1], np.asarray(disparity))
+
+    def at(self, u: np.ndarray, v: np.ndarray, disparity: np.ndarray) -> np.ndarray:
+        """The offset at rectified left pixels (u, v) and disparities, broadcast."""
         c = self.coefficients  # the model of EpipolarMatcher._design, written out: it runs for every body and frame
-        return (c[0] + c[1] * (rect_left[:, 0] / self.width - 0.5) + c[2] * (rect_left[:, 1] / self.height - 0.5)
-                + c[3] * (np.asarray(disparity) / self.width))
+        return c[0] + c[1] * (u / self.width - 0.5) + c[2] * (v / self.height - 0.5) + c[3] * (disparity / self.width)
 
 
 def sampson_distance(F: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
@@ -167,12 +170,6 @@ class EpipolarMatcher:
         u, v, disparity = np.broadcast_arrays(u, v, disparity)
         return np.stack([np.ones(u.shape), u / width - 0.5, v / height - 0.5, disparity / width], axis=-1)
 
-    def _offsets(self, u: np.ndarray, v: np.ndarray, disparity: np.ndarray) -> np.ndarray:
-        """``_design(u, v, disparity) @ coefficients``, broadcast, without building the design (every frame)."""
-        width, height = self.rig.image_size
-        c = self.coefficients
-        return c[0] + c[1] * (u / width - 0.5) + c[2] * (v / height - 0.5) + c[3] * (disparity / width)
-
     @property
     def row_offset(self) -> LinearRowOffset:
         """The row offset learned so far (zero until the first pairs are accepted)."""
@@ -203,7 +200,7 @@ class EpipolarMatcher:
         rect_left = self.rig.rectify_points(blobs_left.uv, "left")
         rect_right = self.rig.rectify_points(blobs_right.uv, "right")
         disparity = rect_left[:, :1] - rect_right[None, :, 0]
-        offset = self._offsets(rect_left[:, :1], rect_left[:, 1:2], disparity)  # (N_l, N_r)
+        offset = self.row_offset.at(rect_left[:, :1], rect_left[:, 1:2], disparity)  # (N_l, N_r)
         row_error = rect_left[:, 1:2] - rect_right[None, :, 1] - offset
         gated = (np.abs(row_error) <= self.gate) & (disparity >= self.min_disparity) & (disparity <= self.max_disparity)
         if not gated.any():
@@ -217,9 +214,9 @@ class EpipolarMatcher:
                                          rect_left[rows, 1] - rect_right[cols, 1]]))
             if min(self._written, len(self._ring)) < self.MIN_SAMPLES or self._new_samples >= 30:
                 self._refit()
-                offset = self._offsets(rect_left[:, :1], rect_left[:, 1:2], disparity)
+                offset = self.row_offset.at(rect_left[:, :1], rect_left[:, 1:2], disparity)
                 row_error = rect_left[:, 1:2] - rect_right[None, :, 1] - offset
-        return _matches(blobs_left, blobs_right, (rows, cols), np.abs(row_error[rows, cols]),
+        return _matches(blobs_left, blobs_right, rows, cols, np.abs(row_error[rows, cols]),
                         offsets=offset[rows, cols])
 
     def _learn(self, samples: np.ndarray) -> None:
@@ -322,14 +319,14 @@ def match_paper(blobs_left: Blobs, blobs_right: Blobs, config: MatcherConfig | N
         rival = next((e for e, a, b in assignments[position + 1 :]
                       if (a == i) != (b == j) and a not in used_left and b not in used_right), None)
         if rival is not None and rival - error <= config.tie_tolerance_px:
-            return _matches(blobs_left, blobs_right, pairs, costs, ambiguous=True)
+            return _matches(blobs_left, blobs_right, *_index_arrays(pairs), costs, ambiguous=True)
         used_left.add(i)
         used_right.add(j)
         pairs.append((i, j))
         costs.append(error)
         if len(pairs) == shortest:
-            return _matches(blobs_left, blobs_right, pairs, costs)
-    return _matches(blobs_left, blobs_right, pairs, costs, ambiguous=True)
+            return _matches(blobs_left, blobs_right, *_index_arrays(pairs), costs)
+    return _matches(blobs_left, blobs_right, *_index_arrays(pairs), costs, ambiguous=True)
 
 
 class StereoMatcher:

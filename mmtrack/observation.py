@@ -203,11 +203,8 @@ def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_lef
     """
     marker_index = np.asarray(marker_index, dtype=int)
     blob_left, blob_right = np.asarray(blob_left, dtype=np.int64), np.asarray(blob_right, dtype=np.int64)
-    # contiguous, so that a frame's blobs, an empty frame's and a pipe's use one compiled version
-    uv_left, sigma_left = _gather_detections(blob_left, np.ascontiguousarray(blobs_left.uv),
-                                             np.ascontiguousarray(blobs_left.sigma))
-    uv_right, sigma_right = _gather_detections(blob_right, np.ascontiguousarray(blobs_right.uv),
-                                               np.ascontiguousarray(blobs_right.sigma))
+    uv_left, sigma_left = _gather_detections(blob_left, blobs_left.uv, blobs_left.sigma)
+    uv_right, sigma_right = _gather_detections(blob_right, blobs_right.uv, blobs_right.sigma)
     sigma_left, sigma_right = pixel_sigma(sigma_left), pixel_sigma(sigma_right)
     if corrections.model_sigma_px is not None:
         model_sigma = corrections.model_sigma_px[marker_index]

@@ -48,15 +48,9 @@ def kabsch(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndar
 
 @numba.njit(cache=True, nogil=True)
 def _kabsch(model: np.ndarray, measured: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    n = model.shape[0]
-    model_centre, measured_centre = np.zeros(3), np.zeros(3)
-    for i in range(n):
-        model_centre += model[i]
-        measured_centre += measured[i]
-    model_centre /= n
-    measured_centre /= n
+    model_centre, measured_centre = _column_means(model), _column_means(measured)
     H = np.zeros((3, 3))
-    for i in range(n):
+    for i in range(model.shape[0]):
         a, b = model[i] - model_centre, measured[i] - measured_centre
         for r in range(3):
             for c in range(3):
