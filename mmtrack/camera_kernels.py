@@ -418,7 +418,7 @@ def stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _rodrigues(w0, w1, w2):
+def rodrigues(w0, w1, w2):
     """exp([w]x): the rotation by |w| about w."""
     angle = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
     out = np.eye(3)
@@ -486,7 +486,7 @@ def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv
             break
         step = cholesky_solve(L, g)
         t = t + step[:3]
-        R = _rodrigues(step[3], step[4], step[5]) @ R
+        R = rodrigues(step[3], step[4], step[5]) @ R
         r, J = stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
                                 sigma_left, sigma_right)
         previous, cost = cost, np.dot(r, r)

@@ -266,10 +266,8 @@ def _mirrored_start(model: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[np
     sine = np.sqrt(axis @ axis)
     if sine < 1e-9:
         return R.copy(), t.copy()  # seen exactly head-on: the two minima coincide
-    angle = np.arctan2(sine, normal @ mirrored)
-    k = axis / sine
-    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-    flip = np.eye(3) + np.sin(angle) * K + (1.0 - np.cos(angle)) * (K @ K)  # Rodrigues
+    turn = axis * (np.arctan2(sine, normal @ mirrored) / sine)
+    flip = camera_kernels.rodrigues(turn[0], turn[1], turn[2])
     R_m = flip @ R
     return R_m, centre - R_m @ model_centre
 
