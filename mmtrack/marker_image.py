@@ -51,8 +51,9 @@ def disc_image_rays(centres: np.ndarray, normals: np.ndarray, radius: float | np
     return _conic_centres(conics)
 
 
-#: points on a marker's outline: the inscribed polygon's centroid is the outline's to ~3e-4 px
-OUTLINE_POINTS = 64
+#: phases on a marker's outline: Green's integrals by the trapezoid rule converge geometrically, and 12 already
+#: agree with a 20,000-gon to 1e-6 px on random lenses and poses (:func:`mmtrack.camera_kernels.outline_centroids`)
+OUTLINE_POINTS = 16
 
 
 def _marker_arrays(centres: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -62,16 +63,19 @@ def _marker_arrays(centres: np.ndarray, normals: np.ndarray) -> tuple[np.ndarray
 
 
 def outline_points(centres: np.ndarray, normals: np.ndarray, radius: float, kind: str,
-                   count: int = OUTLINE_POINTS) -> np.ndarray:
-    """(N, count, 3) camera-frame points whose images outline each marker's image.
+                   count: int = OUTLINE_POINTS) -> tuple[np.ndarray, np.ndarray]:
+    """(N, count, 3) camera-frame points on each marker's outline, and their derivatives along it.
 
-    A disc's rim, or a sphere's limb (:func:`mmtrack.camera_kernels.outline_circles`).
+    A disc's rim, or a sphere's limb (:func:`mmtrack.camera_kernels.outline_circles`), at equally spaced phases p:
+    ``middle + ring (cos p e1 + sin p e2)`` and ``ring (-sin p e1 + cos p e2)``.
     """
     middle, e1, e2, ring = camera_kernels.outline_circles(*_marker_arrays(centres, normals), float(radius),
                                                           kind == "sphere")
     phase = 2 * np.pi * np.arange(count) / count
-    return middle[:, None, :] + ring[:, None, None] * (np.cos(phase)[None, :, None] * e1[:, None, :]
-                                                        + np.sin(phase)[None, :, None] * e2[:, None, :])
+    cosines, sines = np.cos(phase)[None, :, None], np.sin(phase)[None, :, None]
+    radial = ring[:, None, None] * (cosines * e1[:, None, :] + sines * e2[:, None, :])
+    tangent = ring[:, None, None] * (cosines * e2[:, None, :] - sines * e1[:, None, :])
+    return middle[:, None, :] + radial, tangent
 
 
 def project_image_centroids(camera: Camera, centres: np.ndarray, normals: np.ndarray, radius: float,
@@ -79,29 +83,37 @@ def project_image_centroids(camera: Camera, centres: np.ndarray, normals: np.nda
     """(N, 2) distorted pixels where an ideal detector puts each marker (camera-frame centres and normals).
 
     The centroid of the marker's image *in the distorted image*: its outline
-    projected through the lens (:func:`outline_points`), then the area centroid
-    of that polygon (the shoelace formula). A retroreflector's image is uniformly
-    bright, so this is its intensity centroid too. Mapping the undistorted conic
-    centre through the distortion instead misses a second-order term that grows
-    with the blob's size and the lens's curvature: 0.05-0.1 px for a 20 px blob
-    near the edge of a k1 = -0.3 lens.
+    (:func:`outline_points`) through the lens, and the area centroid inside it by
+    Green's theorem (:func:`mmtrack.camera_kernels.outline_centroids` has the
+    integrals). A retroreflector's image is uniformly bright, so this is its
+    intensity centroid too. Mapping the undistorted conic centre through the
+    distortion instead misses a second-order term that grows with the blob's size
+    and the lens's curvature: 0.05-0.1 px for a 20 px blob near the edge of a
+    k1 = -0.3 lens.
     """
     if camera.kernel_coefficients is not None:
         return camera_kernels.marker_outline_centroids(camera.kernel_intrinsics, camera.kernel_coefficients,
                                                        *_marker_arrays(centres, normals), float(radius),
                                                        kind == "sphere", OUTLINE_POINTS)
-    outline = outline_points(centres, normals, radius, kind)
-    count, samples = outline.shape[:2]
-    uv = camera.project(outline.reshape(-1, 3)).reshape(count, samples, 2)
-    x, y = uv[..., 0], uv[..., 1]
-    x_next, y_next = np.roll(x, -1, axis=1), np.roll(y, -1, axis=1)
-    cross = x * y_next - x_next * y
-    area = 0.5 * cross.sum(axis=1)
-    centroid = np.stack([((x + x_next) * cross).sum(axis=1), ((y + y_next) * cross).sum(axis=1)], axis=1)
-    flat = np.abs(area) < 1e-9  # a disc seen edge-on: its image is a segment, centred where its outline is
+    # lens models the kernels lack: the same integrals, the lens's Jacobian from distort_normalized
+    from mmtrack.rig import distort_normalized
+
+    points, tangents = outline_points(centres, normals, radius, kind)
+    count, samples = points.shape[:2]
+    depth = points[..., 2:3]
+    xy = points[..., :2] / depth
+    dxy = (tangents[..., :2] - xy * tangents[..., 2:3]) / depth
+    uv, J = distort_normalized(camera.K, camera.D, xy.reshape(-1, 2))
+    duv = np.einsum("nij,nj->ni", J, dxy.reshape(-1, 2))
+    u, v = uv[:, 0].reshape(count, samples), uv[:, 1].reshape(count, samples)
+    du, dv = duv[:, 0].reshape(count, samples), duv[:, 1].reshape(count, samples)
+    area = (u * dv - v * du).sum(axis=1)
+    centroid = np.stack([(u * u * dv).sum(axis=1), -(v * v * du).sum(axis=1)], axis=1)
+    # a disc seen edge-on: its image is a segment, centred where its outline is
+    flat = np.abs(area) * np.pi / samples < 1e-9
     with np.errstate(divide="ignore", invalid="ignore"):
-        centroid = centroid / (6 * area[:, None])
-    centroid[flat] = uv[flat].mean(axis=1)
+        centroid = centroid / area[:, None]
+    centroid[flat] = np.stack([u[flat].mean(axis=1), v[flat].mean(axis=1)], axis=1)
     return centroid
 
 

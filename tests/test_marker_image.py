@@ -49,9 +49,49 @@ def test_without_distortion_the_outline_centroid_is_the_conic_centre() -> None:
     centre, normal = np.array([0.1, -0.05, 0.45]), np.array([0.5, 0.1, -0.86])
     ray = disc_image_rays(centre, normal, 0.015)[0]
     conic = K[:2, :2] @ ray + K[:2, 2]
-    # the inscribed polygon's centroid converges as 1/points^2: 3e-4 px with 64 points
+    # Green's integrals by the trapezoid rule converge geometrically in the phases: at 16, rounding is what is left
     np.testing.assert_allclose(project_image_centroids(camera, centre[None], normal[None], 0.015, "disc")[0], conic,
-                               atol=5e-4)
+                               atol=1e-9)
+
+
+def _dense_polygon_centroid(camera: Camera, middle: np.ndarray, e1: np.ndarray, e2: np.ndarray, ring: float,
+                            vertices: int = 20000) -> np.ndarray:
+    """The shoelace centroid of the outline's image sampled at ``vertices`` points: off by O(size^2 / vertices^2),
+    ~1e-7 px for the largest blob drawn below."""
+    phase = 2 * np.pi * np.arange(vertices) / vertices
+    outline = middle + ring * (np.cos(phase)[:, None] * e1 + np.sin(phase)[:, None] * e2)
+    u, v = camera.project(outline).T
+    u_next, v_next = np.roll(u, -1), np.roll(v, -1)
+    cross = u * v_next - u_next * v
+    return np.array([((u + u_next) * cross).sum(), ((v + v_next) * cross).sum()]) / (3 * cross.sum())
+
+
+def test_outline_centroid_is_exact_on_random_lenses_and_poses() -> None:
+    """Near, oblique, off-axis discs and spheres through random lenses, against a 20,000-gon: both the compiled
+    path and the one for lens models the kernels lack (the same lens written as 12 coefficients)."""
+    from mmtrack.camera_kernels import normalize, outline_circles
+    from mmtrack.geometry import so3_exp
+    from mmtrack.sim.generalization import random_rig
+
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        camera = random_rig(rng).left
+        width, height = 640, 480
+        pixel = np.array([[rng.uniform(0, width), rng.uniform(0, height)]])
+        ray = normalize(camera.kernel_intrinsics, camera.kernel_coefficients, pixel)[0]
+        centre = np.array([ray[0], ray[1], 1.0]) * rng.uniform(0.25, 3.0)
+        normal = so3_exp(rng.normal(0, 0.6, 3)) @ np.array([0.0, 0.0, -1.0])
+        normal = normal if normal @ centre < 0 else -normal  # a disc facing the camera
+        radius, kind = rng.uniform(0.005, 0.03), ("disc", "sphere")[rng.integers(2)]
+        middle, e1, e2, ring = outline_circles(centre[None], normal[None], radius, kind == "sphere")
+        expected = _dense_polygon_centroid(camera, middle[0], e1[0], e2[0], ring[0])
+        twelve = np.zeros(12)
+        twelve[:len(camera.D)] = camera.D
+        other_model = Camera(camera.K, twelve)
+        assert other_model.kernel_coefficients is None
+        for lens in (camera, other_model):
+            np.testing.assert_allclose(project_image_centroids(lens, centre[None], normal[None], radius, kind)[0],
+                                       expected, atol=1e-5)
 
 
 def test_shift_vanishes_head_on_and_grows_with_obliquity() -> None:
