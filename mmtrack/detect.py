@@ -190,8 +190,8 @@ def threshold_level(grey: np.ndarray, config: DetectorConfig) -> tuple[float, fl
 class BlobDetector:
     """Configured once, then asked for the blobs of each frame of one camera.
 
-    Keeps what is worth keeping between frames: the threshold buffer, the
-    label buffer the fit uses, and the estimate of the camera's shot noise
+    Keeps what is worth keeping between frames: the pixel-owner map the fit
+    uses, and the estimate of the camera's shot noise
     (``kappa``, grey levels of variance per grey level of light) learned from
     the fits' residuals.
     """
@@ -201,16 +201,14 @@ class BlobDetector:
 
     def __init__(self, config: DetectorConfig | None = None) -> None:
         self.config = config or DetectorConfig()
-        # sized by the first frame: a threshold buffer and the fit's pixel-owner map (-1 everywhere between calls)
-        self._binary: np.ndarray = np.empty((0, 0), np.uint8)
+        # sized by the first frame: the fit's pixel-owner map (-1 everywhere between calls)
         self._owner: np.ndarray = np.empty((0, 0), np.int64)
         self._shot_sums = np.zeros(2)
         self.kappa = 0.0
 
     def detect(self, image: np.ndarray) -> Blobs:
         grey = to_grey(image, self.config)
-        if self._binary.shape != grey.shape:
-            self._binary = np.empty_like(grey)
+        if self._owner.shape != grey.shape:
             self._owner = np.full(grey.shape, -1, np.int64)
         if self.config.method == "paper":
             return _detect_paper(grey, self.config)
@@ -219,11 +217,10 @@ class BlobDetector:
     def _detect_components(self, grey: np.ndarray) -> Blobs:
         config = self.config
         level, background, noise = threshold_level(grey, config)
-        cv2.threshold(grey, min(level, 254.0), 255, cv2.THRESH_BINARY, dst=self._binary)
-        found = cv2.findNonZero(self._binary)
-        if found is None:
+        # above floor(level), as cv2.threshold compares 8-bit pixels; at most 254, so that saturation is foreground
+        points = blob_kernels.foreground_points(np.ascontiguousarray(grey), int(np.floor(min(level, 254.0))))
+        if len(points) == 0:
             return Blobs.empty(background, noise)
-        points = found.reshape(-1, 2).astype(np.int64)
         labels, count = blob_kernels.label_foreground(points)
         moments = blob_kernels.component_moments(grey, points, labels, count, background)
         area, flux, peak = moments[:, 0], moments[:, 1], moments[:, 2]

@@ -178,6 +178,26 @@ def test_connected_components_match_opencv() -> None:
         assert all(len(v) == 1 for v in ours.values())  # each of our components is one of OpenCV's
 
 
+def test_foreground_points_are_opencvs_threshold_then_find_non_zero() -> None:
+    """The detector's one kernel against the two OpenCV calls it replaces: the same pixels in the same order, on
+    dense, sparse and saturated frames and at fractional, negative and saturating levels."""
+    import cv2
+
+    from mmtrack import blob_kernels
+
+    rng = np.random.default_rng(5)
+    for trial in range(200):
+        image = rng.integers(0, 256, (int(rng.integers(1, 60)), int(rng.integers(1, 80)))).astype(np.uint8)
+        if trial % 2:
+            image = ((image > 250) * 255).astype(np.uint8)
+        level = float(rng.choice([rng.uniform(-5.0, 260.0), float(rng.integers(0, 256)), 254.0, 255.0]))
+        _, binary = cv2.threshold(image, min(level, 254.0), 255, cv2.THRESH_BINARY)
+        found = cv2.findNonZero(binary)
+        expected = np.zeros((0, 2), np.int64) if found is None else found.reshape(-1, 2).astype(np.int64)
+        ours = blob_kernels.foreground_points(image, int(np.floor(min(level, 254.0))))
+        np.testing.assert_array_equal(ours, expected)
+
+
 def test_two_merged_markers_are_measured_between_them_far_outside_either_gate() -> None:
     """Two overlapping discs look like one disc swept by motion, and are fitted as one: at their middle.
 
