@@ -693,6 +693,59 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
 
 
 @numba.njit(cache=True, nogil=True)
+def detect_blobs(grey: np.ndarray, level: int, background: float, noise: float, kappa: float, min_area: float,
+                 max_area: float, min_peak: float, max_elongation: float, max_blobs: int, cluttered_blobs: int,
+                 centroids: bool, psf_sigma: float, margin: int, sigma_floor: float, saturated_floor: float,
+                 owner: np.ndarray):
+    """One frame's blobs from its threshold ``level`` (an integer grey level, see :func:`foreground_points`):
+    foreground, components, the choice among them, and per blob either the model fit or the centroid.
+
+    Returns ``(uv, radius, area, peak, score, sigma, cluttered, fitted, shot_sums)``, the fields of
+    ``mmtrack.detect.Blobs`` (``cluttered``: the candidates' count when there were more than
+    ``cluttered_blobs``, else 0); ``fitted`` whether the model was fitted, and then ``shot_sums`` the converged
+    fits' ``sum (r^2 - var_bg) signal`` and ``sum signal^2`` for the caller's estimate of kappa. One call a
+    frame: the five kernels and the numpy steps between them cost ~35 us a frame in calls and small arrays.
+    """
+    empty = np.zeros(0)
+    shot_sums = np.zeros(2)
+    points = foreground_points(grey, level)
+    if points.shape[0] == 0:
+        return np.zeros((0, 2)), empty, empty, empty, empty, empty, 0, False, shot_sums
+    labels, count = label_foreground(points)
+    moments = component_moments(grey, points, labels, count, background)
+    chosen, cluttered = choose_components(moments, min_area, max_area, min_peak, max_elongation, max_blobs,
+                                          cluttered_blobs)
+    n = chosen.shape[0]
+    if n == 0:
+        return np.zeros((0, 2)), empty, empty, empty, empty, empty, 0, False, shot_sums
+    area, peak, score = np.empty(n), np.empty(n), np.empty(n)
+    floor = np.empty(n)
+    for i in range(n):
+        k = chosen[i]
+        area[i], score[i], peak[i] = moments[k, 0], moments[k, 1], moments[k, 2]
+        floor[i] = saturated_floor if peak[i] + background >= 255 else sigma_floor
+    uv = np.empty((n, 2))
+    radius, sigma = np.empty(n), np.empty(n)
+    if centroids or cluttered:
+        for i in range(n):
+            k = chosen[i]
+            uv[i, 0], uv[i, 1] = moments[k, 3], moments[k, 4]
+            radius[i] = 2.0 * np.sqrt(max(0.5 * (moments[k, 5] + moments[k, 6]), 0.0))
+            sigma[i] = np.sqrt(noise**2 * moments[k, 13] / score[i] ** 2 + floor[i] ** 2)
+        return uv, radius, area, peak, score, sigma, cluttered, False, shot_sums
+    params, stats = fit_blobs(grey, points, labels, moments, chosen, background, noise**2, kappa, psf_sigma, margin,
+                              255.0, owner)
+    for i in range(n):
+        uv[i, 0], uv[i, 1] = params[i, 0], params[i, 1]
+        sigma[i] = np.sqrt(0.5 * (stats[i, 0] + stats[i, 1]) + floor[i] ** 2)
+        radius[i] = 2.0 * np.sqrt(params[i, 6] ** 2 / 4 + params[i, 7] ** 2)
+        if stats[i, 5] == 1:  # a fit that converged (not one the centroid stood in for)
+            shot_sums[0] += stats[i, 6]
+            shot_sums[1] += stats[i, 7]
+    return uv, radius, area, peak, score, sigma, cluttered, True, shot_sums
+
+
+@numba.njit(cache=True, nogil=True)
 def _histogram_quantile(counts: np.ndarray, first_edge: float, level: float) -> float:
     """Quantile of integer data from its histogram, each value spread evenly over its unit bin."""
     total = 0.0

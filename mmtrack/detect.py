@@ -217,43 +217,24 @@ class BlobDetector:
     def _detect_components(self, grey: np.ndarray) -> Blobs:
         config = self.config
         level, background, noise = threshold_level(grey, config)
-        # above floor(level), as cv2.threshold compares 8-bit pixels; at most 254, so that saturation is foreground
-        points = blob_kernels.foreground_points(np.ascontiguousarray(grey), int(np.floor(min(level, 254.0))))
-        if len(points) == 0:
-            return Blobs.empty(background, noise)
-        labels, count = blob_kernels.label_foreground(points)
-        moments = blob_kernels.component_moments(grey, points, labels, count, background)
-        area, flux, peak = moments[:, 0], moments[:, 1], moments[:, 2]
-        mu20, mu02 = moments[:, 5], moments[:, 6]
-        chosen, cluttered = blob_kernels.choose_components(
-            moments, float(config.min_area), float(config.max_area), float(config.min_peak),
-            float(config.max_elongation), int(config.max_blobs), int(config.cluttered_blobs))
-        if len(chosen) == 0:
-            return Blobs.empty(background, noise)
-        saturated = peak[chosen] + background >= 255
-        floor = np.where(saturated, config.saturated_floor_px, config.sigma_floor_px)
-        radius = 2.0 * np.sqrt(np.maximum(0.5 * (mu20 + mu02), 0.0))[chosen]
-        if config.method == "centroid" or cluttered:
-            uv = moments[chosen, 3:5]
-            sigma = np.sqrt(noise**2 * moments[chosen, 13] / flux[chosen] ** 2 + floor**2)
-        else:
-            params, stats = blob_kernels.fit_blobs(
-                grey, points, labels, moments, chosen, float(background), float(noise**2), float(self.kappa),
-                float(config.psf_sigma_px), int(config.fit_margin_px), 255.0, self._owner)
-            # A blob the model fits poorly — two markers merged, a big disc bent by a strong lens — keeps its place:
-            # the kernel then reports the light's centroid with its disagreement from the model's centre added to
-            # the uncertainty, and it is the gates downstream that tell a merged blob from its markers' predictions.
-            self._learn_shot_noise(stats)
-            uv = params[:, :2]
-            sigma = np.sqrt(0.5 * (stats[:, 0] + stats[:, 1]) + floor**2)
-            radius = 2.0 * np.sqrt(params[:, 6] ** 2 / 4 + params[:, 7] ** 2)
-        return Blobs(uv, radius, area[chosen], peak[chosen], flux[chosen], sigma, background, noise, cluttered)
+        # A blob the model fits poorly — two markers merged, a big disc bent by a strong lens — keeps its place:
+        # the fit then reports the light's centroid with its disagreement from the model's centre added to the
+        # uncertainty, and it is the gates downstream that tell a merged blob from its markers' predictions.
+        uv, radius, area, peak, score, sigma, cluttered, fitted, shot_sums = blob_kernels.detect_blobs(
+            np.ascontiguousarray(grey),
+            # above floor(level), as cv2.threshold compares 8-bit pixels; at most 254, so saturation is foreground
+            int(np.floor(min(level, 254.0))), float(background), float(noise), float(self.kappa),
+            float(config.min_area), float(config.max_area), float(config.min_peak), float(config.max_elongation),
+            int(config.max_blobs), int(config.cluttered_blobs), config.method == "centroid",
+            float(config.psf_sigma_px), int(config.fit_margin_px), float(config.sigma_floor_px),
+            float(config.saturated_floor_px), self._owner)
+        if fitted:
+            self._learn_shot_noise(shot_sums)
+        return Blobs(uv, radius, area, peak, score, sigma, background, noise, int(cluttered))
 
-    def _learn_shot_noise(self, stats: np.ndarray) -> None:
+    def _learn_shot_noise(self, shot_sums: np.ndarray) -> None:
         """``kappa = sum (r^2 - var_bg) signal / sum signal^2`` over the converged fits of recent frames."""
-        converged = stats[:, 5] == 1  # a fit that converged (not one the centroid stood in for)
-        self._shot_sums = self.SHOT_NOISE_MEMORY * self._shot_sums + np.array(
-            [stats[converged, 6].sum(), stats[converged, 7].sum()])
+        self._shot_sums = self.SHOT_NOISE_MEMORY * self._shot_sums + shot_sums
         if self._shot_sums[1] > 0:
             self.kappa = max(float(self._shot_sums[0] / self._shot_sums[1]), 0.0)
 
