@@ -1,7 +1,7 @@
 """One body's sliding-window factor graph: its observations in, smoothed poses with covariances out.
 
 GTSAM's ``IncrementalFixedLagSmoother`` (iSAM2 with variables older than the
-lag marginalised out). Variables, per frame k:
+lag marginalised out, every fifth update: ``_MARGINALIZE_EVERY``). Variables, per frame k:
 
 * ``X(k)``: ``Pose3`` of the **left camera in the body frame**, ``T_body_left``
   (the inverse of the output ``T_left_body``). This is GTSAM's own setting —
@@ -83,6 +83,15 @@ _ONE_STEP_RESIDUAL = 3.0
 _START_ITERATIONS = 5
 #: frames between refreshes of the velocity's marginal covariance
 _VELOCITY_COVARIANCE_EVERY = 5
+#: frames between marginalisations: the window keeps everything for this many updates, then lets go at once of
+#: what is older than the lag (so it spans the lag to the lag plus this many frames, never less). GTSAM's
+#: fixed-lag smoother otherwise marginalises at every update, under an ordering that keeps the leaving keys first
+#: and puts the newest frame anywhere; between marginalisations iSAM2's own ordering puts the newest frame at
+#: the root, where its marginal covariance is cheapest. A followed frame's tracking took 0.89x as long at 5
+#: frames, 0.87x at 10 (filtered positions within 4e-8 m at 5).
+_MARGINALIZE_EVERY = 5
+#: the lag between marginalisations: nothing is old enough to leave
+_KEEP_ALL = float("inf")
 
 
 def _tangent_map(t: np.ndarray) -> np.ndarray:
@@ -268,6 +277,7 @@ class BodyWindow:
                                               gtsam.StateData(X(k), V(k), t), self.q))
         stamps: dict[int, float] = {X(k): t, V(k): t}
         consider = self._add_measurements(graph, stamps, observation, k, t, start.inverse().matrix(), centres)
+        self.smoother.setSmootherLag(self.settings.lag if k % _MARGINALIZE_EVERY == 0 else _KEEP_ALL)
         self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
         # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started. Where even the
         # robust start misses the detections by more than their noise (an outlier, too few detections to fit),
