@@ -50,7 +50,7 @@ class SmootherConfig:
     """The sliding-window factor graph (see ``mmtrack/smoother.py``)."""
 
     enabled: bool = True
-    lag: float = 0.3  # seconds kept in the window
+    lag: float = 0.3  # seconds kept in the window (at least: what is older leaves every fifth frame)
     estimate: str = "filtered"  # what `track` writes: "filtered" (latest) or "smoothed" (lag-delayed)
     # also keep the lag-delayed smoothed estimates (Tracker.smoothed, finish()); each costs a marginal
     # covariance, so they are computed only when asked for. estimate: smoothed implies it.
