@@ -187,13 +187,15 @@ def run_generalization_speed(scenes: int = 40, frames: int = 30, first_seed: int
 
     Each scene's median over its frames after the first three (acquisition);
     grouped by image size and number of bodies, since the targets are stated
-    for 640x480 pairs.
+    for 640x480 pairs. The p99 is of every such frame of the group's scenes
+    pooled: the periodic identity check and re-acquisitions make it.
     """
     from mmtrack.sim.generalization import generate_scenes
 
     lines = [f"speed on {scenes} generated scenes (seeds {first_seed}-{first_seed + scenes - 1}), {pin_to_one_core()}: "
-             "each scene's median ms a frame, end to end with the smoother"]
+             "each scene's median ms a frame, end to end with the smoother; p99 of all their frames"]
     groups: dict[str, list[float]] = {}
+    pooled: dict[str, list[np.ndarray]] = {}
     for scene in generate_scenes(scenes, frames, first_seed):
         sim_frames = list(render_frames(scene, scene.rig, seed=scene.seed))
         ms = _end_to_end_ms(Tracker(scene.rig, scene.bodies, TrackerConfig()), sim_frames, skip=3)
@@ -202,10 +204,12 @@ def run_generalization_speed(scenes: int = 40, frames: int = 30, first_seed: int
         bodies = f"{len(scene.bodies)} bod{'y' if len(scene.bodies) == 1 else 'ies'}"
         for key in (f"{size}, {bodies}", "all scenes"):
             groups.setdefault(key, []).append(float(np.median(ms)))
+            pooled.setdefault(key, []).append(ms)
     for key in sorted(groups):
         values = np.array(groups[key])
         lines.append(f"  {key:<26s} {len(values):3d} scenes  median {np.median(values):6.3f} ms  90% "
-                     f"{np.percentile(values, 90):6.3f}  max {values.max():6.3f}")
+                     f"{np.percentile(values, 90):6.3f}  max {values.max():6.3f}  |  frames p99 "
+                     f"{np.percentile(np.concatenate(pooled[key]), 99):6.3f} ms")
     return lines
 
 
