@@ -2,7 +2,8 @@
 
 ``foreground_points`` lists the pixels above the threshold (one vectorised pass
 over the frame, then only the rows that reach above it); the two kernels after
-it work on those few hundred pixels alone, never on the whole frame:
+it work on those few hundred pixels alone, never on the whole frame, and
+``detect_blobs`` runs them all for one frame in a single call:
 
 ``label_foreground``
     Connected components (8-connected) of the foreground pixels that

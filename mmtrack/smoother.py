@@ -87,8 +87,8 @@ _VELOCITY_COVARIANCE_EVERY = 5
 #: what is older than the lag (so it spans the lag to the lag plus this many frames, never less). GTSAM's
 #: fixed-lag smoother otherwise marginalises at every update, under an ordering that keeps the leaving keys first
 #: and puts the newest frame anywhere; between marginalisations iSAM2's own ordering puts the newest frame at
-#: the root, where its marginal covariance is cheapest. A followed frame's tracking took 0.89x as long at 5
-#: frames, 0.87x at 10 (filtered positions within 4e-8 m at 5).
+#: the root, where its marginal covariance is cheapest (33 us instead of 102). A followed frame's tracking took
+#: 0.86x as long at 5 frames (interleaved, one body), and 10 measured no faster; filtered positions within 5e-8 m.
 _MARGINALIZE_EVERY = 5
 #: the lag between marginalisations: nothing is old enough to leave
 _KEEP_ALL = float("inf")
