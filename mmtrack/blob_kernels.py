@@ -276,23 +276,36 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
         p[11]
     inv = 1.0 / (SQRT2 * s)
     norm = 1.0 / (SQRT2PI * s)
+    inv_s = 1.0 / s
     weight = 1.0 / sweeps
+    # A copy more than FLAT_ERF blur widths inside or outside the rim is flat template, 1 or 0, and all its shape
+    # derivatives vanish, to exp(-FLAT_ERF^2) ~ 1e-7 (the erf approximation's own accuracy). Most copies of a big
+    # blob's pixels are such (its inside, the background ring): they are told apart by rho^2 alone, with no sqrt
+    # and no exp. rho^2 at the copy f is the quadratic c - 2 f b + f^2 a of the pixel's offset d from the centre:
+    # c = d' M d, b = l' M d, a = l' M l, with M the elliptical metric.
+    flat = FLAT_ERF * SQRT2 * s
+    inside2 = (R - flat) ** 2 if R > flat else -1.0
+    outside2 = (R + flat) ** 2
+    Ml1, Ml2 = (1.0 + e1) * l1 + e2 * l2, e2 * l1 + (1.0 - e1) * l2
+    a_ll = l1 * Ml1 + l2 * Ml2
     for n in range(xs.shape[0]):
         x, y = xs[n], ys[n]
+        d1, d2 = x - u, y - v
+        Md1, Md2 = (1.0 + e1) * d1 + e2 * d2, e2 * d1 + (1.0 - e1) * d2
+        c_dd = d1 * Md1 + d2 * Md2
+        b_ld = l1 * Md1 + l2 * Md2
         T = dT_du = dT_dv = dT_dR = dT_ds = dT_de1 = dT_de2 = dT_dl1 = dT_dl2 = 0.0
         for q in range(sweeps):
             f = (2.0 * q + 1.0) / sweeps - 1.0 if sweeps > 1 else 0.0
-            dx, dy = x - u - f * l1, y - v - f * l2
-            rho2 = (1.0 + e1) * dx * dx + 2.0 * e2 * dx * dy + (1.0 - e1) * dy * dy
+            rho2 = c_dd + f * (f * a_ll - 2.0 * b_ld)
+            if rho2 >= outside2:
+                continue
+            if rho2 <= inside2:
+                T += 1.0
+                continue
+            dx, dy = d1 - f * l1, d2 - f * l2
             rho = math.sqrt(max(rho2, 1e-18))
             a = (R - rho) * inv
-            if a > FLAT_ERF or a < -FLAT_ERF:
-                # more than FLAT_ERF blur widths inside or outside the rim: the template is 1 or 0 and every
-                # shape derivative vanishes, to exp(-FLAT_ERF^2) ~ 1e-7 — the erf approximation's own accuracy.
-                # Most pixels of a big blob are such (its inside and the background ring), and skip the exps.
-                if a > 0.0:
-                    T += 1.0
-                continue
             ea = math.exp(-a * a)
             b = (R + rho) * inv
             if b > FLAT_ERF:
@@ -305,9 +318,10 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
             T += 0.5 * (_erf(a, ea) + erf_b)
             k = (eb - ea) * norm / rho
             dT_dR += (ea + eb) * norm
-            dT_ds -= ((R - rho) * ea + (R + rho) * eb) * norm / s
-            du = -k * ((1.0 + e1) * dx + e2 * dy)
-            dv = -k * (e2 * dx + (1.0 - e1) * dy)
+            dT_ds -= ((R - rho) * ea + (R + rho) * eb) * norm * inv_s
+            # M (dx, dy) = M d - f M l
+            du = -k * (Md1 - f * Ml1)
+            dv = -k * (Md2 - f * Ml2)
             dT_du += du
             dT_dv += dv
             dT_dl1 += f * du
