@@ -40,6 +40,7 @@ numpy's per-call cost the same fit takes ~1 ms per image, here ~20 us.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numba
 import numpy as np
@@ -471,90 +472,127 @@ def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _start(p: np.ndarray, moment: np.ndarray, background: float, s0: float, swept: bool) -> None:
-    """Fill p with a first guess from a component's moments: a disc on an elliptical metric, or a swept disc."""
+def _start(p: np.ndarray, moment: np.ndarray, background: float, s0: float, longest_sweep: float) -> None:
+    """Fill p with a first guess from a component's moments: a disc on an elliptical metric, swept by at most
+    ``longest_sweep`` (half-length, px; 0: not swept) along the major axis, the metric keeping the rest of the
+    elongation."""
     mu20, mu02, mu11 = moment[5], moment[6], moment[7]
     trace = max(mu20 + mu02, 1e-6)
     spread = math.sqrt(0.25 * (mu20 - mu02) ** 2 + mu11 * mu11)
     major, minor = 0.5 * trace + spread, max(0.5 * trace - spread, 1e-6)
     p[:] = 0.0
     p[0], p[1] = moment[3], moment[4]
-    if swept:
-        # a disc swept along the major axis: the sweep adds L^2 / 12 to the variance along it
-        half = math.sqrt(3.0 * max(major - minor, 0.0))
+    # the elongation of the moments (a round blob's are noisy: a weak prior holds them near zero)
+    p[8] = (mu02 - mu20) / trace
+    p[9] = -2.0 * mu11 / trace
+    half = 0.0
+    if longest_sweep > 0.0:
+        # a sweep of half-length l along the major axis adds l^2 / 3 to the variance along it; the metric keeps
+        # the rest of the elongation, (major - minor) / (major + minor) of the reduced axes
+        half = min(math.sqrt(3.0 * max(major - minor, 0.0)), longest_sweep)
         angle = 0.5 * math.atan2(2.0 * mu11, mu20 - mu02)
         p[10], p[11] = half * math.cos(angle), half * math.sin(angle)
-        second = max(minor, 0.05)
-    else:
-        # the elongation of the moments (a round blob's are noisy: a weak prior holds them near zero)
-        p[8] = (mu02 - mu20) / trace
-        p[9] = -2.0 * mu11 / trace
-        second = max(math.sqrt(major * minor), 0.05)
+        kept = max(major - half * half / 3.0, minor)
+        scale = (kept - minor) / (kept + minor) / max(2.0 * spread / trace, 1e-12)
+        p[8] *= scale
+        p[9] *= scale
+        major = kept
+    second = max(math.sqrt(major * minor), 0.05)
     s = min(s0, 0.9 * math.sqrt(second))
     R = 2.0 * math.sqrt(max(second - s * s, 0.01))
     p[6], p[7] = R, s
     _clamp(p)
     p[2] = max(moment[2], 1.0) / max(math.erf(R / (SQRT2 * s)), 1e-3)
-    if swept:
-        p[2] *= max(math.sqrt(p[10] * p[10] + p[11] * p[11]) / max(R, 0.5), 1.0)  # the sweep dims the peak
+    p[2] *= max(half / max(R, 0.5), 1.0)  # a long sweep dims the peak
     p[3] = background
 
 
 @numba.njit(cache=True, nogil=True)
-def _levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
-                         var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray,
-                         J: np.ndarray, r: np.ndarray, w: np.ndarray, signal: np.ndarray,
-                         damping: float) -> tuple[float, float]:
-    """Fit p in place from the initial damping; returns (cost, converged), with H, g, J, r, w, signal evaluated
-    at the solution.
+def _sweep_count(half: float, s0: float) -> int:
+    """Copies of the disc for a sweep of half-length ``half``: odd (one at the centre), at most
+    ``SWEEP_SPACING_SIGMAS`` blur sigmas apart, and at least three (a sweep shrunk to nothing still has its
+    derivatives)."""
+    return min(1 + 2 * max(int(math.ceil(half / (SWEEP_SPACING_SIGMAS * s0))), 1), MAX_SWEEPS)
 
-    A trial is judged by its residuals under the current point's weights, the
-    objective its Gauss–Newton step minimises: the weights follow the model
-    (shot noise), and judged under its own, a step that brings the parameters
-    closer to the fixed point where weights and fit agree can cost more and
-    be refused over and over, which stalled one fit in twelve (on generated two-body scenes) short of it.
+
+def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, float, int]]:
+    """The Levenberg–Marquardt loop, compiled for a fixed count of copies (``adaptive`` False: a disc) or for one
+    that follows the sweep (a swept disc). Two compilations of one loop: a count that may change from pass to pass
+    keeps the compiler from specialising the fixed one, whose fits were then 10% slower on the bench's frames.
     """
-    trial = np.empty(N_PARAMS)
-    H_trial = np.empty((N_PARAMS, N_PARAMS))
-    g_trial = np.empty(N_PARAMS)
-    w_current = np.empty_like(w)
-    weighted = np.empty_like(J)
-    lam = damping
-    cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
-    converged = 0.0
-    current = True  # r, w, signal were evaluated at p
-    for _ in range(MAX_ITERATIONS):
-        damped = H.copy()
-        for a in range(N_PARAMS):
-            damped[a, a] += lam * max(H[a, a], 1e-12) + 1e-12
-        step = _solve(damped, g)
-        if lam <= DECREMENT_DAMPING and np.dot(g, step) < CONVERGED_DECREMENT:
-            converged = 1.0
-            break
-        for a in range(N_PARAMS):
-            trial[a] = p[a] + step[a]
-        _clamp(trial)
-        if current:
-            w_current[:] = w
-        # one pass gives the trial's cost and, if it is taken, the next step's information
-        trial_cost, trial_cost_now = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H_trial,
-                                                  g_trial, J, r, w, signal, w_current, weighted)
-        if trial_cost_now <= cost:
-            p[:] = trial
-            H[:, :] = H_trial
-            g[:] = g_trial
-            cost = trial_cost
-            current = True
-            lam = max(lam * 0.2, 1e-7)
-            if abs(step[0]) < CONVERGED_PX and abs(step[1]) < CONVERGED_PX:
+    @numba.njit(cache=True, nogil=True)
+    def levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
+                             var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray,
+                             J: np.ndarray, r: np.ndarray, w: np.ndarray, signal: np.ndarray,
+                             damping: float) -> tuple[float, float, int]:
+        """Fit p in place from the initial damping; returns (cost, converged, sweeps), with H, g, J, r, w, signal
+        evaluated at the solution under the final number of copies ``sweeps``.
+
+        ``adaptive``, a swept disc's copies follow its sweep: each trial is evaluated
+        with :func:`_sweep_count` copies of its own sweep's length, so a sweep that
+        grows from the short start keeps its copies dense and one that stays short
+        costs a few copies a pass. The cost a trial is judged against was then
+        computed with the current point's count: the two templates differ by the
+        comb's ripple (``SWEEP_SPACING_SIGMAS``), and only in a step where the
+        count changes, which it does not near convergence.
+
+        A trial is judged by its residuals under the current point's weights, the
+        objective its Gauss–Newton step minimises: the weights follow the model
+        (shot noise), and judged under its own, a step that brings the parameters
+        closer to the fixed point where weights and fit agree can cost more and
+        be refused over and over, which stalled one fit in twelve (on generated two-body scenes) short of it.
+        """
+        trial = np.empty(N_PARAMS)
+        H_trial = np.empty((N_PARAMS, N_PARAMS))
+        g_trial = np.empty(N_PARAMS)
+        w_current = np.empty_like(w)
+        weighted = np.empty_like(J)
+        lam = damping
+        cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
+        converged = 0.0
+        current = True  # r, w, signal were evaluated at p
+        for _ in range(MAX_ITERATIONS):
+            damped = H.copy()
+            for a in range(N_PARAMS):
+                damped[a, a] += lam * max(H[a, a], 1e-12) + 1e-12
+            step = _solve(damped, g)
+            if lam <= DECREMENT_DAMPING and np.dot(g, step) < CONVERGED_DECREMENT:
                 converged = 1.0
                 break
-        else:
-            current = False
-            lam *= 10.0
-    if not current:  # the last pass was a rejected trial's
-        _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
-    return cost, converged
+            for a in range(N_PARAMS):
+                trial[a] = p[a] + step[a]
+            _clamp(trial)
+            if current:
+                w_current[:] = w
+            trial_sweeps = sweeps
+            if adaptive:
+                trial_sweeps = _sweep_count(math.sqrt(trial[10] * trial[10] + trial[11] * trial[11]), s0)
+            # one pass gives the trial's cost and, if it is taken, the next step's information
+            trial_cost, trial_cost_now = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, trial_sweeps,
+                                                      H_trial, g_trial, J, r, w, signal, w_current, weighted)
+            if trial_cost_now <= cost:
+                p[:] = trial
+                H[:, :] = H_trial
+                g[:] = g_trial
+                cost = trial_cost
+                sweeps = trial_sweeps
+                current = True
+                lam = max(lam * 0.2, 1e-7)
+                if abs(step[0]) < CONVERGED_PX and abs(step[1]) < CONVERGED_PX:
+                    converged = 1.0
+                    break
+            else:
+                current = False
+                lam *= 10.0
+        if not current:  # the last pass was a rejected trial's
+            _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
+        return cost, converged, sweeps
+
+    return levenberg_marquardt
+
+
+_levenberg_marquardt = _levenberg_marquardt_kernel(False)
+_levenberg_marquardt_swept = _levenberg_marquardt_kernel(True)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -640,25 +678,42 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         spread = math.sqrt(0.25 * (mu20 - mu02) ** 2 + mu11 * mu11)
         major, minor = 0.5 * trace + spread, max(0.5 * trace - spread, 1e-6)
         p = params[n]
-        _start(p, moments[k], background, s0, False)
+        _start(p, moments[k], background, s0, 0.0)
         if pixels <= N_PARAMS:
             continue  # nothing to fit: the moments stand, unconverged
         sweeps = 1
-        cost, converged = _levenberg_marquardt(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w,
-                                               signal, ELLIPSE_DAMPING)
+        cost, converged, _ = _levenberg_marquardt(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r,
+                                                  w, signal, ELLIPSE_DAMPING)
         if major > 1.5 * minor:
             # Elongated: an oblique disc (an ellipse) or a disc swept by motion (a stadium). Their moments are
             # alike and each start can stall in the other's shape, so both are fitted and the better kept.
-            swept = np.empty(N_PARAMS)
-            _start(swept, moments[k], background, s0, True)
-            half = math.sqrt(swept[10] ** 2 + swept[11] ** 2)
-            sweep_count = min(1 + 2 * int(math.ceil(half / (SWEEP_SPACING_SIGMAS * s0))), MAX_SWEEPS)
+            # The swept fit starts from the better (by cost) of two guesses: the moments' elongation all sweep, and
+            # a sweep one blur sigma long with the rest of it an oblique disc. The second is the common elongated
+            # blob, a disc seen obliquely, whose fit shrinks the sweep to a pixel or less: on the generated scene
+            # of big discs (seed 78) it took 10.5 passes a fit of up to 21 copies from the first, 6.9 of three to
+            # five from the second. A long sweep is reached from either (to first order the template depends on
+            # l^2, and a Gauss–Newton step in l is then Newton's square-root iteration: 0.7, 3.4, 5.6, 6.2 px for
+            # a disc swept 12 px), but a small disc swept far can stall on the way (at a half-length of 3.6 px of
+            # its 4.7), which the first guess, then the cheaper, avoids.
             H_swept, g_swept = np.empty((N_PARAMS, N_PARAMS)), np.empty(N_PARAMS)
             J_swept = np.empty((N_PARAMS, pixels))
             r_swept, w_swept, signal_swept = np.empty(pixels), np.empty(pixels), np.empty(pixels)
-            swept_cost, swept_converged = _levenberg_marquardt(swept, xs, ys, values, xc, yc, var_bg, kappa, s0,
-                                                               sweep_count, H_swept, g_swept, J_swept, r_swept,
-                                                               w_swept, signal_swept, SWEPT_DAMPING)
+            scratch = np.empty_like(J_swept)
+            swept = np.empty(N_PARAMS)
+            candidate = np.empty(N_PARAMS)
+            best = np.inf
+            for longest in (s0, np.inf):
+                _start(candidate, moments[k], background, s0, longest)
+                count = _sweep_count(math.sqrt(candidate[10] ** 2 + candidate[11] ** 2), s0)
+                start_cost, _ = _information(candidate, xs, ys, values, xc, yc, var_bg, kappa, s0, count, H_swept,
+                                             g_swept, J_swept, r_swept, w_swept, signal_swept, w_swept, scratch)
+                if start_cost < best:
+                    best = start_cost
+                    swept[:] = candidate
+            sweep_count = _sweep_count(math.sqrt(swept[10] ** 2 + swept[11] ** 2), s0)
+            swept_cost, swept_converged, sweep_count = _levenberg_marquardt_swept(
+                swept, xs, ys, values, xc, yc, var_bg, kappa, s0, sweep_count, H_swept, g_swept, J_swept, r_swept,
+                w_swept, signal_swept, SWEPT_DAMPING)
             if swept_cost < cost:
                 p[:] = swept
                 cost, converged, sweeps = swept_cost, swept_converged, sweep_count

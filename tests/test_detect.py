@@ -111,6 +111,8 @@ from mmtrack.bench import BlobCell, measure_cell  # noqa: E402
     BlobCell(2.7, 40.0, 2.5, 12.0, (0.0, 0.0), (0.0, 0.0), 0.0, 0.6),  # small and dim: 16 sigmas of contrast
     BlobCell(4.0, 120.0, 3.0, 40.0, (0.02, -0.01), (0.0, 0.0), 0.3, 0.8),  # shot noise, a background gradient
     BlobCell(9.0, 60.0, 4.0, 5.0, (0.0, 0.0), (3.0, 1.0), 0.0, 0.5),  # larger, blurred by motion
+    # a small disc swept over more than its width: from the short-sweep start alone its fit stalls half-way
+    BlobCell(8.0, 150.0, 2.0, 20.0, (0.0, 0.0), (9.0, 3.0), 0.0, 0.7),
     BlobCell(16.0, 200.0, 1.5, 40.0, (0.0, 0.0), (0.0, 0.0), 0.0, 0.7),  # large and bright
 ])
 def test_blob_centre_reaches_the_cramer_rao_bound(cell: BlobCell) -> None:
