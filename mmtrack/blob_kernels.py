@@ -681,9 +681,9 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         _start(p, moments[k], background, s0, 0.0)
         if pixels <= N_PARAMS:
             continue  # nothing to fit: the moments stand, unconverged
-        sweeps = 1
-        cost, converged, _ = _levenberg_marquardt(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r,
-                                                  w, signal, ELLIPSE_DAMPING)
+        disc = 1  # copies of an unswept disc
+        cost, converged, _ = _levenberg_marquardt(p, xs, ys, values, xc, yc, var_bg, kappa, s0, disc, H, g, J, r, w,
+                                                  signal, ELLIPSE_DAMPING)
         if major > 1.5 * minor:
             # Elongated: an oblique disc (an ellipse) or a disc swept by motion (a stadium). Their moments are
             # alike and each start can stall in the other's shape, so both are fitted and the better kept.
@@ -702,21 +702,21 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
             swept = np.empty(N_PARAMS)
             candidate = np.empty(N_PARAMS)
             best = np.inf
+            sweep_count = 0
             for longest in (s0, np.inf):
                 _start(candidate, moments[k], background, s0, longest)
                 count = _sweep_count(math.sqrt(candidate[10] ** 2 + candidate[11] ** 2), s0)
                 start_cost, _ = _information(candidate, xs, ys, values, xc, yc, var_bg, kappa, s0, count, H_swept,
                                              g_swept, J_swept, r_swept, w_swept, signal_swept, w_swept, scratch)
                 if start_cost < best:
-                    best = start_cost
+                    best, sweep_count = start_cost, count
                     swept[:] = candidate
-            sweep_count = _sweep_count(math.sqrt(swept[10] ** 2 + swept[11] ** 2), s0)
-            swept_cost, swept_converged, sweep_count = _levenberg_marquardt_swept(
+            swept_cost, swept_converged, _ = _levenberg_marquardt_swept(
                 swept, xs, ys, values, xc, yc, var_bg, kappa, s0, sweep_count, H_swept, g_swept, J_swept, r_swept,
                 w_swept, signal_swept, SWEPT_DAMPING)
             if swept_cost < cost:
                 p[:] = swept
-                cost, converged, sweeps = swept_cost, swept_converged, sweep_count
+                cost, converged = swept_cost, swept_converged
                 H[:, :], J, r, w, signal = H_swept, J_swept, r_swept, w_swept, signal_swept
         if cost / max(pixels - N_PARAMS, 1.0) > CENTROID_CHI2 and pixels > 4 * N_PARAMS:
             # The model cannot describe this blob (a big disc bent by a strong lens near the image's edge, say):
