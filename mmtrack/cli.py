@@ -205,7 +205,8 @@ def _frames_of(source, args: argparse.Namespace, rig):
     """The source's frames, recorded as they pass when --record is given; live cameras stopped at the end."""
     from mmtrack.io.recording import RecordingWriter
 
-    recorder = RecordingWriter(args.record, rig) if args.record else None
+    # written in a thread of its own: encoding a pair takes ~20 ms, which live cameras would lose frames to
+    recorder = RecordingWriter(args.record, rig, background=True) if args.record else None
 
     def frames():
         for frame in source:

@@ -222,6 +222,36 @@ def test_cli_live_errors(recording: Path, tmp_path: Path, capsys) -> None:
     assert "not an empty folder" in capsys.readouterr().err
 
 
+def test_a_background_recording_writes_every_frame_in_order_and_reports_a_failed_write(frames, tmp_path: Path
+                                                                                      ) -> None:
+    """``--record`` writes in a thread of its own: the folder is the one written in the caller's thread, and a
+    write that fails (here: its folder is gone) is raised, naming the file, when the recording is closed."""
+    from mmtrack.errors import MmtrackError
+    from mmtrack.io.recording import RecordingWriter
+
+    for background in (False, True):
+        with RecordingWriter(tmp_path / f"rec-{background}", background=background) as writer:
+            for frame in frames:
+                writer.write(frame)
+    for side in ("left", "right"):
+        names = sorted(p.name for p in (tmp_path / "rec-True" / side).iterdir())
+        assert names == sorted(p.name for p in (tmp_path / "rec-False" / side).iterdir()) and len(names) == FRAMES
+        for name in names:
+            assert np.array_equal(cv2.imread(str(tmp_path / "rec-True" / side / name), -1),
+                                  cv2.imread(str(tmp_path / "rec-False" / side / name), -1))
+    assert (tmp_path / "rec-True" / "stamps.csv").read_text() == (tmp_path / "rec-False" / "stamps.csv").read_text()
+
+    writer = RecordingWriter(tmp_path / "gone", background=True)
+    writer.write(frames[0])
+    writer.flush()
+    shutil.rmtree(tmp_path / "gone" / "right")
+    for frame in frames[1:4]:
+        writer.write(frame)
+    with pytest.raises(MmtrackError, match=r"gone/right/000001.png: cannot write the image .* the 1 frames before"):
+        writer.close()
+    assert (tmp_path / "gone" / "stamps.csv").read_text().splitlines()[1:] == [f"0,{frames[0].t!r}"]
+
+
 def test_config_camera_section_is_validated(tmp_path: Path) -> None:
     from mmtrack.config import load_config
     from mmtrack.errors import ConfigError

@@ -92,21 +92,30 @@ def test_the_live_path_records_a_trial_window_through_the_cameras(tmp_path: Path
         testbed.close()
     record = yaml.safe_load((folder / "trial.yaml").read_text())
     stamps = np.loadtxt(folder / "stamps.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1]
-    # 15 frames at 30 Hz, fewer when a busy machine makes the newest-wins queues drop some (counted); never
-    # more than the window the runner recorded holds (a busy machine closes it a little late)
-    in_window = int((record["end_time"] - record["start"]) * 30.0) + 1
-    assert 3 <= len(stamps) <= max(16, in_window)
-    assert record["start"] <= stamps.min() and stamps.max() <= record["end_time"]
+    assert len(stamps) >= 3 and record["start"] <= stamps.min() and stamps.max() <= record["end_time"]
     lefts, rights = sorted((folder / "left").iterdir()), sorted((folder / "right").iterdir())
     assert len(lefts) == len(stamps) == len(rights)
     played = {side: [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted((recording / side).iterdir())]
               for side in ("left", "right")}
+    kept = []
     for left, right in zip(lefts, rights, strict=True):  # each kept pair is one frame of the recording, whole
         k = next(i for i, image in enumerate(played["left"]) if np.array_equal(image, cv2.imread(str(left), -1)))
         assert np.array_equal(played["right"][k], cv2.imread(str(right), -1))
+        kept.append(k)
+    # the double plays frame k at its start + the recording's time of k: every frame due inside the window
+    # is kept or counted lost (a queue drop counted while the window was open may be of a frame just before
+    # it, and one due just before it closed may be dropped after: one queue's worth either way)
+    recorded = np.loadtxt(recording / "stamps.csv", delimiter=",", skiprows=1, ndmin=2)[:, 1]
+    due = stamps[0] - (recorded[kept[0]] - recorded[0]) + (recorded - recorded[0])
+    assert np.allclose(due[kept], stamps)
+    assert due[-1] > record["end_time"], "the recording ran out before the window closed: play a longer one"
+    in_window = int(np.count_nonzero((due >= record["start"]) & (due <= record["end_time"])))
+    queue = 2  # Config's camera.queue
+    assert abs(len(stamps) + record["frames_lost"]["stereo"] - in_window) <= queue, (len(stamps), record)
     rgb = np.loadtxt(folder / "rgb_stamps.csv", delimiter=",", skiprows=1, ndmin=2)
-    # the RGB thread writes each PNG itself: on a busy machine its newest-wins queue drops some (counted)
-    assert 3 <= len(rgb) <= max(17, in_window) and len(list((folder / "rgb").iterdir())) == len(rgb)
+    # the RGB double plays the recording's frames too, from when it was opened (a little after the pair)
+    assert len(rgb) >= 3 and len(rgb) + record["frames_lost"]["rgb"] <= in_window + queue
+    assert len(list((folder / "rgb").iterdir())) == len(rgb)
     assert np.all((record["start"] <= rgb[:, 1]) & (rgb[:, 1] <= record["end_time"]))
     natnet = read_pose_csv(folder / "natnet.csv")
     assert set(natnet) == {"assembly", "plate"} and len(natnet["plate"]) > 0.5 * 120 * (stamps[-1] - stamps[0])

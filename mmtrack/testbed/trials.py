@@ -8,7 +8,8 @@ from 0.9 to 2.2 m and back at 10-30 cm/s), as the simulator's trials are. Each t
     <trial>/commanded.csv         what the runner asked of the servo and the rail, when (t,device,target,speed)
     <trial>/reported.csv          what they reported, polled while recording (t,device,value,state)
     <trial>/natnet.csv            the OptiTrack rigid bodies, as NatNet streamed them (mmtrack testbed mocap)
-    <trial>/rig.yaml, bodies.yaml, trial.yaml   the rig, the target, and what was run
+    <trial>/rig.yaml, bodies.yaml, trial.yaml   the rig, the target, and what was run (and the frames the
+                                  capture queues dropped inside the window, frames_lost)
 
 Every stamp is on this machine's monotonic clock, as the cameras' are. ``mmtrack track`` reads a trial
 folder as a recording, and ``mmtrack testbed score DIR`` scores every trial against its ground truth.
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import functools
 import math
 import threading
 import time
@@ -39,7 +41,7 @@ from mmtrack.errors import InputFileError, MmtrackError
 from mmtrack.io.files import read_yaml
 
 if TYPE_CHECKING:
-    from mmtrack.io.recording import RecordingWriter
+    from mmtrack.io.recording import RecordingWriter, WriterThread
     from mmtrack.testbed.natnet import NatNetClient
     from mmtrack.testbed.rail import LinearRail
     from mmtrack.testbed.servo import AX12Servo
@@ -254,7 +256,9 @@ class TrialRunner:
             self._write_trial(folder, trial, start, end)
             self.done.append(folder)
             if self.progress is not None:
-                self.progress(f"[{k}/{len(trials)}] {trial.folder}: {end - start:.1f} s recorded")
+                lost = ", ".join(f"{n} {camera} frames lost" for camera, n in self.cameras.losses(folder).items() if n)
+                self.progress(f"[{k}/{len(trials)}] {trial.folder}: {end - start:.1f} s recorded"
+                              + (f" ({lost}: the capture queues were full)" if lost else ""))
         return self.done
 
     def _prepare(self, trial: Trial, log: DeviceLog) -> None:
@@ -313,7 +317,8 @@ class TrialRunner:
                   "distance_m": trial.distance, "angle_rad": trial.angle, "end": trial.end, "speed": trial.speed,
                   "start": start, "end_time": end, "fps": self.protocol.fps,
                   "camera_body": mocap["camera_body"], "target_body": mocap["target_body"],
-                  "T_M_left": mocap.get("T_M_left"), "T_body_P": mocap.get("T_body_P")}
+                  "T_M_left": mocap.get("T_M_left"), "T_body_P": mocap.get("T_body_P"),
+                  "frames_lost": self.cameras.losses(folder)}
         (folder / "trial.yaml").write_text(yaml.safe_dump(record, sort_keys=False))
 
 
@@ -321,23 +326,41 @@ class TrialRunner:
 # cameras
 # ------------------------------------------------------------------------------
 class LiveCameras:
-    """The stereo pair (and the RGB camera) captured in threads; frames inside a trial's window are kept."""
+    """The stereo pair (and the RGB camera) captured in threads; frames inside a trial's window are kept.
+
+    The capture threads only decide which frames are the trial's: PNG encoding (a pair ~20 ms, an RGB frame
+    ~30 ms) runs in writer threads, or it would take most of each 30 Hz period and the cameras' newest-wins
+    queues would drop frames while it ran. What the queues dropped inside a window is counted
+    (:meth:`losses`) and goes into the trial's record.
+    """
 
     def __init__(self, protocol: Protocol, rig, config) -> None:
-        from mmtrack.io.capture import CameraStream, open_camera, open_live
+        from mmtrack.io.capture import CameraStream, RecordingCamera, open_camera, open_live
 
         cameras = protocol.section("cameras")
         self.rig = rig
-        self.stereo = open_live(cameras["left"], cameras["right"], None, config.camera, rig.image_size)
+        rgb = open_camera(cameras["rgb"], config.camera, rig.image_size) if cameras.get("rgb") else None
+        try:
+            self.stereo = open_live(cameras["left"], cameras["right"], None, config.camera, rig.image_size)
+        except BaseException:
+            if rgb is not None:
+                rgb.close()
+            raise
+        left = self.stereo.streams[0].grabber
+        if isinstance(rgb, RecordingCamera) and isinstance(left, RecordingCamera):
+            rgb.start = left.start  # camera doubles play on one clock, as a rig's cameras run together
         self.rgb = None
-        if cameras.get("rgb"):
-            grabber = open_camera(cameras["rgb"], config.camera, rig.image_size)
-            self.rgb = CameraStream(grabber, config.camera.queue, config.camera.exposure_us * 1e-6, stall_s=2.0)
+        if rgb is not None:
+            self.rgb = CameraStream(rgb, config.camera.queue, config.camera.exposure_us * 1e-6, stall_s=2.0)
             self.rgb.start()
         self._writer: RecordingWriter | None = None
+        self._rgb_writer: WriterThread | None = None
         self._rgb_folder: Path | None = None
         self._rgb_stamps: TextIO | None = None
+        self._rgb_count = 0
         self._window_start = math.inf
+        self._lost_at_begin = (0, 0)
+        self._losses: dict[Path, dict[str, int]] = {}
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._threads = [threading.Thread(target=self._stereo_loop, daemon=True)]
@@ -352,53 +375,66 @@ class LiveCameras:
                 return
             with self._lock:
                 if self._writer is not None and frame.t >= self._window_start:
-                    self._writer.write(frame)
+                    self._writer.write(frame)  # handed to its thread
 
     def _rgb_loop(self) -> None:
-        import cv2
-
-        from mmtrack.io.recording import PNG_FAST
-
         assert self.rgb is not None
-        count, counted_for = 0, None
         for t, image in self.rgb:
             if self._stop.is_set():
                 return
-            with self._lock:  # held while writing: the window may not close under a half-written frame
-                folder = self._rgb_folder
-                if folder is None or t < self._window_start:
+            with self._lock:
+                if self._rgb_writer is None or t < self._window_start:
                     continue
-                if folder != counted_for:  # a new trial: its frames count from 0
-                    count, counted_for = 0, folder
-                cv2.imwrite(str(folder / "rgb" / f"{count:06d}.png"), image, PNG_FAST)
-                assert self._rgb_stamps is not None  # set with the folder
-                self._rgb_stamps.write(f"{count},{t!r}\n")
-                self._rgb_stamps.flush()
-                count += 1
+                assert self._rgb_folder is not None and self._rgb_stamps is not None  # set with the writer
+                self._rgb_writer.submit(functools.partial(_write_rgb, self._rgb_folder, self._rgb_stamps,
+                                                          self._rgb_count, t, image))
+                self._rgb_count += 1
+
+    def _lost(self) -> tuple[int, int]:
+        """Pairs and RGB frames lost so far. A pair is lost when one side's queue drops its frame (the
+        other side's is then left without a partner) or both do: either way each side counts it once."""
+        stats = self.stereo.stats
+        sides = [camera.dropped for camera in stats.cameras]
+        if len(sides) == 2:
+            sides = [sides[0] + stats.pairing.unpaired_left, sides[1] + stats.pairing.unpaired_right]
+        return max(sides), (self.rgb.stats.dropped if self.rgb is not None else 0)
 
     def begin(self, folder: Path, start: float) -> None:
-        from mmtrack.io.recording import RecordingWriter
+        from mmtrack.io.recording import RecordingWriter, WriterThread
 
         (folder / "rgb").mkdir()
         stamps = (folder / "rgb_stamps.csv").open("w", encoding="utf-8")
         stamps.write("frame,t\n")
         with self._lock:
-            self._writer = RecordingWriter(folder / "frames", self.rig)
-            self._rgb_folder, self._rgb_stamps = folder, stamps
+            self._writer = RecordingWriter(folder / "frames", self.rig, background=True)
+            self._rgb_writer = WriterThread(f"rgb {folder}")
+            self._rgb_folder, self._rgb_stamps, self._rgb_count = folder, stamps, 0
             self._window_start = start
+            self._lost_at_begin = self._lost()
 
     def stop(self, folder: Path) -> float:
         """The window closes: frames from now on are not the trial's. Returns when it closed, taken under the
-        lock the writers hold, so every frame written has a stamp before it (a stamp is never later than
-        its frame's arrival)."""
+        lock the capture threads hold while they hand a frame over, so every frame kept has a stamp before
+        it (a stamp is never later than its frame's arrival). Returns once every kept frame is on disk."""
         with self._lock:
             end = time.monotonic()
-            writer, self._writer, self._rgb_folder = self._writer, None, None
+            lost = self._lost()
+            writer, self._writer = self._writer, None
+            rgb_writer, self._rgb_writer, self._rgb_folder = self._rgb_writer, None, None
             stamps, self._rgb_stamps = self._rgb_stamps, None
-        assert writer is not None and stamps is not None, "stop() without begin()"
-        writer.close()
-        stamps.close()
+        assert writer is not None and rgb_writer is not None and stamps is not None, "stop() without begin()"
+        self._losses[folder] = {"stereo": lost[0] - self._lost_at_begin[0], "rgb": lost[1] - self._lost_at_begin[1]}
+        try:
+            writer.close()
+            rgb_writer.close()
+        finally:
+            stamps.close()
         return end
+
+    def losses(self, folder: Path) -> dict[str, int]:
+        """Frames the cameras delivered inside the trial's window that their queues dropped (or, for the
+        pair, that found no partner)."""
+        return self._losses.get(folder, {})
 
     def finish(self, folder: Path, trial: Trial, start: float, end: float) -> None:
         _lift_recording(folder)
@@ -410,6 +446,19 @@ class LiveCameras:
             self.rgb.stop()
         for thread in self._threads:
             thread.join(timeout=3.0)
+
+
+def _write_rgb(folder: Path, stamps: TextIO, count: int, t: float, image: np.ndarray) -> None:
+    """One RGB frame and then its stamp row (flushed): the stamps never name a frame that is not on disk."""
+    import cv2
+
+    from mmtrack.io.recording import PNG_FAST
+
+    path = folder / "rgb" / f"{count:06d}.png"
+    if not cv2.imwrite(str(path), image, PNG_FAST):
+        raise MmtrackError(f"{path}: cannot write the image (disk full?); the {count} RGB frames before are kept")
+    stamps.write(f"{count},{t!r}\n")
+    stamps.flush()
 
 
 def _lift_recording(folder: Path) -> None:
@@ -431,6 +480,9 @@ class RenderedCameras:
 
     def stop(self, folder: Path) -> float:
         return time.monotonic()
+
+    def losses(self, folder: Path) -> dict[str, int]:
+        return {"stereo": 0, "rgb": 0}  # every frame of the window is rendered
 
     def finish(self, folder: Path, trial: Trial, start: float, end: float) -> None:
         from mmtrack.sim.record import write_stamped_recording
