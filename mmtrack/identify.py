@@ -5,8 +5,10 @@ points may be which markers (:func:`mmtrack.bodies.candidate_assignments`). At
 long range their tolerance is centimetres wide and several assignments pass;
 the images decide between them. Each hypothesis is tested:
 
-1. its pose from its points (Kabsch), then every marker of the body associated
-   with the detections near where that pose puts it (stereo or one camera);
+1. its pose from its points (Kabsch), refused at once when its discs would all
+   face away from the cameras that saw them (:func:`faces_away`), then every
+   marker of the body associated with the detections near where that pose puts
+   it (stereo or one camera);
 2. the per-frame pose fitted to all of them (stereo reprojection, each detection
    weighted by its sigma), and the association redone at that pose with the
    fit's covariance (:mod:`mmtrack.associate`);
@@ -28,6 +30,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 
+import numba
 import numpy as np
 from scipy.stats import chi2
 
@@ -103,6 +106,55 @@ class Hypothesis:
 def distinct_rotations(R_a: np.ndarray, R_b: np.ndarray) -> bool:
     """Whether two poses are different answers, not noise: their rotations differ by more than a flip (0.2 rad)."""
     return rotation_angle(R_a, R_b) > POSE_CONFLICT_RADIANS
+
+
+def faces_away(rig: StereoRig, body: BodyModel, markers: np.ndarray, points: np.ndarray, covariance: np.ndarray,
+               R: np.ndarray) -> bool:
+    """Whether an assignment's discs, at its Kabsch rotation ``R``, all face away from both cameras.
+
+    A disc is seen only from the front: with ``n = R n_body`` its normal and
+    ``r`` the ray from a camera to it, ``c = -r.n / |r| > 0``. Every point of an
+    assignment was seen by both cameras, so at the true rotation its discs have
+    ``c > 0``. Kabsch's rotation is off by at most ``delta = 3 sigma / rho``
+    (``sigma^2`` the largest trace of the points' covariances, ``rho`` the RMS
+    distance of the markers from their centroid), which moves ``c`` by at most
+    ``sin(delta)``. An assignment with ``c < -sin(delta)`` for every disc in both
+    cameras names points that cannot be those markers: a mirror-image permutation
+    that the distances alone allow, which would cost two pose fits to reject
+    (~0.25 ms; on the first 60 generated scenes, 43 % of the assignments tested, none of
+    which yielded a hypothesis).
+    """
+    return bool(_faces_away(body.kernel_markers[markers], np.ascontiguousarray(points, dtype=np.float64),
+                            np.ascontiguousarray(covariance, dtype=np.float64), np.ascontiguousarray(R),
+                            body.kernel_normal, rig.kernel_rotation, rig.kernel_translation))
+
+
+@numba.njit(cache=True, nogil=True)
+def _faces_away(model: np.ndarray, points: np.ndarray, covariance: np.ndarray, R: np.ndarray, body_normal: np.ndarray,
+                R_rig: np.ndarray, T_rig: np.ndarray) -> bool:
+    """:func:`faces_away` compiled: numpy's dozen calls on three to five points cost ~55 us, this ~1 us."""
+    k = model.shape[0]
+    centroid = np.zeros(3)
+    for i in range(k):
+        centroid += model[i]
+    centroid /= k
+    spread, largest = 0.0, 0.0
+    for i in range(k):
+        spread += np.sum((model[i] - centroid) ** 2)
+        largest = max(largest, covariance[i, 0, 0] + covariance[i, 1, 1] + covariance[i, 2, 2])
+    rho, sigma = np.sqrt(spread / k), np.sqrt(largest)
+    if not rho > 0 or 3 * sigma >= rho * np.pi / 2:
+        return False  # the rotation is not known well enough to tell
+    margin = np.sin(3 * sigma / rho)
+    normal = R @ body_normal
+    normal_right = R_rig @ normal
+    for i in range(k):
+        right = R_rig @ points[i] + T_rig
+        if -np.dot(points[i], normal) / np.linalg.norm(points[i]) >= -margin:
+            return False
+        if -np.dot(right, normal_right) / np.linalg.norm(right) >= -margin:
+            return False
+    return True
 
 
 def _with_nearby_minimum(best: Hypothesis, near: Hypothesis) -> BodyObservation:
@@ -185,6 +237,9 @@ class Identifier:
         """The hypothesis of one assignment: one per minimum of its pose (a flat body's mirror is a second)."""
         rig, refine = self.rig, self.config.pose.refine
         R, t = kabsch(body.markers[markers], points.points[chosen])
+        if body.marker_type == "disc" and points.covariance is not None and faces_away(
+                rig, body, markers, points.points[chosen], points.covariance[chosen], R):
+            return []
         # the assignment's own stereo pairs first; the pose they give then finds the rest
         observation = observe(rig, body, markers, blobs_left, blobs_right, points.left_index[chosen],
                               points.right_index[chosen], marker_corrections(rig, body, R, t, row_offset),

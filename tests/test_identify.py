@@ -103,3 +103,51 @@ def test_two_bodies_share_one_search_and_no_detection() -> None:
     assert len(used) == len(set(used))
     for o, T in zip(sorted(result.accepted, key=lambda o: o.body.name), poses, strict=True):
         assert np.linalg.norm(o.fit.t - T[:3, 3]) < 0.005
+
+
+def test_a_seen_disc_body_is_never_refused_as_facing_away_and_its_back_is() -> None:
+    """faces_away on randomized flat bodies, ranges, point noise and viewing angles up to 89.5 degrees.
+
+    At the Kabsch rotation of a body's own noisy points it must never refuse: its 3-sigma margin covers
+    Kabsch's error, which grows as sigma / rho. Turned 180 degrees about an axis in its plane, the body
+    shows its back: it must refuse exactly when every disc is turned away from both cameras beyond that
+    margin (computed here the long way)."""
+    from mmtrack.geometry import so3_exp
+    from mmtrack.identify import faces_away
+    from mmtrack.pose import kabsch
+
+    def turn(axis: np.ndarray, angle: float) -> np.ndarray:
+        return so3_exp(axis / np.linalg.norm(axis) * angle)
+
+    rng = np.random.default_rng(11)
+    backs_refused = 0
+    for _ in range(400):
+        count = int(rng.integers(3, 7))
+        model = np.c_[rng.uniform(-0.08, 0.08, (count, 2)), np.zeros(count)]
+        body = BodyModel("flat", 1, model, 0.02)  # discs facing -z of the body
+        depth = rng.uniform(0.3, 3.0)
+        centre = np.array([rng.uniform(-0.3, 0.3) * depth, rng.uniform(-0.2, 0.2) * depth, depth])
+        # turned so that its discs face the left camera at a random angle, from head-on to grazing
+        angle = np.radians(rng.uniform(0.0, 89.5))
+        R_true = turn(rng.normal(size=3), rng.uniform(0, 2 * np.pi))
+        towards = -centre / np.linalg.norm(centre)
+        normal = R_true @ body.kernel_normal
+        axis = np.cross(normal, towards)
+        R_true = turn(axis, np.arctan2(np.linalg.norm(axis), np.dot(normal, towards)) - angle) @ R_true
+        sigma = rng.uniform(1e-4, 1e-2) * depth
+        shape = np.array([0.3, 0.3, 1.0])  # deeper than wide, as triangulation's
+        covariance = np.tile(np.diag(shape) * sigma**2, (count, 1, 1))
+        seen = model @ R_true.T + centre + rng.normal(0.0, 1.0, (count, 3)) * np.sqrt(shape) * sigma
+        markers = np.arange(count)
+        R, _ = kabsch(model, seen)
+        assert not faces_away(RIG, body, markers, seen, covariance, R), (np.degrees(angle), sigma)
+
+        back = R @ turn(np.r_[rng.normal(size=2), 0.0], np.pi)
+        rho = np.sqrt(np.mean(np.sum((model - model.mean(axis=0)) ** 2, axis=1)))
+        delta = 3 * np.sqrt(np.trace(covariance[0])) / rho
+        facing = [-(points @ (R_side @ back @ body.kernel_normal)) / np.linalg.norm(points, axis=1)
+                  for points, R_side in ((seen, np.eye(3)), (seen @ RIG.R.T + RIG.T, RIG.R))]
+        expected = delta < np.pi / 2 and bool(np.max(facing) < -np.sin(delta))
+        assert faces_away(RIG, body, markers, seen, covariance, back) == expected
+        backs_refused += expected
+    assert backs_refused > 100  # the check was put to the test
