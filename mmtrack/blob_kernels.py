@@ -515,7 +515,7 @@ def _sweep_count(half: float, s0: float) -> int:
     return min(1 + 2 * max(int(math.ceil(half / (SWEEP_SPACING_SIGMAS * s0))), 1), MAX_SWEEPS)
 
 
-def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, float, int]]:
+def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, float]]:
     """The Levenberg–Marquardt loop, compiled for a fixed count of copies (``adaptive`` False: a disc) or for one
     that follows the sweep (a swept disc). Two compilations of one loop: a count that may change from pass to pass
     keeps the compiler from specialising the fixed one, whose fits were then 10% slower on the bench's frames.
@@ -524,9 +524,9 @@ def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, fl
     def levenberg_marquardt(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                              var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray,
                              J: np.ndarray, r: np.ndarray, w: np.ndarray, signal: np.ndarray,
-                             damping: float) -> tuple[float, float, int]:
-        """Fit p in place from the initial damping; returns (cost, converged, sweeps), with H, g, J, r, w, signal
-        evaluated at the solution under the final number of copies ``sweeps``.
+                             damping: float) -> tuple[float, float]:
+        """Fit p in place from the initial damping; returns (cost, converged), with H, g, J, r, w, signal
+        evaluated at the solution (under its own number of copies, for a swept disc).
 
         ``adaptive``, a swept disc's copies follow its sweep: each trial is evaluated
         with :func:`_sweep_count` copies of its own sweep's length, so a sweep that
@@ -586,7 +586,7 @@ def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, fl
                 lam *= 10.0
         if not current:  # the last pass was a rejected trial's
             _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
-        return cost, converged, sweeps
+        return cost, converged
 
     return levenberg_marquardt
 
@@ -682,8 +682,8 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         if pixels <= N_PARAMS:
             continue  # nothing to fit: the moments stand, unconverged
         disc = 1  # copies of an unswept disc
-        cost, converged, _ = _levenberg_marquardt(p, xs, ys, values, xc, yc, var_bg, kappa, s0, disc, H, g, J, r, w,
-                                                  signal, ELLIPSE_DAMPING)
+        cost, converged = _levenberg_marquardt(p, xs, ys, values, xc, yc, var_bg, kappa, s0, disc, H, g, J, r, w,
+                                               signal, ELLIPSE_DAMPING)
         if major > 1.5 * minor:
             # Elongated: an oblique disc (an ellipse) or a disc swept by motion (a stadium). Their moments are
             # alike and each start can stall in the other's shape, so both are fitted and the better kept.
@@ -702,17 +702,17 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
             swept = np.empty(N_PARAMS)
             candidate = np.empty(N_PARAMS)
             best = np.inf
-            sweep_count = 0
+            swept_copies = 0
             for longest in (s0, np.inf):
                 _start(candidate, moments[k], background, s0, longest)
-                count = _sweep_count(math.sqrt(candidate[10] ** 2 + candidate[11] ** 2), s0)
-                start_cost, _ = _information(candidate, xs, ys, values, xc, yc, var_bg, kappa, s0, count, H_swept,
+                copies = _sweep_count(math.sqrt(candidate[10] ** 2 + candidate[11] ** 2), s0)
+                start_cost, _ = _information(candidate, xs, ys, values, xc, yc, var_bg, kappa, s0, copies, H_swept,
                                              g_swept, J_swept, r_swept, w_swept, signal_swept, w_swept, scratch)
                 if start_cost < best:
-                    best, sweep_count = start_cost, count
+                    best, swept_copies = start_cost, copies
                     swept[:] = candidate
-            swept_cost, swept_converged, _ = _levenberg_marquardt_swept(
-                swept, xs, ys, values, xc, yc, var_bg, kappa, s0, sweep_count, H_swept, g_swept, J_swept, r_swept,
+            swept_cost, swept_converged = _levenberg_marquardt_swept(
+                swept, xs, ys, values, xc, yc, var_bg, kappa, s0, swept_copies, H_swept, g_swept, J_swept, r_swept,
                 w_swept, signal_swept, SWEPT_DAMPING)
             if swept_cost < cost:
                 p[:] = swept

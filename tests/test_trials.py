@@ -11,6 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
+from mmtrack.config import CameraConfig
 from mmtrack.errors import InputFileError
 from mmtrack.eval.experiment import run_trial
 from mmtrack.io.poses import read_pose_csv
@@ -110,7 +111,7 @@ def test_the_live_path_records_a_trial_window_through_the_cameras(tmp_path: Path
     assert np.allclose(due[kept], stamps)
     assert due[-1] > record["end_time"], "the recording ran out before the window closed: play a longer one"
     in_window = int(np.count_nonzero((due >= record["start"]) & (due <= record["end_time"])))
-    queue = 2  # Config's camera.queue
+    queue = CameraConfig().queue  # the protocol sets no camera config: the default's
     assert abs(len(stamps) + record["frames_lost"]["stereo"] - in_window) <= queue, (len(stamps), record)
     rgb = np.loadtxt(folder / "rgb_stamps.csv", delimiter=",", skiprows=1, ndmin=2)
     # the RGB double plays the recording's frames too, from when it was opened (a little after the pair)
