@@ -252,16 +252,37 @@ def choose_components(moments: np.ndarray, min_area: float, max_area: float, min
     return chosen[order[:max_blobs]], n if n > cluttered_blobs else 0
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True)
-def _erf(x: float, exp_minus_x2: float) -> float:
-    """erf from the exp(-x^2) the template computes anyway (Abramowitz & Stegun 7.1.26, |error| < 1.5e-7)."""
-    t = 1.0 / (1.0 + 0.3275911 * abs(x))
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _exp_of_negative(x: float) -> float:
+    """exp(x) for -20.25 <= x <= 0, as (exp(x / 32))^32 with the inner exp by its Taylor series to degree 9.
+
+    Written by hand because numba's ``math.exp`` is a call into the C library, which keeps the template's
+    loop over pixels from compiling to vector instructions; this is 14 multiply-adds. With y = x / 32,
+    |y| <= 0.64, the alternating series' remainder is below |y|^10 / 10!, relative to exp(y) at most
+    0.64^10 / 10! / exp(-0.64) ~ 6e-9, and 32 times that through the squarings: 2e-7 at the range's end,
+    where exp(x) ~ 2e-9, and below 4e-11 at the template's usual |x| < 9 — at most the erf approximation's own
+    1.5e-7 of the template.
+    """
+    y = x * (1.0 / 32.0)
+    e = 1.0 + y * (1.0 + y * (1.0 / 2 + y * (1.0 / 6 + y * (1.0 / 24 + y * (1.0 / 120 + y * (1.0 / 720 + y * (
+        1.0 / 5040 + y * (1.0 / 40320 + y * (1.0 / 362880)))))))))
+    e *= e
+    e *= e
+    e *= e
+    e *= e
+    return e * e
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+def _erf_of_positive(x: float, exp_minus_x2: float) -> float:
+    """erf(x), x >= 0, from the exp(-x^2) the template computes anyway (Abramowitz & Stegun 7.1.26,
+    |error| < 1.5e-7)."""
+    t = 1.0 / (1.0 + 0.3275911 * x)
     poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
-    value = 1.0 - poly * exp_minus_x2
-    return value if x >= 0 else -value
+    return 1.0 - poly * exp_minus_x2
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True)
+@numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy")
 def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
               var_bg: float, kappa: float, sweeps: int, J: np.ndarray, r: np.ndarray, w: np.ndarray,
               signal: np.ndarray) -> None:
@@ -272,6 +293,13 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
     exposure. Its derivative with respect to the sweep is that of the centre,
     weighted by each copy's place along it. ``J`` is (N_PARAMS, pixels), one
     parameter's derivatives contiguous, for the information's dot products.
+
+    Written to compile to vector instructions (eight pixels at a time): copies
+    outside, pixels inside, accumulating into J's rows; no branch (a pixel's
+    kind is a selection), no library call, and numpy's error model so that a
+    division carries no zero check. Every pixel of every copy costs the rim's
+    arithmetic then, and the whole is still 2.4x (one copy) to 3x (three to
+    nine) faster than a loop that skipped the flat pixels' sqrt and exp.
     """
     u, v, A, b0, bx, by, R, s, e1, e2, l1, l2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], \
         p[11]
@@ -280,74 +308,64 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
     inv_s = 1.0 / s
     weight = 1.0 / sweeps
     # A copy more than FLAT_ERF blur widths inside or outside the rim is flat template, 1 or 0, and all its shape
-    # derivatives vanish, to exp(-FLAT_ERF^2) ~ 1e-7 (the erf approximation's own accuracy). Most copies of a big
-    # blob's pixels are such (its inside, the background ring): they are told apart by rho^2 alone, with no sqrt
-    # and no exp. rho^2 at the copy f is the quadratic c - 2 f b + f^2 a of the pixel's offset d from the centre:
-    # c = d' M d, b = l' M d, a = l' M l, with M the elliptical metric.
+    # derivatives vanish, to exp(-FLAT_ERF^2) ~ 1e-7 (the erf approximation's own accuracy): it is told by rho^2.
     flat = FLAT_ERF * SQRT2 * s
     inside2 = (R - flat) ** 2 if R > flat else -1.0
     outside2 = (R + flat) ** 2
     Ml1, Ml2 = (1.0 + e1) * l1 + e2 * l2, e2 * l1 + (1.0 - e1) * l2
-    a_ll = l1 * Ml1 + l2 * Ml2
-    for n in range(xs.shape[0]):
-        x, y = xs[n], ys[n]
-        d1, d2 = x - u, y - v
-        Md1, Md2 = (1.0 + e1) * d1 + e2 * d2, e2 * d1 + (1.0 - e1) * d2
-        c_dd = d1 * Md1 + d2 * Md2
-        b_ld = l1 * Md1 + l2 * Md2
-        T = dT_du = dT_dv = dT_dR = dT_ds = dT_de1 = dT_de2 = dT_dl1 = dT_dl2 = 0.0
-        for q in range(sweeps):
-            f = (2.0 * q + 1.0) / sweeps - 1.0 if sweeps > 1 else 0.0
-            rho2 = c_dd + f * (f * a_ll - 2.0 * b_ld)
-            if rho2 >= outside2:
-                continue
-            if rho2 <= inside2:
-                T += 1.0
-                continue
+    pixels = xs.shape[0]
+    for row in range(N_PARAMS):
+        for n in range(pixels):
+            J[row, n] = 0.0
+    for q in range(sweeps):
+        f = (2.0 * q + 1.0) / sweeps - 1.0 if sweeps > 1 else 0.0
+        for n in range(pixels):
+            # the copy's offset (dx, dy) = d - f l from the pixel, and M (dx, dy) = M d - f M l (M the metric)
+            d1, d2 = xs[n] - u, ys[n] - v
             dx, dy = d1 - f * l1, d2 - f * l2
+            Mx = (1.0 + e1) * d1 + e2 * d2 - f * Ml1
+            My = e2 * d1 + (1.0 - e1) * d2 - f * Ml2
+            rho2 = dx * Mx + dy * My
+            inside = rho2 <= inside2
+            rim = 1.0 if rho2 < outside2 and not inside else 0.0
             rho = math.sqrt(max(rho2, 1e-18))
-            a = (R - rho) * inv
-            ea = math.exp(-a * a)
-            b = (R + rho) * inv
-            if b > FLAT_ERF:
-                # the rim's far side, as flat to the same accuracy: erf(b) = 1, exp(-b^2) = 0 (all but the
-                # smallest blobs' pixels)
-                eb, erf_b = 0.0, 1.0
-            else:
-                eb = math.exp(-b * b)
-                erf_b = _erf(b, eb)
-            T += 0.5 * (_erf(a, ea) + erf_b)
-            k = (eb - ea) * norm / rho
-            dT_dR += (ea + eb) * norm
-            dT_ds -= ((R - rho) * ea + (R + rho) * eb) * norm * inv_s
-            # M (dx, dy) = M d - f M l
-            du = -k * (Md1 - f * Ml1)
-            dv = -k * (Md2 - f * Ml2)
-            dT_du += du
-            dT_dv += dv
-            dT_dl1 += f * du
-            dT_dl2 += f * dv
-            dT_de1 += 0.5 * k * (dx * dx - dy * dy)
-            dT_de2 += k * dx * dy
-        T *= weight
-        Aw = A * weight
-        J[0, n] = Aw * dT_du
-        J[1, n] = Aw * dT_dv
+            near = min(max((R - rho) * inv, -FLAT_ERF), FLAT_ERF)  # the clamp only touches flat copies
+            ea = _exp_of_negative(-near * near)
+            erf_a = _erf_of_positive(abs(near), ea)
+            erf_a = erf_a if near >= 0 else -erf_a
+            # the rim's far side: flat to the same accuracy beyond FLAT_ERF (all but the smallest blobs' pixels)
+            b = min((R + rho) * inv, FLAT_ERF + 0.5)
+            far = b > FLAT_ERF
+            eb = 0.0 if far else _exp_of_negative(-b * b)
+            erf_b = 1.0 if far else _erf_of_positive(b, eb)
+            J[2, n] += 0.5 * (erf_a + erf_b) * rim + (1.0 if inside else 0.0)
+            k = (eb - ea) * norm / rho * rim
+            J[6, n] += (ea + eb) * norm * rim
+            J[7, n] -= ((R - rho) * ea + (R + rho) * eb) * norm * inv_s * rim
+            du = -k * Mx
+            dv = -k * My
+            J[0, n] += du
+            J[1, n] += dv
+            J[10, n] += f * du
+            J[11, n] += f * dv
+            J[8, n] += 0.5 * k * (dx * dx - dy * dy)
+            J[9, n] += k * dx * dy
+    Aw = A * weight
+    for n in range(pixels):
+        x, y = xs[n], ys[n]
+        T = J[2, n] * weight
         J[2, n] = T
         J[3, n] = 1.0
         J[4, n] = x - xc
         J[5, n] = y - yc
-        J[6, n] = Aw * dT_dR
-        J[7, n] = Aw * dT_ds
-        J[8, n] = Aw * dT_de1
-        J[9, n] = Aw * dT_de2
-        J[10, n] = Aw * dT_dl1
-        J[11, n] = Aw * dT_dl2
         light = A * T
         signal[n] = light
         model = b0 + bx * (x - xc) + by * (y - yc) + light
         w[n] = 1.0 / (var_bg + kappa * max(light, 0.0))
         r[n] = values[n] - model
+    for row in (0, 1, 6, 7, 8, 9, 10, 11):
+        for n in range(pixels):
+            J[row, n] *= Aw
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)

@@ -241,3 +241,66 @@ def test_the_warm_up_frame_has_its_two_blobs(method: str) -> None:
     from mmtrack.detect import warm_up
 
     assert warm_up(DetectorConfig(method=method)) == 2
+
+
+def test_the_exp_the_template_computes_by_hand_is_exp_to_its_stated_accuracy() -> None:
+    from mmtrack.blob_kernels import _exp_of_negative
+
+    x = -np.linspace(0.0, 20.25, 20001)
+    ours = np.array([_exp_of_negative(v) for v in x])
+    # the alternating Taylor remainder |y|^10 / 10! relative to exp(y), y = x / 32, times the 32 of the squarings
+    y = x / 32
+    assert np.all(np.abs(ours / np.exp(x) - 1.0) <= 32 * np.abs(y) ** 10 / 3628800 / np.exp(y) + 1e-14)
+
+
+def _template_model(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, sweeps: int) -> tuple[np.ndarray, np.ndarray]:
+    """The fit's model m(x) at the pixels and its Jacobian (N_PARAMS, pixels), from ``_evaluate``: with zero grey
+    levels its residuals are -m."""
+    from mmtrack.blob_kernels import N_PARAMS, _evaluate
+
+    n = len(xs)
+    J, r, w, signal = np.empty((N_PARAMS, n)), np.empty(n), np.empty(n), np.empty(n)
+    _evaluate(p, xs, ys, np.zeros(n), 20.0, 20.0, 4.0, 0.5, sweeps, J, r, w, signal)
+    return -r, J
+
+
+def test_the_blob_template_and_its_derivatives_on_random_discs_and_sweeps() -> None:
+    """The compiled template against the disc formula (exact erf) and its Jacobian against central differences,
+    on random radii, blurs, ellipses and sweeps over a window that spans inside, rim and outside."""
+    from math import erf
+
+    from mmtrack.blob_kernels import N_PARAMS, _sweep_count
+
+    rng = np.random.default_rng(17)
+    grid = np.arange(4.0, 37.0)
+    xs, ys = (a.ravel().copy() for a in np.meshgrid(grid, grid))
+    for case in range(40):
+        R, s = rng.uniform(0.8, 9.0), rng.uniform(0.4, 1.6)
+        e = rng.uniform(-0.4, 0.4, 2)
+        sweep = rng.uniform(0.0, 4.0, 2) if case % 2 else np.zeros(2)
+        p = np.array([20.0 + rng.uniform(-1, 1), 20.0 + rng.uniform(-1, 1), rng.uniform(50, 250), 12.0, 0.3, -0.2,
+                      R, s, e[0], e[1], sweep[0], sweep[1]])
+        sweeps = _sweep_count(float(np.hypot(*sweep)), 0.7) if case % 2 else 1
+        model, J = _template_model(p, xs, ys, sweeps)
+        # the disc formula: the mean over the copies of [erf((R - rho) / sqrt2 s) + erf((R + rho) / sqrt2 s)] / 2
+        f = (2.0 * np.arange(sweeps) + 1.0) / sweeps - 1.0 if sweeps > 1 else np.zeros(1)
+        template = np.zeros(len(xs))
+        for fq in f:
+            dx, dy = xs - p[0] - fq * p[10], ys - p[1] - fq * p[11]
+            rho = np.sqrt((1 + e[0]) * dx * dx + 2 * e[1] * dx * dy + (1 - e[0]) * dy * dy)
+            template += np.array([erf((R - q) / (np.sqrt(2) * s)) + erf((R + q) / (np.sqrt(2) * s)) for q in rho]) / 2
+        expected = 12.0 + 0.3 * (xs - 20.0) - 0.2 * (ys - 20.0) + p[2] * template / sweeps
+        # the erf approximation (1.5e-7 for each of two terms) and the flat cut at 4 blur widths (erfc(4) / 2)
+        assert np.max(np.abs(model - expected)) <= p[2] * (1.5e-7 + 1e-8) + 1e-9
+        step = 1e-4
+        for a in range(N_PARAMS):
+            if sweeps == 1 and a >= 10:
+                continue  # an unswept disc does not depend on the sweep
+            up, down = p.copy(), p.copy()
+            up[a] += step
+            down[a] -= step
+            numeric = (_template_model(up, xs, ys, sweeps)[0] - _template_model(down, xs, ys, sweeps)[0]) / (2 * step)
+            # central differences err by step^2 / 6 times the third derivative, ~A / s^3, and the flat cut's jump
+            # of ~A 1e-7 over the two steps: both far below 1e-3 of the row's scale
+            scale = max(np.max(np.abs(J[a])), 1.0)
+            assert np.max(np.abs(numeric - J[a])) < 1e-3 * scale + p[2] * 1e-7 / step, (case, a)
