@@ -369,21 +369,62 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)
+def _gram_block(J: np.ndarray, w: np.ndarray, r: np.ndarray, A: int, B: int, H: np.ndarray, g: np.ndarray) -> None:
+    """The 4x4 block ``H[A:A+4, B:B+4] = sum_n w_n J[A+i, n] J[B+j, n]`` (its upper triangle where A == B, which
+    also gives ``g[A:A+4] = sum_n w_n J[A+i, n] r_n``), mirrored below the diagonal.
+
+    Sixteen sums in registers over one pass of the pixels, eight at a time in vector instructions: each pixel's
+    eight loads feed sixteen multiply-adds, where one dot product per entry loaded two values for each.
+    """
+    s00 = s01 = s02 = s03 = s10 = s11 = s12 = s13 = s20 = s21 = s22 = s23 = s30 = s31 = s32 = s33 = 0.0
+    g0 = g1 = g2 = g3 = 0.0
+    for n in range(w.shape[0]):
+        a0, a1, a2, a3 = w[n] * J[A, n], w[n] * J[A + 1, n], w[n] * J[A + 2, n], w[n] * J[A + 3, n]
+        b0, b1, b2, b3 = J[B, n], J[B + 1, n], J[B + 2, n], J[B + 3, n]
+        s00 += a0 * b0
+        s01 += a0 * b1
+        s02 += a0 * b2
+        s03 += a0 * b3
+        s10 += a1 * b0
+        s11 += a1 * b1
+        s12 += a1 * b2
+        s13 += a1 * b3
+        s20 += a2 * b0
+        s21 += a2 * b1
+        s22 += a2 * b2
+        s23 += a2 * b3
+        s30 += a3 * b0
+        s31 += a3 * b1
+        s32 += a3 * b2
+        s33 += a3 * b3
+        if A == B:  # the same for every pixel: the compiler takes it out of the loop
+            g0 += a0 * r[n]
+            g1 += a1 * r[n]
+            g2 += a2 * r[n]
+            g3 += a3 * r[n]
+    block = ((s00, s01, s02, s03), (s10, s11, s12, s13), (s20, s21, s22, s23), (s30, s31, s32, s33))
+    for i in range(4):
+        for j in range(4):
+            if A < B or j >= i:
+                H[A + i, B + j] = block[i][j]
+                H[B + j, A + i] = block[i][j]
+    if A == B:
+        g[A], g[A + 1], g[A + 2], g[A + 3] = g0, g1, g2, g3
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True)
 def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                  var_bg: float, kappa: float, s0: float, sweeps: int, H: np.ndarray, g: np.ndarray, J: np.ndarray,
-                 r: np.ndarray, w: np.ndarray, signal: np.ndarray, w_ref: np.ndarray,
-                 weighted: np.ndarray) -> tuple[float, float]:
+                 r: np.ndarray, w: np.ndarray, signal: np.ndarray, w_ref: np.ndarray) -> tuple[float, float]:
     """The Gauss–Newton information H = J^T W J (+ priors) and gradient g = J^T W r.
 
     Returns the cost (chi2 with the weights at p, plus the priors) and the same
     residuals' cost under the weights ``w_ref`` (another point's; ``w`` itself
-    gives the cost twice). ``weighted`` is scratch of J's shape.
+    gives the cost twice).
 
-    Each entry of H is a dot product over the pixels of two contiguous rows,
-    which the compiler turns into vector instructions (fastmath lets it reorder
-    the sums): 3-4x faster than accumulating the 78 products pixel by pixel,
-    even with a pixel away from every rim (all of whose shape derivatives are
-    zero) skipped.
+    H is summed in 4x4 blocks (:func:`_gram_block`), the six of its upper
+    triangle; an unswept disc's sweep rows are zero and cost their share of
+    the last blocks, less than splitting them off would.
     """
     pixels = xs.shape[0]
     _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal)
@@ -391,23 +432,9 @@ def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarr
     for n in range(pixels):
         chi2 += w[n] * r[n] * r[n]
         chi2_ref += w_ref[n] * r[n] * r[n]
-    # an unswept disc's sweep derivatives are zero: its last two rows and columns hold the priors alone
-    moving = N_PARAMS if sweeps > 1 else 10
-    H[:, :] = 0.0
-    g[:] = 0.0
-    for a in range(moving):
-        total = 0.0
-        for n in range(pixels):
-            weighted[a, n] = w[n] * J[a, n]
-            total += weighted[a, n] * r[n]
-        g[a] = total
-    for a in range(moving):
-        for b in range(a, moving):
-            total = 0.0
-            for n in range(pixels):
-                total += weighted[a, n] * J[b, n]
-            H[a, b] = total
-            H[b, a] = total
+    for A in range(0, N_PARAMS, 4):
+        for B in range(A, N_PARAMS, 4):
+            _gram_block(J, w, r, A, B, H, g)
     ds = (p[7] - s0) / S_PRIOR_SIGMA
     H[7, 7] += 1.0 / (S_PRIOR_SIGMA * S_PRIOR_SIGMA)
     g[7] -= ds / S_PRIOR_SIGMA
@@ -564,9 +591,8 @@ def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, fl
         H_trial = np.empty((N_PARAMS, N_PARAMS))
         g_trial = np.empty(N_PARAMS)
         w_current = np.empty_like(w)
-        weighted = np.empty_like(J)
         lam = damping
-        cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
+        cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w)
         converged = 0.0
         current = True  # r, w, signal were evaluated at p
         for _ in range(MAX_ITERATIONS):
@@ -587,7 +613,7 @@ def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, fl
                 trial_sweeps = _sweep_count(math.sqrt(trial[10] * trial[10] + trial[11] * trial[11]), s0)
             # one pass gives the trial's cost and, if it is taken, the next step's information
             trial_cost, trial_cost_now = _information(trial, xs, ys, values, xc, yc, var_bg, kappa, s0, trial_sweeps,
-                                                      H_trial, g_trial, J, r, w, signal, w_current, weighted)
+                                                      H_trial, g_trial, J, r, w, signal, w_current)
             if trial_cost_now <= cost:
                 p[:] = trial
                 H[:, :] = H_trial
@@ -603,7 +629,7 @@ def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, fl
                 current = False
                 lam *= 10.0
         if not current:  # the last pass was a rejected trial's
-            _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w, weighted)
+            _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w)
         return cost, converged
 
     return levenberg_marquardt
@@ -716,7 +742,6 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
             H_swept, g_swept = np.empty((N_PARAMS, N_PARAMS)), np.empty(N_PARAMS)
             J_swept = np.empty((N_PARAMS, pixels))
             r_swept, w_swept, signal_swept = np.empty(pixels), np.empty(pixels), np.empty(pixels)
-            scratch = np.empty_like(J_swept)
             swept = np.empty(N_PARAMS)
             candidate = np.empty(N_PARAMS)
             best = np.inf
@@ -725,7 +750,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
                 _start(candidate, moments[k], background, s0, longest)
                 copies = _sweep_count(math.sqrt(candidate[10] ** 2 + candidate[11] ** 2), s0)
                 start_cost, _ = _information(candidate, xs, ys, values, xc, yc, var_bg, kappa, s0, copies, H_swept,
-                                             g_swept, J_swept, r_swept, w_swept, signal_swept, w_swept, scratch)
+                                             g_swept, J_swept, r_swept, w_swept, signal_swept, w_swept)
                 if start_cost < best:
                     best, swept_copies = start_cost, copies
                     swept[:] = candidate
