@@ -240,7 +240,10 @@ def run_soak(minutes: float = 60.0, interval_minutes: float = 10.0, seed: int = 
     One period of a periodic motion is rendered and replayed with the clock
     running on, so the tracker sees one continuous stream. Per interval of
     stream time: ms a frame (median, p99), resident memory, and the filtered
-    error against the truth — cost and accuracy must both stay flat.
+    error against the truth — cost and accuracy must both stay flat. Last, the
+    long-running tracker against a fresh one on alternate frames: the host's
+    drift over the hour cannot tell the two apart, so this ratio is the tracker's
+    own growth.
     """
     from mmtrack.eval.metrics import pose_error
 
@@ -278,7 +281,31 @@ def run_soak(minutes: float = 60.0, interval_minutes: float = 10.0, seed: int = 
             ms, errors, valid = [], [], 0
     last = (float(np.median(values)), rss)
     lines.append(f"  last interval / first: time {last[0] / first[0]:.2f}x, memory +{last[1] - first[1]:.0f} MB")
+    # A host's speed drifts over an hour, and that drift shows in the intervals as if the tracker had slowed.
+    # Growth of the tracker itself shows here instead: the long-running tracker and a fresh one, timed on
+    # alternate frames of the same stream (which of the two goes first swapped each frame), see the same host.
+    fresh = Tracker(rig, scenario.bodies, TrackerConfig())
+    paired: dict[str, list[float]] = {"long": [], "fresh": []}
+    for j in range(_PAIRED_WARM_UP + _PAIRED_FRAMES):
+        lap, index = divmod(total + j, len(period))
+        frame = period[index]
+        t = frame.t + lap * len(period) / scenario.fps
+        for name, which in (("long", tracker), ("fresh", fresh))[:: 1 if j % 2 == 0 else -1]:
+            start = time.perf_counter()
+            which.process(frame.left, frame.right, t)
+            if j >= _PAIRED_WARM_UP:
+                paired[name].append(1e3 * (time.perf_counter() - start))
+    long_ms, fresh_ms = np.array(paired["long"]), np.array(paired["fresh"])
+    ratio = np.median(long_ms) / np.median(fresh_ms)
+    lines.append(f"  after {minutes:g} min against a fresh tracker, alternate frames ({_PAIRED_FRAMES}): median "
+                 f"{np.median(long_ms):.3f} vs {np.median(fresh_ms):.3f} ms ({ratio:.2f}x), p99 "
+                 f"{np.percentile(long_ms, 99):.3f} vs {np.percentile(fresh_ms, 99):.3f} ms")
     return lines
+
+
+#: the soak's closing comparison: frames a fresh tracker takes to acquire and settle, then frames timed
+_PAIRED_WARM_UP = 100
+_PAIRED_FRAMES = 1500
 
 
 #: what `mmtrack bench --accuracy` scores: a sweep, a rail run and the occlusion trial
