@@ -252,7 +252,7 @@ def choose_components(moments: np.ndarray, min_area: float, max_area: float, min
     return chosen[order[:max_blobs]], n if n > cluttered_blobs else 0
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+@numba.njit(cache=True, fastmath={"nnan", "ninf", "nsz"}, nogil=True, inline="always")
 def _exp_of_negative(x: float) -> float:
     """exp(x) for -20.25 <= x <= 0, as (exp(x / 32))^32 with the inner exp by its Taylor series to degree 9.
 
@@ -273,7 +273,7 @@ def _exp_of_negative(x: float) -> float:
     return e * e
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True, inline="always")
+@numba.njit(cache=True, fastmath={"nnan", "ninf", "nsz"}, nogil=True, inline="always")
 def _erf_of_positive(x: float, exp_minus_x2: float) -> float:
     """erf(x), x >= 0, from the exp(-x^2) the template computes anyway (Abramowitz & Stegun 7.1.26,
     |error| < 1.5e-7)."""
@@ -282,7 +282,7 @@ def _erf_of_positive(x: float, exp_minus_x2: float) -> float:
     return 1.0 - poly * exp_minus_x2
 
 
-@numba.njit(cache=True, fastmath=True, nogil=True, error_model="numpy")
+@numba.njit(cache=True, fastmath={"nnan", "ninf", "nsz"}, nogil=True, error_model="numpy")
 def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
               var_bg: float, kappa: float, sweeps: int, J: np.ndarray, r: np.ndarray, w: np.ndarray,
               signal: np.ndarray) -> None:
@@ -300,6 +300,12 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
     division carries no zero check. Every pixel of every copy costs the rim's
     arithmetic then, and the whole is still 2.4x (one copy) to 3x (three to
     nine) faster than a loop that skipped the flat pixels' sqrt and exp.
+
+    Fast-math is limited to no NaN, no infinity, no signed zero: with all of it,
+    numba's cached machine code and the code it compiles in memory rounded
+    differently (fused multiply-adds, approximate reciprocals), and a detection
+    worker loading the cache disagreed in the last bits with a caller that had
+    just compiled — the pipelined mode must give the same bits. 6-16 % slower.
     """
     u, v, A, b0, bx, by, R, s, e1, e2, l1, l2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9], p[10], \
         p[11]
