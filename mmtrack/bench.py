@@ -254,14 +254,18 @@ def run_soak(minutes: float = 60.0, interval_minutes: float = 10.0, seed: int = 
     tracker = Tracker(rig, scenario.bodies, TrackerConfig())
     body = scenario.bodies[0].name
     per_interval = int(round(interval_minutes * 60 * scenario.fps))
+
+    def frame_at(k: int):
+        """Frame k of the stream: the period's frame, its time moved on by the laps before it."""
+        lap, index = divmod(k, len(period))
+        return period[index], period[index].t + lap * len(period) / scenario.fps
+
     total = int(round(minutes * 60 * scenario.fps))
     ms: list[float] = []
     errors: list[float] = []
     valid, first = 0, (0.0, 0.0)
     for k in range(total):
-        lap, index = divmod(k, len(period))
-        frame = period[index]
-        t = frame.t + lap * len(period) / scenario.fps
+        frame, t = frame_at(k)
         start = time.perf_counter()
         estimates = tracker.process(frame.left, frame.right, t)
         ms.append(1e3 * (time.perf_counter() - start))
@@ -287,9 +291,7 @@ def run_soak(minutes: float = 60.0, interval_minutes: float = 10.0, seed: int = 
     fresh = Tracker(rig, scenario.bodies, TrackerConfig())
     paired: dict[str, list[float]] = {"long": [], "fresh": []}
     for j in range(_PAIRED_WARM_UP + _PAIRED_FRAMES):
-        lap, index = divmod(total + j, len(period))
-        frame = period[index]
-        t = frame.t + lap * len(period) / scenario.fps
+        frame, t = frame_at(total + j)
         for name, which in (("long", tracker), ("fresh", fresh))[:: 1 if j % 2 == 0 else -1]:
             start = time.perf_counter()
             which.process(frame.left, frame.right, t)

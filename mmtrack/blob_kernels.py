@@ -320,7 +320,7 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
     outside2 = (R + flat) ** 2
     Ml1, Ml2 = (1.0 + e1) * l1 + e2 * l2, e2 * l1 + (1.0 - e1) * l2
     pixels = xs.shape[0]
-    for row in range(N_PARAMS):
+    for row in (0, 1, 2, 6, 7, 8, 9, 10, 11):  # the rows the copies add to; the plane's are written below
         for n in range(pixels):
             J[row, n] = 0.0
     for q in range(sweeps):
