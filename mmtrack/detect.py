@@ -105,10 +105,17 @@ class Blobs:
     cluttered: int = 0
 
     def __post_init__(self) -> None:
-        # one memory layout whatever made the blobs (a fit's table, a centroid's, a pipe, an empty frame): each
-        # other layout is another compiled version of every kernel downstream, loaded the first time it appears
-        for name in ("uv", "radius", "area", "peak", "score", "sigma"):
-            object.__setattr__(self, name, np.ascontiguousarray(getattr(self, name), dtype=np.float64))
+        # One memory layout whatever made the blobs (a fit's table, a centroid's, a pipe, an empty frame): each
+        # other layout is another compiled version of every kernel downstream, loaded the first time it appears.
+        # Plain numbers, whichever estimator gave them: a numpy scalar costs as much to send to another process
+        # as an array does (the pipelined mode), and would make the two modes' blobs differ in type. Written
+        # to the instance's dict at once: the frozen dataclass's setattr, nine times, cost more than the rest.
+        layout, real = np.ascontiguousarray, np.float64
+        self.__dict__.update(uv=layout(self.uv, dtype=real), radius=layout(self.radius, dtype=real),
+                             area=layout(self.area, dtype=real), peak=layout(self.peak, dtype=real),
+                             score=layout(self.score, dtype=real), sigma=layout(self.sigma, dtype=real),
+                             background=float(self.background), noise=float(self.noise),
+                             cluttered=int(self.cluttered))
 
     def __len__(self) -> int:
         return len(self.uv)

@@ -8,13 +8,21 @@ by the caller and read in place by the worker — and the blobs (a few hundred
 bytes) come back through a pipe. The worker runs the same detectors, in frame
 order, so the blobs are bit for bit those of :meth:`FramePipeline.detect`.
 
+Messages on the pipes are pickles, each after its length (four bytes), read
+with exactly as many ``os.read`` bytes: nothing is buffered ahead, so the
+worker can tell from ``select`` that a request is waiting, and it polls for a
+while after each answer before it blocks (:data:`_POLL_SECONDS`).
+
 Frames whose shape or type differs from the first frame's (which sized the
 slots) are sent through the pipe instead, pickled.
 """
 
 from __future__ import annotations
 
+import os
 import pickle
+import select
+import struct
 import subprocess
 import sys
 import threading
@@ -32,13 +40,72 @@ from mmtrack.io.sources import StereoFrame
 
 #: a request whose slot is this carries its images in the message
 _INLINE = -1
+#: how long the worker polls for the next request before it blocks on the pipe. Waking a blocked process
+#: costs the caller's write 20-40 us (measured on a 2-core VM: 32 us median, 12 polled), a few percent of a frame
+#: on the critical path; a source at full speed sends its next frame well within this. A camera at 30 fps
+#: leaves the worker idle most of a period: it then blocks, having spent this much of each period polling.
+_POLL_SECONDS = 0.002
+_LENGTH = struct.Struct("<I")
 
 
-def serve(requests, results) -> None:
+def write_message(fd: int, message) -> None:
+    """One message on a pipe: its pickle's length, then the pickle, in as few writes as the pipe takes."""
+    data = pickle.dumps(message, protocol=pickle.HIGHEST_PROTOCOL)
+    view = memoryview(_LENGTH.pack(len(data)) + data)
+    while view:
+        view = view[os.write(fd, view):]
+
+
+def _read_exactly(fd: int, count: int) -> bytes:
+    parts, remaining = [], count
+    while remaining:
+        part = os.read(fd, remaining)
+        if not part:
+            raise EOFError
+        parts.append(part)
+        remaining -= len(part)
+    return parts[0] if len(parts) == 1 else b"".join(parts)
+
+
+def read_message(fd: int):
+    """The next message from a pipe (:func:`write_message`); EOFError when the other end has closed it."""
+    (length,) = _LENGTH.unpack(_read_exactly(fd, _LENGTH.size))
+    return pickle.loads(_read_exactly(fd, length))
+
+
+def _poll(fd: int, seconds: float) -> None:
+    """Return once ``fd`` has something to read, or ``seconds`` have passed."""
+    deadline = time.perf_counter() + seconds
+    while not select.select([fd], [], [], 0.0)[0] and time.perf_counter() < deadline:
+        pass
+
+
+#: a frame's blobs on the wire: their columns one after another as bytes, then background, noise and cluttered
+PackedBlobs = tuple[bytes, float, float, int]
+
+
+def packed(blobs: Blobs) -> PackedBlobs:
+    """Blobs as the worker sends them. Pickled as they are, their eight numpy objects cost ~10 us each, on both
+    sides of the pipe and on the caller's critical path; one ``bytes`` costs one."""
+    columns = np.concatenate((blobs.uv.ravel(), blobs.radius, blobs.area, blobs.peak, blobs.score, blobs.sigma))
+    return columns.tobytes(), blobs.background, blobs.noise, blobs.cluttered
+
+
+def unpacked(message: PackedBlobs) -> Blobs:
+    """The inverse of :func:`packed`: the same numbers, each column a contiguous view of one writable buffer."""
+    data, background, noise, cluttered = message
+    columns = np.frombuffer(bytearray(data), dtype=np.float64)
+    count = len(columns) // 7
+    uv = columns[: 2 * count].reshape(count, 2)
+    radius, area, peak, score, sigma = columns[2 * count :].reshape(5, count)
+    return Blobs(uv, radius, area, peak, score, sigma, background, noise, cluttered)
+
+
+def serve(requests: int, results: int) -> None:
     """The worker's loop: its settings first, then the frames' layout, then each requested pair, in order,
     until None.
 
-    Messages are pickles on the worker's stdin and stdout (a separate program,
+    Messages (:func:`write_message`) are on the worker's stdin and stdout (a separate program,
     started with ``python -c``: nothing of the caller's ``__main__`` is re-run).
     Between the settings and the layout it loads its compiled kernels
     (:func:`mmtrack.detect.warm_up`), so that a worker launched before the
@@ -48,10 +115,9 @@ def serve(requests, results) -> None:
 
     cv2.setNumThreads(1)  # one core is this process's share; OpenCV's own pool would compete with tracking
     try:
-        config = pickle.load(requests)
-        pickle.dump(("ready", warm_up(config)), results, protocol=pickle.HIGHEST_PROTOCOL)
-        results.flush()
-        layout = pickle.load(requests)
+        config = read_message(requests)
+        write_message(results, ("ready", warm_up(config)))
+        layout = read_message(requests)
     except EOFError:  # the caller is gone
         return
     if layout is None:  # launched, closed before any frame
@@ -72,20 +138,20 @@ def serve(requests, results) -> None:
     try:
         while True:
             try:
-                request = pickle.load(requests)
+                _poll(requests, _POLL_SECONDS)
+                request = read_message(requests)
             except EOFError:  # the caller is gone: nothing left to answer
                 break
             if request is None:
                 break
             slot, images = request
             left, right = (ring[slot, 0], ring[slot, 1]) if slot != _INLINE else images
-            answer: tuple[Blobs | None, Blobs | None, str | None]
+            answer: tuple[PackedBlobs | None, PackedBlobs | None, str | None]
             try:
-                answer = (left_detector.detect(left), right_detector.detect(right), None)
+                answer = (packed(left_detector.detect(left)), packed(right_detector.detect(right)), None)
             except Exception as exc:  # noqa: BLE001 - handed to the caller, who raises it
                 answer = (None, None, f"{type(exc).__name__}: {exc}")
-            pickle.dump(answer, results, protocol=pickle.HIGHEST_PROTOCOL)
-            results.flush()
+            write_message(results, answer)
     finally:
         del ring, left, right
         memory.close()
@@ -122,7 +188,7 @@ class DetectionProcess:
         if self._process is None:
             self._process = subprocess.Popen(
                 [sys.executable, "-c", "from mmtrack.detection_process import main; main()"],
-                stdin=subprocess.PIPE, stdout=subprocess.PIPE)
+                stdin=subprocess.PIPE, stdout=subprocess.PIPE, bufsize=0)  # the pipes' ends are read as fds
             # a worker launched and then dropped without close() (a tracker warmed up, never run) ends with it
             self._abandoned = weakref.finalize(self, _abandon, self._process)
             self._put(self.config)
@@ -147,8 +213,7 @@ class DetectionProcess:
 
     def _put(self, message) -> None:
         assert self._process is not None and self._process.stdin is not None
-        pickle.dump(message, self._process.stdin, protocol=pickle.HIGHEST_PROTOCOL)
-        self._process.stdin.flush()
+        write_message(self._process.stdin.fileno(), message)
 
     def _send(self, slot: int, frame: StereoFrame) -> int:
         assert self._ring is not None
@@ -165,7 +230,7 @@ class DetectionProcess:
     def _read(self):
         assert self._process is not None and self._process.stdout is not None
         try:
-            return pickle.load(self._process.stdout)
+            return read_message(self._process.stdout.fileno())
         except EOFError:
             raise RuntimeError(f"the detection process stopped (exit status {self._process.poll()})") from None
 
@@ -174,7 +239,7 @@ class DetectionProcess:
         left, right, error = self._read()
         if error is not None:
             raise RuntimeError(f"detection failed in the worker process: {error}")
-        return left, right
+        return unpacked(left), unpacked(right)
 
     def detected(self, frames: Iterable[StereoFrame]) -> Iterator[tuple[StereoFrame, tuple[Blobs, Blobs]]]:
         """Each frame with its (left, right) blobs, in order.
@@ -220,7 +285,7 @@ class DetectionProcess:
                 self._abandoned.detach()
             try:
                 assert process.stdin is not None  # started with stdin=PIPE
-                pickle.dump(None, process.stdin)
+                write_message(process.stdin.fileno(), None)
                 process.stdin.close()
             except OSError:  # it is gone already
                 process.kill()
@@ -254,10 +319,8 @@ def _reap(process: subprocess.Popen) -> None:
 
 def main() -> None:
     """The worker program's entry: protocol on stdin and the original stdout."""
-    import os
-
     # answers go out on the original stdout; anything a library prints lands on stderr, not in the protocol
-    answers = os.fdopen(os.dup(1), "wb")
+    answers = os.dup(1)
     os.dup2(2, 1)
     sys.stdout = sys.stderr
-    serve(sys.stdin.buffer, answers)
+    serve(0, answers)

@@ -13,6 +13,7 @@ and feeds its sliding-window factor graph (:mod:`mmtrack.smoother`)::
 
 from __future__ import annotations
 
+import gc
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -120,6 +121,12 @@ class Tracker:
 
         With ``tracking.pipelined``, the detection worker is started first and loads its own kernels
         meanwhile; :meth:`track` then uses it (and closes it, whichever mode it runs in).
+
+        Last, it collects the interpreter's garbage and freezes every object left out of later collections
+        (:func:`gc.freeze`, process-wide). The imported libraries hold ~170k objects, and the collector's full
+        pass over them stalls one frame by ~90 ms, once early in a stream and again whenever enough new
+        objects have outlived their frames; frozen, they are no longer walked. (Frozen objects that later
+        form unreachable cycles are not freed: the price of a flat latency, and small next to them.)
         """
         if self.config.tracking.pipelined and self._launched is None:
             self._launched = DetectionProcess(self.config.detection, self.PIPELINE_DEPTH)
@@ -130,6 +137,9 @@ class Tracker:
             valid += sum(e.valid for e in twin.process(left, right, k / 30.0))
         if self._launched is not None:
             self._launched.wait_ready()  # a new interpreter and its imports: it may take longer than this did
+        del twin
+        gc.collect()
+        gc.freeze()
         return valid
 
     def _checked(self, frames: Iterable[StereoFrame]) -> Iterator[StereoFrame]:

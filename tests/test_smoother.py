@@ -292,6 +292,78 @@ def test_pipelined_tracking_looks_ahead_while_reading_the_source_is_work() -> No
     assert events.index(("read", 3)) < events.index(("out", 1)), events  # looked two frames ahead
 
 
+def test_blobs_cross_the_process_boundary_unchanged() -> None:
+    """The worker's wire format gives back the same numbers, types and memory layout (each column its own
+    contiguous, writable float64 array), for empty frames too."""
+    import dataclasses
+    import pickle
+
+    from mmtrack.detection_process import packed, unpacked
+
+    rng = np.random.default_rng(5)
+    for count in (0, 1, 7):
+        blobs = Blobs(rng.uniform(0, 640, (count, 2)), *rng.uniform(0, 9, (5, count)), np.float64(rng.uniform(0, 40)),
+                      rng.uniform(0, 3), count % 2)
+        back = unpacked(pickle.loads(pickle.dumps(packed(blobs))))
+        for field in dataclasses.fields(Blobs):
+            sent, got = getattr(blobs, field.name), getattr(back, field.name)
+            assert type(got) is type(sent), field.name
+            if isinstance(sent, np.ndarray):
+                assert got.shape == sent.shape and got.dtype == np.float64, field.name
+                assert got.flags.c_contiguous and got.flags.writeable, field.name
+                assert got.tobytes() == sent.tobytes(), field.name
+            else:
+                assert got == sent, field.name
+
+
+def test_messages_of_any_size_cross_a_pipe_whole() -> None:
+    """Framed messages larger than the pipe's buffer (an inline frame) arrive whole, in order; a closed pipe
+    reads as the end."""
+    import os
+    import threading
+
+    from mmtrack.detection_process import read_message, write_message
+
+    read_end, write_end = os.pipe()
+    big = np.arange(400_000, dtype=np.float64)  # 3.2 MB, fifty times a pipe's buffer
+    messages = [("small", 1), big, None, ("after", big[:3])]
+
+    def writer() -> None:
+        for message in messages:
+            write_message(write_end, message)
+        os.close(write_end)
+
+    thread = threading.Thread(target=writer)
+    thread.start()
+    got = [read_message(read_end) for _ in messages]
+    thread.join()
+    assert got[0] == ("small", 1) and got[2] is None
+    assert np.array_equal(got[1], big) and got[3][0] == "after" and np.array_equal(got[3][1], big[:3])
+    with pytest.raises(EOFError):
+        read_message(read_end)
+    os.close(read_end)
+
+
+def test_the_detection_worker_takes_frames_of_another_size_through_the_pipe() -> None:
+    """Slots are sized by the first frame; a frame of another size goes inline, and is detected the same."""
+    from mmtrack.detect import BlobDetector
+    from mmtrack.detection_process import DetectionProcess
+    from mmtrack.io.sources import StereoFrame
+
+    frames = list(render_frames(get_scenario("demo"), RIG, seed=4, frames=4))
+    half = [StereoFrame(f.index, f.t, np.ascontiguousarray(f.left[::2, ::2]), np.ascontiguousarray(f.right[::2, ::2]))
+            for f in frames[2:]]
+    stream = frames[:2] + half
+    config = TrackerConfig().detection
+    left, right = BlobDetector(config), BlobDetector(config)
+    with DetectionProcess(config) as worker:
+        for frame, (blobs_left, blobs_right) in worker.detected(stream):
+            for blobs, detector, image in ((blobs_left, left, frame.left), (blobs_right, right, frame.right)):
+                expected = detector.detect(image)
+                assert len(expected) > 0
+                assert blobs.uv.tobytes() == expected.uv.tobytes() and blobs.sigma.tobytes() == expected.sigma.tobytes()
+
+
 def test_a_launched_detection_worker_ends_however_it_is_left() -> None:
     """A worker launched ahead of frames that never came: closed, or dropped without a close (a tracker warmed
     up for a live run whose cameras failed to open), its process exits rather than lingering."""

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import weakref
 from pathlib import Path
 
 import numpy as np
@@ -50,6 +51,34 @@ def test_images_that_are_no_frames_are_refused(recording: Path) -> None:
         tracker.process(frame.left[:100], frame.right, 0.0)
     with pytest.raises(ValueError):
         tracker.process(frame.left, frame.right, float("nan"))
+
+
+def test_a_warm_up_freezes_what_exists_out_of_the_garbage_collectors_passes() -> None:
+    """A full collection walks every object there is (~90 ms with the libraries loaded): after the warm-up, the
+    objects made before it are frozen (not walked by collections), and the collector still works."""
+    import gc
+
+    from mmtrack.config import TrackerConfig
+    from mmtrack.sim.generalization import random_body, random_rig
+
+    rng = np.random.default_rng(3)
+    rig = random_rig(rng)
+    made_before = [[k] for k in range(1000)]  # containers: objects the collector tracks
+    tracker = Tracker(rig, [random_body(rng, "a", 1)], TrackerConfig())
+    tracker.warm_up()
+    walked = {id(o) for o in gc.get_objects()}  # every generation but the frozen one
+    assert not any(id(o) in walked for o in made_before)
+    assert gc.isenabled()
+    cycle = _Cycle()
+    cycle.me = cycle
+    made_after = weakref.ref(cycle)
+    del cycle
+    gc.collect()
+    assert made_after() is None  # garbage made after the warm-up is still collected
+
+
+class _Cycle:
+    me: _Cycle
 
 
 def test_a_warm_up_tracks_its_own_bodies_and_leaves_the_tracker_as_it_was(recording: Path) -> None:
