@@ -82,6 +82,8 @@ def _poll(fd: int, seconds: float) -> None:
 
 #: a frame's blobs on the wire: their columns one after another as bytes, then background, noise and cluttered
 PackedBlobs = tuple[bytes, float, float, int]
+#: numbers a blob has on the wire: uv (two), radius, area, peak, score, sigma
+_NUMBERS_PER_BLOB = 7
 
 
 def packed(blobs: Blobs) -> PackedBlobs:
@@ -95,7 +97,7 @@ def unpacked(message: PackedBlobs) -> Blobs:
     """The inverse of :func:`packed`: the same numbers, each column a contiguous view of one writable buffer."""
     data, background, noise, cluttered = message
     columns = np.frombuffer(bytearray(data), dtype=np.float64)
-    count = len(columns) // 7
+    count = len(columns) // _NUMBERS_PER_BLOB
     uv = columns[: 2 * count].reshape(count, 2)
     radius, area, peak, score, sigma = columns[2 * count :].reshape(5, count)
     return Blobs(uv, radius, area, peak, score, sigma, background, noise, cluttered)
