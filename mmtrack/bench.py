@@ -94,7 +94,16 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
     per_frame_ms = _end_to_end_ms(Tracker(rig, scenario.bodies, TrackerConfig(smoother=SmootherConfig(enabled=False))),
                                   sim_frames)
     lines.append(StageTiming("end to end, per frame (smoother: none)", per_frame_ms).line())
-    ms = _end_to_end_ms(Tracker(rig, scenario.bodies, config), sim_frames)
+    try:
+        tag_detect, tag_images, tag_found = apriltag_baseline(frames, seed)
+    except MmtrackError as exc:  # the baseline is an extra ([eval])
+        tag_line = f"  AprilTag 3: not measured ({exc})"
+        ms, tag_ms = _end_to_end_ms(Tracker(rig, scenario.bodies, config), sim_frames), None
+    else:
+        ms, tag_ms = _interleaved_with_apriltag(Tracker(rig, scenario.bodies, config), sim_frames, tag_detect,
+                                                tag_images)
+        tag_line = (StageTiming("AprilTag 3 (tag36h11, quad_decimate 2, 1 thread)", tag_ms).line()
+                    + f"   tag found in {100 * tag_found:.0f}% of frames")
     lines.append(StageTiming("end to end, followed by prediction + smoother", ms).line())
     lines.append(f"  latency, image pair in to filtered pose with covariance out: p50 {np.median(ms):.3f} ms  "
                  f"p99 {np.percentile(ms, 99):.3f} ms  max {ms.max():.3f} ms")
@@ -102,14 +111,10 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
     two = get_scenario("two-bodies")
     two_ms = _end_to_end_ms(Tracker(rig, two.bodies, config), list(render_frames(two, rig, seed=seed, frames=frames)))
     lines.append(StageTiming(f"end to end, two bodies ({two.name})", two_ms).line())
-    try:
-        tag_ms, tag_found = apriltag_ms(frames, seed)
-    except MmtrackError as exc:  # the baseline is an extra ([eval])
-        lines.append(f"  AprilTag 3: not measured ({exc})")
-    else:
-        lines.append(StageTiming("AprilTag 3 (tag36h11, quad_decimate 2, 1 thread)", tag_ms).line()
-                     + f"   tag found in {100 * tag_found:.0f}% of frames")
-        lines.append(f"  throughput against AprilTag 3 on the same core: {np.mean(tag_ms) / np.mean(ms):.1f}x")
+    lines.append(tag_line)
+    if tag_ms is not None:
+        lines.append(f"  throughput against AprilTag 3 on the same core, timed in alternating blocks of "
+                     f"{_ALTERNATION_BLOCK} frames: {np.mean(tag_ms) / np.mean(ms):.1f}x")
     lines += run_pipelined(rig, scenario.bodies, sim_frames, config)
     return lines
 
@@ -121,8 +126,32 @@ def _end_to_end_ms(tracker: Tracker, frames: list, skip: int | None = None) -> n
     return ms[min(10, len(ms) // 5) if skip is None else skip:]
 
 
-def apriltag_ms(frames: int, seed: int = 0) -> tuple[np.ndarray, float]:
-    """AprilTag 3 per 640x480 frame on this core, and the fraction of frames it found the tag in.
+#: frames each of the tracker and AprilTag 3 take in turn while their ratio is timed
+_ALTERNATION_BLOCK = 30
+
+
+def _interleaved_with_apriltag(tracker: Tracker, frames: list, tag_detect: Callable[[np.ndarray], object],
+                               tag_images: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame ms of ``tracker.process`` (as :func:`_end_to_end_ms`) and of AprilTag 3, timed in turns.
+
+    The host's speed drifts by up to 1.5x within a minute, and two figures
+    timed a few seconds apart made the ratio between them swing from 4x to
+    8x on unchanged code. In blocks of ``_ALTERNATION_BLOCK`` frames each, both
+    see the same drift, and the ratio of their means is the two programs'.
+    """
+    tag_detect(tag_images[0])  # AprilTag's first call allocates its buffers
+    track_ms, tag_ms = [], []
+    for first in range(0, len(frames), _ALTERNATION_BLOCK):
+        for frame in frames[first:first + _ALTERNATION_BLOCK]:
+            track_ms.append(1e3 * _times(partial(tracker.process, frame.left, frame.right, frame.t), 1)[0])
+        for k in range(first, first + _ALTERNATION_BLOCK):
+            tag_ms.append(1e3 * _times(partial(tag_detect, tag_images[k % len(tag_images)]), 1)[0])
+    skip = min(10, len(track_ms) // 5)  # as _end_to_end_ms: the first frames warm the caches
+    return np.array(track_ms[skip:]), np.array(tag_ms[skip:])
+
+
+def apriltag_baseline(frames: int, seed: int = 0) -> tuple[Callable[[np.ndarray], object], list[np.ndarray], float]:
+    """AprilTag 3's detector (one thread), the 640x480 grey frames it is timed on, and the fraction it finds the tag in.
 
     A 52 mm tag36h11 at 1 m, rendered by the simulator through the testbed's RGB
     camera (f = 286 px: the tag is ~15 px wide, where quad_decimate 2 starts to miss it).
@@ -141,8 +170,7 @@ def apriltag_ms(frames: int, seed: int = 0) -> tuple[np.ndarray, float]:
 
     images = [cv2.cvtColor(renderer.render(pose_at, k / 30.0, k), cv2.COLOR_BGR2GRAY) for k in range(min(frames, 60))]
     found = sum(1 for image in images if baseline.detect(image))
-    ms = 1e3 * np.array([_times(partial(baseline.detect, image), 1)[0] for image in images * 2])
-    return ms, found / len(images)
+    return baseline.detect, images, found / len(images)
 
 
 def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int = 4) -> list[str]:
