@@ -20,6 +20,7 @@ The same association serves identification, at each hypothesis's fitted pose.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -27,17 +28,23 @@ import numba
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from mmtrack import camera_kernels
 from mmtrack.bodies import BodyModel
 from mmtrack.detect import Blobs
+from mmtrack.marker_image import OUTLINE_POINTS
+from mmtrack.match import LinearRowOffset
 from mmtrack.observation import (
+    NO_ROW_OFFSET,
     BodyObservation,
     MarkerCorrections,
     RowOffsetModel,
     compiled_marker_images,
+    gather_detections,
     marker_corrections,
+    model_sigma_px,
     observe,
 )
-from mmtrack.pose import project_body
+from mmtrack.pose import StereoObservations, project_body
 from mmtrack.rig import StereoRig
 
 #: cost given to a marker-detection pair outside the gate
@@ -195,3 +202,144 @@ def associated_observation(rig: StereoRig, body: BodyModel, association: Associa
     markers = np.flatnonzero(seen)
     return observe(rig, body, markers, blobs_left, blobs_right, association.blob_left[markers],
                    association.blob_right[markers], association.corrections, pixel_sigma, source)
+
+
+@dataclass(frozen=True)
+class PredictedFrame:
+    """A followed body's frame as :func:`associate_at_prediction` assembles it.
+
+    Attributes:
+        observation: every marker associated in at least one camera (its centres already computed), or None
+            when fewer than ``min_markers`` markers or four detections were.
+        residuals, jacobian: the observation's sigma-whitened residuals at the pose associated at and their
+            Jacobian (:func:`mmtrack.pose.residuals_and_jacobian`); empty with no observation.
+        claimed: detections associated, both cameras.
+    """
+
+    observation: BodyObservation | None
+    residuals: np.ndarray
+    jacobian: np.ndarray
+    claimed: int
+
+
+def associate_at_prediction(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
+                            blobs_left: Blobs, blobs_right: Blobs, free_left: np.ndarray, free_right: np.ndarray,
+                            sigma_scale: float, sigma_floor: float, gate: float, row_offset: RowOffsetModel | None,
+                            min_markers: int) -> PredictedFrame | None:
+    """:func:`associate`, :func:`associated_observation`, its centres and its residuals at (R, t), in one
+    compiled call (:func:`_associate_and_observe`), for measurement sigmas ``hypot(scale sigma, floor)``.
+
+    None where that call does not apply: a lens or row-offset model the kernels lack, or a gate that leaves
+    some marker a choice of detections (the caller then takes the general path, whose assignment is scipy's).
+    The same numbers bit for bit as the general path, whose dozen calls and their numpy steps were most of a
+    followed frame's association: 0.20 ms a body against 0.13 here, per call on the bench's frames.
+    """
+    kernel_rig = rig.kernel_stereo
+    if kernel_rig is None or not (row_offset is None or isinstance(row_offset, LinearRowOffset)):
+        return None
+    width, height = rig.image_size
+    coefficients = NO_ROW_OFFSET if row_offset is None else np.asarray(row_offset.coefficients, dtype=np.float64)
+    R = np.ascontiguousarray(R, dtype=np.float64)
+    t = np.ascontiguousarray(t, dtype=np.float64).reshape(3)
+    model_sigma = model_sigma_px(rig, body, body.markers @ R.T + t)
+    (choice, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, shift_left, shift_right,
+     offsets, centre_left, centre_right, residuals, jacobian, claimed, enough) = _associate_and_observe(
+        *kernel_rig, body.kernel_markers, body.kernel_normal, R, t, float(body.marker_diameter / 2),
+        body.marker_type == "sphere", body.marker_type == "disc", OUTLINE_POINTS, coefficients, float(width),
+        float(height), np.ascontiguousarray(covariance, dtype=np.float64), blobs_left.uv, blobs_left.sigma, free_left,
+        blobs_right.uv, blobs_right.sigma, free_right, float(sigma_scale), float(sigma_floor), float(gate),
+        _NO_MODEL_SIGMA if model_sigma is None else model_sigma, int(min_markers))
+    if choice:
+        return None
+    if not enough:
+        return PredictedFrame(None, residuals, jacobian, int(claimed))
+    model = body.markers[markers]
+    observation = BodyObservation(body, markers, StereoObservations(model, uv_left, uv_right, sigma_left, sigma_right),
+                                  blob_left, blob_right, shift_left, shift_right, offsets, None, "predicted")
+    centres = StereoObservations(model, centre_left, centre_right, sigma_left, sigma_right)
+    object.__setattr__(observation, "_cached_centres", (rig, centres))  # as BodyObservation.centres keeps them
+    return PredictedFrame(observation, residuals, jacobian, int(claimed))
+
+
+_NO_MODEL_SIGMA = np.zeros(0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _measurement_sigmas(sigma: np.ndarray, scale: float, floor: float) -> np.ndarray:
+    """``SmootherConfig.pixel_sigma``: ``hypot(scale sigma, floor)`` (numpy's hypot is the C library's too)."""
+    out = np.empty(sigma.shape[0])
+    for i in range(sigma.shape[0]):
+        out[i] = math.hypot(sigma[i] * scale, floor)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _associate_and_observe(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse, model,
+                           normal, R, t, radius, sphere, disc, count, row_coefficients, width, height, covariance,
+                           uv_left_all, sigma_left_all, free_left, uv_right_all, sigma_right_all, free_right,
+                           sigma_scale, sigma_floor, gate, model_sigma, min_markers):
+    """The general path's steps, in its order and with its kernels: the markers' predicted images, each camera's
+    gated distances, the observation's gathered detections and sigmas, its centres (shifts off, the right rows
+    moved back) and their whitened residuals at (R, t). Returns a flag first: the gate left a choice, and the
+    rest is not computed."""
+    (shift_left_all, shift_right_all, offsets_all, predicted_left, J_left, in_view_left, predicted_right, J_right,
+     in_view_right) = camera_kernels.predicted_marker_images(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left,
+                                                             M_right, M_right_inverse, model, normal, R, t, radius,
+                                                             sphere, disc, count, row_coefficients, width, height)
+    n = model.shape[0]
+    sigmas_left = _measurement_sigmas(sigma_left_all, sigma_scale, sigma_floor)
+    sigmas_right = _measurement_sigmas(sigma_right_all, sigma_scale, sigma_floor)
+    blob_left_all = np.full(n, -1, np.int64)
+    blob_right_all = np.full(n, -1, np.int64)
+    for side in range(2):
+        predicted, J, in_view, uv, sigmas, free = (
+            (predicted_left, J_left, in_view_left, uv_left_all, sigmas_left, free_left) if side == 0 else
+            (predicted_right, J_right, in_view_right, uv_right_all, sigmas_right, free_right))
+        if not free.any() or not in_view.any():
+            continue
+        _, _, _, choice, blob, _ = _gated_distances(predicted, J, in_view, covariance, uv, sigmas, free, gate)
+        if choice:
+            empty2, empty1, none = np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
+            return (True, none, none, none, empty2, empty2, empty1, empty1, empty2, empty2, empty1, empty2, empty2,
+                    empty1, np.zeros((0, 6)), 0, False)
+        if side == 0:
+            blob_left_all = blob
+        else:
+            blob_right_all = blob
+    seen = 0
+    claimed = 0
+    for m in range(n):
+        seen += blob_left_all[m] >= 0 or blob_right_all[m] >= 0
+        claimed += (blob_left_all[m] >= 0) + (blob_right_all[m] >= 0)
+    markers = np.empty(seen, np.int64)
+    k = 0
+    for m in range(n):
+        if blob_left_all[m] >= 0 or blob_right_all[m] >= 0:
+            markers[k] = m
+            k += 1
+    blob_left, blob_right = blob_left_all[markers], blob_right_all[markers]
+    uv_left, sigma_left = gather_detections(blob_left, uv_left_all, sigma_left_all)
+    uv_right, sigma_right = gather_detections(blob_right, uv_right_all, sigma_right_all)
+    sigma_left = _measurement_sigmas(sigma_left, sigma_scale, sigma_floor)
+    sigma_right = _measurement_sigmas(sigma_right, sigma_scale, sigma_floor)
+    if model_sigma.shape[0]:
+        for i in range(seen):
+            sigma_left[i] = math.hypot(sigma_left[i], model_sigma[markers[i]])
+            sigma_right[i] = math.hypot(sigma_right[i], model_sigma[markers[i]])
+    shift_left, shift_right, offsets = shift_left_all[markers], shift_right_all[markers], offsets_all[markers]
+    centre_right = uv_right.copy()
+    right = np.flatnonzero(blob_right >= 0)
+    if right.shape[0] and np.abs(offsets[right]).max() > 1e-6:
+        centre_right[right] = camera_kernels.shift_rectified_rows(K_right, D_right, M_right, M_right_inverse,
+                                                                  centre_right[right], offsets[right])
+    centre_left = uv_left - shift_left
+    centre_right = centre_right - shift_right
+    enough = seen >= min_markers and claimed >= 4
+    if enough:
+        residuals, jacobian = camera_kernels.stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig,
+                                                              model[markers], R, t, centre_left, centre_right,
+                                                              sigma_left, sigma_right)
+    else:
+        residuals, jacobian = np.zeros(0), np.zeros((0, 6))
+    return (False, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, shift_left,
+            shift_right, offsets, centre_left, centre_right, residuals, jacobian, claimed, enough)

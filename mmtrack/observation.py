@@ -127,7 +127,7 @@ class MarkerCorrections:
     model_sigma_px: np.ndarray | None = None
 
 
-def _model_sigma_px(rig: StereoRig, body: BodyModel, points_left: np.ndarray) -> np.ndarray | None:
+def model_sigma_px(rig: StereoRig, body: BodyModel, points_left: np.ndarray) -> np.ndarray | None:
     """Where the body file gives marker sigmas: what they are in pixels at these left-frame points."""
     if body.marker_sigma is None:
         return None
@@ -150,19 +150,19 @@ def compiled_marker_images(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np
     if kernel_rig is None or not (row_offset is None or isinstance(row_offset, LinearRowOffset)):
         return None
     width, height = rig.image_size
-    coefficients = _NO_ROW_OFFSET if row_offset is None else np.asarray(row_offset.coefficients, dtype=np.float64)
+    coefficients = NO_ROW_OFFSET if row_offset is None else np.asarray(row_offset.coefficients, dtype=np.float64)
     (shift_left, shift_right, offsets, uv_left, J_left, in_view_left, uv_right, J_right,
      in_view_right) = camera_kernels.predicted_marker_images(
         *kernel_rig, body.kernel_markers, body.kernel_normal, np.ascontiguousarray(R, dtype=np.float64),
         np.ascontiguousarray(t, dtype=np.float64).reshape(3), float(body.marker_diameter / 2),
         body.marker_type == "sphere", body.marker_type == "disc", OUTLINE_POINTS, coefficients, float(width),
         float(height))
-    sigma_px = None if body.marker_sigma is None else _model_sigma_px(rig, body, body.markers @ R.T + t)
+    sigma_px = None if body.marker_sigma is None else model_sigma_px(rig, body, body.markers @ R.T + t)
     return (MarkerCorrections(shift_left, shift_right, offsets, sigma_px),
             ((uv_left, J_left, in_view_left), (uv_right, J_right, in_view_right)))
 
 
-_NO_ROW_OFFSET = np.zeros(4)
+NO_ROW_OFFSET = np.zeros(4)
 
 
 def marker_corrections(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray,
@@ -175,11 +175,11 @@ def marker_corrections(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.nda
                                                    body.marker_diameter / 2, body.marker_type, R, t)
     points = body.markers @ R.T + t
     return MarkerCorrections(shift_left, shift_right, predicted_row_offset(rig, row_offset, points),
-                             _model_sigma_px(rig, body, points))
+                             model_sigma_px(rig, body, points))
 
 
 @numba.njit(cache=True, nogil=True)
-def _gather_detections(blob: np.ndarray, uv: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def gather_detections(blob: np.ndarray, uv: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(K, 2) pixels and (K,) sigmas of detections ``blob`` (NaN where -1). Compiled: as numpy's masked
     copies it was a third of assembling an observation, which every followed frame and hypothesis does."""
     pixels = np.full((blob.shape[0], 2), np.nan)
@@ -203,8 +203,8 @@ def observe(rig: StereoRig, body: BodyModel, marker_index: np.ndarray, blobs_lef
     """
     marker_index = np.asarray(marker_index, dtype=int)
     blob_left, blob_right = np.asarray(blob_left, dtype=np.int64), np.asarray(blob_right, dtype=np.int64)
-    uv_left, sigma_left = _gather_detections(blob_left, blobs_left.uv, blobs_left.sigma)
-    uv_right, sigma_right = _gather_detections(blob_right, blobs_right.uv, blobs_right.sigma)
+    uv_left, sigma_left = gather_detections(blob_left, blobs_left.uv, blobs_left.sigma)
+    uv_right, sigma_right = gather_detections(blob_right, blobs_right.uv, blobs_right.sigma)
     sigma_left, sigma_right = pixel_sigma(sigma_left), pixel_sigma(sigma_right)
     if corrections.model_sigma_px is not None:
         model_sigma = corrections.model_sigma_px[marker_index]

@@ -79,3 +79,73 @@ def test_where_the_gate_leaves_a_choice_the_assignment_is_global() -> None:
     blob, _ = _assign(predicted, np.zeros((2, 2, 6)), np.ones(2, bool), np.zeros((6, 6)), detections,
                       np.array([True, False, True]), sigmas, 10.0)
     assert blob.tolist() == [-1, 0]  # to the marker it is nearer
+
+
+def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() -> None:
+    """Random rigs (strong lenses), bodies (discs and spheres, some with marker sigmas), poses, prediction errors
+    and uncertainties, learned row offsets, sigma settings, glints, misses and claimed detections: where the gate
+    leaves no choice the one compiled call returns exactly what associate, associated_observation, the centres
+    and their residuals return; where it leaves one it declines, and the general path's assignment decides."""
+    from dataclasses import replace
+
+    from mmtrack.associate import associate_at_prediction, associated_observation
+    from mmtrack.geometry import se3, so3_exp
+    from mmtrack.match import LinearRowOffset
+    from mmtrack.pose import residuals_and_jacobian
+    from mmtrack.sim.generalization import random_body, random_rig
+
+    rng = np.random.default_rng(41)
+    compared = declined = 0
+    for _ in range(60):
+        rig = random_rig(rng)
+        body = random_body(rng, "b", 1)
+        if rng.random() < 0.3:
+            body = replace(body, marker_sigma=rng.uniform(1e-4, 1e-3, (len(body), 3)))
+        width, height = rig.image_size
+        T = se3(so3_exp(rng.normal(0.0, 0.4, 3)) @ np.diag([1.0, -1.0, -1.0]),
+                np.array([rng.uniform(-0.1, 0.1), rng.uniform(-0.1, 0.1), rng.uniform(0.4, 2.0)]))
+        left, right = true_image_centres(rig, body, T)
+        sigma = rng.uniform(0.01, 0.2)
+        glints = rng.uniform([0, 0], [width, height], (int(rng.integers(0, 4)), 2))
+        keep_left, keep_right = rng.random(len(left)) > 0.15, rng.random(len(right)) > 0.15
+        detections_left = np.vstack([left[keep_left] + rng.normal(0, sigma, (keep_left.sum(), 2)), glints])
+        detections_right = np.vstack([right[keep_right] + rng.normal(0, sigma, (keep_right.sum(), 2)), glints[:1]])
+        blobs_left, blobs_right = blobs(detections_left), blobs(detections_right)
+        free_left, free_right = rng.random(len(blobs_left)) > 0.1, rng.random(len(blobs_right)) > 0.1
+        covariance = np.diag(np.concatenate([np.full(3, rng.uniform(1e-4, 3e-3)) ** 2,
+                                             np.full(3, rng.uniform(1e-3, 2e-2)) ** 2]))
+        predicted = se3(so3_exp(rng.normal(0.0, 0.003, 3)), rng.normal(0.0, 0.002, 3)) @ T
+        R, t = predicted[:3, :3], predicted[:3, 3]
+        row_offset = None if rng.random() < 0.3 else LinearRowOffset(rng.normal(0.0, 0.3, 4), float(width),
+                                                                     float(height))
+        scale, floor = (1.0, 0.0) if rng.random() < 0.5 else (rng.uniform(0.8, 2.0), rng.uniform(0.0, 0.5))
+
+        fast = associate_at_prediction(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
+                                       scale, floor, GATE, row_offset, 3)
+        association = associate(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
+                                lambda s, scale=scale, floor=floor: np.hypot(np.asarray(s) * scale, floor), GATE,
+                                row_offset)
+        if fast is None:
+            declined += 1
+            continue
+        compared += 1
+        seen = (association.blob_left >= 0) | (association.blob_right >= 0)
+        assert fast.claimed == association.count
+        if seen.sum() < 3 or association.count < 4:
+            assert fast.observation is None
+            continue
+        general = associated_observation(rig, body, association, blobs_left, blobs_right,
+                                         lambda s, scale=scale, floor=floor: np.hypot(np.asarray(s) * scale, floor),
+                                         "predicted")
+        ours = fast.observation
+        assert ours is not None
+        for field in ("marker_index", "blob_left", "blob_right", "shift_left", "shift_right", "row_offset"):
+            assert np.array_equal(getattr(ours, field), getattr(general, field)), field
+        for field in ("model", "uv_left", "uv_right", "sigma_left", "sigma_right"):
+            assert np.array_equal(getattr(ours.observations, field), getattr(general.observations, field),
+                                  equal_nan=True), field
+            assert np.array_equal(getattr(ours.centres(rig), field), getattr(general.centres(rig), field),
+                                  equal_nan=True), field
+        residuals, jacobian = residuals_and_jacobian(rig, general.centres(rig), R, t)
+        assert np.array_equal(fast.residuals, residuals) and np.array_equal(fast.jacobian, jacobian)
+    assert compared >= 40 and declined <= 20, (compared, declined)
