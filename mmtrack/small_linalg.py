@@ -76,11 +76,20 @@ def spd_inverse(A: np.ndarray) -> np.ndarray:
 @numba.njit(cache=True, nogil=True)
 def cholesky_inverse(L: np.ndarray) -> np.ndarray:
     """(L L^T)^-1, column by column."""
+    # cholesky_solve of each unit vector, written out so that no column allocates its two vectors (24 of a
+    # blob fit's 12x12, half the inverse's time); the same operations in the same order
     n = L.shape[0]
     inverse = np.empty((n, n))
-    unit = np.zeros(n)
+    y = np.empty(n)
     for a in range(n):
-        unit[a] = 1.0
-        inverse[:, a] = cholesky_solve(L, unit)
-        unit[a] = 0.0
+        for i in range(n):
+            v = 1.0 if i == a else 0.0
+            for k in range(i):
+                v -= L[i, k] * y[k]
+            y[i] = v / L[i, i]
+        for i in range(n - 1, -1, -1):
+            v = y[i]
+            for k in range(i + 1, n):
+                v -= L[k, i] * inverse[k, a]
+            inverse[i, a] = v / L[i, i]
     return inverse
