@@ -128,6 +128,17 @@ def _contract_covariance(t: np.ndarray, C: np.ndarray) -> np.ndarray:
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _predicted_covariance(C: np.ndarray, C_velocity: np.ndarray, Q: np.ndarray, dt2: float, dt3: float) -> np.ndarray:
+    """``C + dt^2 C_v + Q dt^3 / 3``, element by element in numpy's order (the same bits): four whole-array
+    steps and np.diag were most of a prediction's numpy time."""
+    out = np.empty((6, 6))
+    for i in range(6):
+        for j in range(6):
+            out[i, j] = (C[i, j] + dt2 * C_velocity[i, j]) + Q[i, j] * dt3 / 3.0
+    return out
+
+
 def gtsam_to_contract(T_body_left: gtsam.Pose3, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """X = T_body_left with its GTSAM marginal → (R, t, covariance) of T_left_body in the contract's convention."""
     T = T_body_left.inverse()
@@ -193,6 +204,8 @@ class BodyWindow:
         self.smoother = gtsam.IncrementalFixedLagSmoother(settings.lag, params)
         self.k, self.t, self.t_seen = 0, t, t
         self._prediction: tuple[int, float, tuple[gtsam.Pose3, np.ndarray]] | None = None
+        self._contract_prediction: tuple[int, float, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        self._process_noise = np.diag(self.q)
         self.window: deque[tuple[int, float, np.ndarray, np.ndarray]] = deque()  # (k, t, markers, consider)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         pose, _ = contract_to_gtsam(se3(observation.fit.R, observation.fit.t), observation.fit.covariance)
@@ -251,12 +264,16 @@ class BodyWindow:
     def _predict(self, t: float) -> tuple[gtsam.Pose3, np.ndarray]:
         dt = t - self.t
         pose = self.pose.compose(gtsam.Pose3.Expmap(self.velocity * dt))
-        covariance = self.covariance + dt**2 * self.velocity_covariance + np.diag(self.q) * dt**3 / 3.0
-        return pose, covariance
+        return pose, _predicted_covariance(self.covariance, self.velocity_covariance, self._process_noise, dt**2,
+                                           dt**3)
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The prediction at t as (R, t, covariance) of T_left_body in the contract's convention."""
-        return gtsam_to_contract(*self.predict_gtsam(t))
+        """The prediction at t as (R, t, covariance) of T_left_body in the contract's convention (kept as
+        :meth:`predict_gtsam` is: association, the checks and a restart ask for it; its arrays are shared)."""
+        if self._contract_prediction is not None and self._contract_prediction[:2] == (self.k, t):
+            return self._contract_prediction[2]
+        self._contract_prediction = (self.k, t, gtsam_to_contract(*self.predict_gtsam(t)))
+        return self._contract_prediction[2]
 
     def add(self, observation: BodyObservation, t: float, residual_at_prediction: float = np.inf) -> list[PoseEstimate]:
         """Add frame t; returns the frames that leave the window (smoothed, final)."""
