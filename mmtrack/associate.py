@@ -206,26 +206,30 @@ def associated_observation(rig: StereoRig, body: BodyModel, association: Associa
 
 @dataclass(frozen=True)
 class PredictedFrame:
-    """A followed body's frame as :func:`associate_at_prediction` assembles it.
+    """A body's frame as :func:`associate_at_prediction` assembles it.
 
     Attributes:
-        observation: every marker associated in at least one camera (its centres already computed), or None
-            when fewer than ``min_markers`` markers or four detections were.
-        residuals, jacobian: the observation's sigma-whitened residuals at the pose associated at and their
-            Jacobian (:func:`mmtrack.pose.residuals_and_jacobian`); empty with no observation.
-        claimed: detections associated, both cameras.
+        association: which detection each marker is, per camera (as :func:`associate`).
+        observation: every marker associated in at least one camera, its centres already computed (as
+            :func:`associated_observation`); None where none was.
+        enough: at least ``min_markers`` markers and four detections were associated (what a track
+            needs to be followed); only then, and if asked for, are ``residuals`` and ``jacobian`` computed:
+            the observation's sigma-whitened residuals at the pose associated at and their Jacobian
+            (:func:`mmtrack.pose.residuals_and_jacobian`), else empty.
     """
 
+    association: Association
     observation: BodyObservation | None
+    enough: bool
     residuals: np.ndarray
     jacobian: np.ndarray
-    claimed: int
 
 
 def associate_at_prediction(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
                             blobs_left: Blobs, blobs_right: Blobs, free_left: np.ndarray, free_right: np.ndarray,
                             sigma_scale: float, sigma_floor: float, gate: float, row_offset: RowOffsetModel | None,
-                            min_markers: int) -> PredictedFrame | None:
+                            min_markers: int, source: str = "predicted",
+                            with_residuals: bool = True) -> PredictedFrame | None:
     """:func:`associate`, :func:`associated_observation`, its centres and its residuals at (R, t), in one
     compiled call (:func:`_associate_and_observe`), for measurement sigmas ``hypot(scale sigma, floor)``.
 
@@ -242,23 +246,29 @@ def associate_at_prediction(rig: StereoRig, body: BodyModel, R: np.ndarray, t: n
     R = np.ascontiguousarray(R, dtype=np.float64)
     t = np.ascontiguousarray(t, dtype=np.float64).reshape(3)
     model_sigma = model_sigma_px(rig, body, body.markers @ R.T + t)
-    (choice, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, shift_left, shift_right,
-     offsets, centre_left, centre_right, residuals, jacobian, claimed, enough) = _associate_and_observe(
+    (choice, association_arrays, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right,
+     centre_left, centre_right, residuals, jacobian, enough) = _associate_and_observe(
         *kernel_rig, body.kernel_markers, body.kernel_normal, R, t, float(body.marker_diameter / 2),
         body.marker_type == "sphere", body.marker_type == "disc", OUTLINE_POINTS, coefficients, float(width),
         float(height), np.ascontiguousarray(covariance, dtype=np.float64), blobs_left.uv, blobs_left.sigma, free_left,
         blobs_right.uv, blobs_right.sigma, free_right, float(sigma_scale), float(sigma_floor), float(gate),
-        _NO_MODEL_SIGMA if model_sigma is None else model_sigma, int(min_markers))
+        _NO_MODEL_SIGMA if model_sigma is None else model_sigma, int(min_markers), bool(with_residuals))
     if choice:
         return None
-    if not enough:
-        return PredictedFrame(None, residuals, jacobian, int(claimed))
+    (blob_left_all, blob_right_all, distance_left, distance_right, in_view_left, in_view_right, shift_left,
+     shift_right, offsets) = association_arrays
+    corrections = MarkerCorrections(shift_left, shift_right, offsets, model_sigma)
+    association = Association(blob_left_all, blob_right_all, distance_left, distance_right, in_view_left,
+                              in_view_right, corrections)
+    if len(markers) == 0:
+        return PredictedFrame(association, None, enough, residuals, jacobian)
     model = body.markers[markers]
     observation = BodyObservation(body, markers, StereoObservations(model, uv_left, uv_right, sigma_left, sigma_right),
-                                  blob_left, blob_right, shift_left, shift_right, offsets, None, "predicted")
+                                  blob_left, blob_right, shift_left[markers], shift_right[markers], offsets[markers],
+                                  None, source)
     centres = StereoObservations(model, centre_left, centre_right, sigma_left, sigma_right)
     object.__setattr__(observation, "_cached_centres", (rig, centres))  # as BodyObservation.centres keeps them
-    return PredictedFrame(observation, residuals, jacobian, int(claimed))
+    return PredictedFrame(association, observation, enough, residuals, jacobian)
 
 
 _NO_MODEL_SIGMA = np.zeros(0)
@@ -277,11 +287,13 @@ def _measurement_sigmas(sigma: np.ndarray, scale: float, floor: float) -> np.nda
 def _associate_and_observe(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse, model,
                            normal, R, t, radius, sphere, disc, count, row_coefficients, width, height, covariance,
                            uv_left_all, sigma_left_all, free_left, uv_right_all, sigma_right_all, free_right,
-                           sigma_scale, sigma_floor, gate, model_sigma, min_markers):
+                           sigma_scale, sigma_floor, gate, model_sigma, min_markers, with_residuals):
     """The general path's steps, in its order and with its kernels: the markers' predicted images, each camera's
     gated distances, the observation's gathered detections and sigmas, its centres (shifts off, the right rows
     moved back) and their whitened residuals at (R, t). Returns a flag first: the gate left a choice, and the
-    rest is not computed."""
+    rest is not computed. Then the association's per-marker arrays (detection, d^2, in view per camera; shifts
+    and row offsets), the observation's (markers seen, their detections, pixels, sigmas, centres), the
+    residuals and Jacobian, and whether there was enough to follow."""
     (shift_left_all, shift_right_all, offsets_all, predicted_left, J_left, in_view_left, predicted_right, J_right,
      in_view_right) = camera_kernels.predicted_marker_images(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left,
                                                              M_right, M_right_inverse, model, normal, R, t, radius,
@@ -291,21 +303,24 @@ def _associate_and_observe(K_left, D_left, K_right, D_right, R_rig, T_rig, M_lef
     sigmas_right = _measurement_sigmas(sigma_right_all, sigma_scale, sigma_floor)
     blob_left_all = np.full(n, -1, np.int64)
     blob_right_all = np.full(n, -1, np.int64)
+    distance_left = np.full(n, np.inf)
+    distance_right = np.full(n, np.inf)
     for side in range(2):
         predicted, J, in_view, uv, sigmas, free = (
             (predicted_left, J_left, in_view_left, uv_left_all, sigmas_left, free_left) if side == 0 else
             (predicted_right, J_right, in_view_right, uv_right_all, sigmas_right, free_right))
         if not free.any() or not in_view.any():
             continue
-        _, _, _, choice, blob, _ = _gated_distances(predicted, J, in_view, covariance, uv, sigmas, free, gate)
+        _, _, _, choice, blob, distance = _gated_distances(predicted, J, in_view, covariance, uv, sigmas, free, gate)
         if choice:
             empty2, empty1, none = np.zeros((0, 2)), np.zeros(0), np.zeros(0, np.int64)
-            return (True, none, none, none, empty2, empty2, empty1, empty1, empty2, empty2, empty1, empty2, empty2,
-                    empty1, np.zeros((0, 6)), 0, False)
+            return (True, (none, none, empty1, empty1, np.zeros(0, np.bool_), np.zeros(0, np.bool_), empty2, empty2,
+                           empty1), none, none, none, empty2, empty2, empty1, empty1, empty2, empty2, empty1,
+                    np.zeros((0, 6)), False)
         if side == 0:
-            blob_left_all = blob
+            blob_left_all, distance_left = blob, distance
         else:
-            blob_right_all = blob
+            blob_right_all, distance_right = blob, distance
     seen = 0
     claimed = 0
     for m in range(n):
@@ -335,11 +350,13 @@ def _associate_and_observe(K_left, D_left, K_right, D_right, R_rig, T_rig, M_lef
     centre_left = uv_left - shift_left
     centre_right = centre_right - shift_right
     enough = seen >= min_markers and claimed >= 4
-    if enough:
+    if enough and with_residuals:
         residuals, jacobian = camera_kernels.stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig,
                                                               model[markers], R, t, centre_left, centre_right,
                                                               sigma_left, sigma_right)
     else:
         residuals, jacobian = np.zeros(0), np.zeros((0, 6))
-    return (False, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, shift_left,
-            shift_right, offsets, centre_left, centre_right, residuals, jacobian, claimed, enough)
+    association = (blob_left_all, blob_right_all, distance_left, distance_right, in_view_left, in_view_right,
+                   shift_left_all, shift_right_all, offsets_all)
+    return (False, association, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right,
+            centre_left, centre_right, residuals, jacobian, enough)

@@ -199,10 +199,10 @@ class TrackManager:
                                        free_left, free_right, settings.pixel_sigma_scale, settings.pixel_sigma_floor,
                                        self.marker_gate, row_offset, min_markers)
         if fast is not None:
-            if fast.observation is None:
+            if not fast.enough:
                 return Followed(None, False, np.inf, np.inf)
             innovation = _innovation_chi2(fast.residuals, fast.jacobian, np.ascontiguousarray(covariance))
-            return Followed(fast.observation, innovation <= self._gate_level(2 * fast.claimed), innovation,
+            return Followed(fast.observation, innovation <= self._gate_level(2 * fast.association.count), innovation,
                             float(np.abs(fast.residuals).max()))
         pixel_sigma = settings.pixel_sigma
         association = associate(self.rig, window.body, R, position, covariance, blobs_left, blobs_right, free_left,

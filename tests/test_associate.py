@@ -85,7 +85,8 @@ def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() 
     """Random rigs (strong lenses), bodies (discs and spheres, some with marker sigmas), poses, prediction errors
     and uncertainties, learned row offsets, sigma settings, glints, misses and claimed detections: where the gate
     leaves no choice the one compiled call returns exactly what associate, associated_observation, the centres
-    and their residuals return; where it leaves one it declines, and the general path's assignment decides."""
+    and their residuals return (tracking and identification both use it); where it leaves one it declines, and
+    the general path's assignment decides."""
     from dataclasses import replace
 
     from mmtrack.associate import associate_at_prediction, associated_observation
@@ -129,9 +130,15 @@ def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() 
             declined += 1
             continue
         compared += 1
+        for field in ("blob_left", "blob_right", "distance_left", "distance_right", "in_view_left",
+                      "in_view_right"):
+            assert np.array_equal(getattr(fast.association, field), getattr(association, field)), field
+        for field in ("shift_left", "shift_right", "row_offset", "model_sigma_px"):
+            ours_c, theirs_c = getattr(fast.association.corrections, field), getattr(association.corrections, field)
+            assert (ours_c is None and theirs_c is None) or np.array_equal(ours_c, theirs_c), field
         seen = (association.blob_left >= 0) | (association.blob_right >= 0)
-        assert fast.claimed == association.count
-        if seen.sum() < 3 or association.count < 4:
+        assert fast.enough == (seen.sum() >= 3 and association.count >= 4)
+        if not seen.any():
             assert fast.observation is None
             continue
         general = associated_observation(rig, body, association, blobs_left, blobs_right,
@@ -146,6 +153,9 @@ def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() 
                                   equal_nan=True), field
             assert np.array_equal(getattr(ours.centres(rig), field), getattr(general.centres(rig), field),
                                   equal_nan=True), field
-        residuals, jacobian = residuals_and_jacobian(rig, general.centres(rig), R, t)
-        assert np.array_equal(fast.residuals, residuals) and np.array_equal(fast.jacobian, jacobian)
+        if fast.enough:
+            residuals, jacobian = residuals_and_jacobian(rig, general.centres(rig), R, t)
+            assert np.array_equal(fast.residuals, residuals) and np.array_equal(fast.jacobian, jacobian)
+        else:
+            assert len(fast.residuals) == 0
     assert compared >= 40 and declined <= 20, (compared, declined)
