@@ -178,7 +178,8 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int 
 
     Throughput is timed from the tenth estimate on, so that the worker
     process's start (an interpreter, the compiled kernels loaded) is not counted
-    as tracking; the stream is the scenario's frames ``repeat`` times over.
+    as tracking; the stream is the scenario's frames ``repeat`` times over, and
+    each mode runs twice, in the order one, two, two, one.
     """
     try:
         cores = sorted(os.sched_getaffinity(0))
@@ -192,8 +193,10 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int 
     period = frames[-1].t - frames[0].t + (frames[1].t - frames[0].t)
     stream = [StereoFrame(k, f.t + lap * period, f.left, f.right)
               for lap in range(repeat) for k, f in enumerate(frames, start=lap * len(frames))]
-    results, rates = {}, {}
-    for pipelined in (False, True):
+    results: dict[bool, list] = {}
+    frames_timed, seconds = {False: 0, True: 0}, {False: 0.0, True: 0.0}
+    # one thread, pipelined, pipelined, one thread: the host's drift over the four runs weighs on both modes alike
+    for pipelined in (False, True, True, False):
         tracker = Tracker(rig, bodies, config)
         out, start, end = [], 0.0, 0.0
         for index, estimates in tracker.track(stream, pipelined=pipelined):
@@ -202,10 +205,14 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int 
             end = time.perf_counter()
             if len(out) == 10:
                 start = end
-        results[pipelined], rates[pipelined] = out, (len(out) - 10) / (end - start)
+        if results.setdefault(pipelined, out) != out:
+            results[pipelined] = []  # a mode that does not repeat itself cannot agree with the other
+        frames_timed[pipelined] += len(out) - 10
+        seconds[pipelined] += end - start
     if cores is not None:
         os.sched_setaffinity(0, set(cores))
-    same = results[False] == results[True]
+    rates = {mode: frames_timed[mode] / seconds[mode] for mode in (False, True)}
+    same = bool(results[False]) and results[False] == results[True]
     return [f"  Tracker.track one thread: {rates[False]:.0f} frames/s; pipelined (detection in a second process, "
             f"{available} cores): {rates[True]:.0f} frames/s; outputs {'identical bit for bit' if same else 'DIFFER'}"]
 
