@@ -30,6 +30,7 @@ from scipy.optimize import linear_sum_assignment
 
 from mmtrack import camera_kernels
 from mmtrack.bodies import BodyModel
+from mmtrack.config import SmootherConfig
 from mmtrack.detect import Blobs
 from mmtrack.marker_image import OUTLINE_POINTS
 from mmtrack.match import LinearRowOffset
@@ -44,7 +45,7 @@ from mmtrack.observation import (
     model_sigma_px,
     observe,
 )
-from mmtrack.pose import StereoObservations, project_body
+from mmtrack.pose import StereoObservations, project_body, residuals_and_jacobian
 from mmtrack.rig import StereoRig
 
 #: cost given to a marker-detection pair outside the gate
@@ -205,13 +206,13 @@ def associated_observation(rig: StereoRig, body: BodyModel, association: Associa
 
 
 @dataclass(frozen=True)
-class PredictedFrame:
-    """A body's frame as :func:`associate_at_prediction` assembles it.
+class AssociatedFrame:
+    """A body's frame as :func:`associate_and_observe` assembles it.
 
     Attributes:
-        association: which detection each marker is, per camera (as :func:`associate`).
-        observation: every marker associated in at least one camera, its centres already computed (as
-            :func:`associated_observation`); None where none was.
+        association: which detection each marker is, per camera (:func:`associate`).
+        observation: every marker associated in at least one camera (:func:`associated_observation`),
+            its centres already computed; None where none was.
         enough: at least ``min_markers`` markers and four detections were associated (what a track
             needs to be followed); only then, and if asked for, are ``residuals`` and ``jacobian`` computed:
             the observation's sigma-whitened residuals at the pose associated at and their Jacobian
@@ -225,18 +226,42 @@ class PredictedFrame:
     jacobian: np.ndarray
 
 
-def associate_at_prediction(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
-                            blobs_left: Blobs, blobs_right: Blobs, free_left: np.ndarray, free_right: np.ndarray,
-                            sigma_scale: float, sigma_floor: float, gate: float, row_offset: RowOffsetModel | None,
-                            min_markers: int, source: str = "predicted",
-                            with_residuals: bool = True) -> PredictedFrame | None:
-    """:func:`associate`, :func:`associated_observation`, its centres and its residuals at (R, t), in one
-    compiled call (:func:`_associate_and_observe`), for measurement sigmas ``hypot(scale sigma, floor)``.
+def associate_and_observe(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
+                          blobs_left: Blobs, blobs_right: Blobs, free_left: np.ndarray, free_right: np.ndarray,
+                          settings: SmootherConfig, gate: float, row_offset: RowOffsetModel | None, min_markers: int,
+                          source: str, with_residuals: bool = True) -> AssociatedFrame:
+    """:func:`associate` at (R, t), :func:`associated_observation` of what it finds, and the observation's
+    residuals there, with the measurement sigmas of ``settings.pixel_sigma``.
 
-    None where that call does not apply: a lens or row-offset model the kernels lack, or a gate that leaves
-    some marker a choice of detections (the caller then takes the general path, whose assignment is scipy's).
-    The same numbers bit for bit as the general path, whose dozen calls and their numpy steps were most of a
-    followed frame's association: 0.20 ms a body against 0.13 here, per call on the bench's frames.
+    One compiled call (:func:`_compiled_frame`) where it applies, the same numbers bit for bit as the calls
+    it stands for, whose dozen kernel and numpy steps were most of a followed frame's association (0.20 ms
+    a body against 0.13, per call on the bench's frames); those calls where it does not.
+    """
+    compiled = _compiled_frame(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
+                               settings.pixel_sigma_scale, settings.pixel_sigma_floor, gate, row_offset, min_markers,
+                               source, with_residuals)
+    if compiled is not None:
+        return compiled
+    association = associate(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
+                            settings.pixel_sigma, gate, row_offset)
+    seen = int(np.count_nonzero((association.blob_left >= 0) | (association.blob_right >= 0)))
+    observation = (associated_observation(rig, body, association, blobs_left, blobs_right, settings.pixel_sigma,
+                                          source) if seen else None)
+    enough = seen >= min_markers and association.count >= 4
+    residuals, jacobian = np.zeros(0), np.zeros((0, 6))
+    if enough and with_residuals:
+        assert observation is not None
+        residuals, jacobian = residuals_and_jacobian(rig, observation.centres(rig), R, t)
+    return AssociatedFrame(association, observation, enough, residuals, np.ascontiguousarray(jacobian))
+
+
+def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
+                    blobs_left: Blobs, blobs_right: Blobs, free_left: np.ndarray, free_right: np.ndarray,
+                    sigma_scale: float, sigma_floor: float, gate: float, row_offset: RowOffsetModel | None,
+                    min_markers: int, source: str, with_residuals: bool) -> AssociatedFrame | None:
+    """:func:`associate_and_observe` in one compiled call (:func:`_associate_and_observe`), for measurement
+    sigmas ``hypot(scale sigma, floor)``; None where that call does not apply: a lens or row-offset model the
+    kernels lack, or a gate that leaves some marker a choice of detections (scipy's assignment decides there).
     """
     kernel_rig = rig.kernel_stereo
     if kernel_rig is None or not (row_offset is None or isinstance(row_offset, LinearRowOffset)):
@@ -261,14 +286,14 @@ def associate_at_prediction(rig: StereoRig, body: BodyModel, R: np.ndarray, t: n
     association = Association(blob_left_all, blob_right_all, distance_left, distance_right, in_view_left,
                               in_view_right, corrections)
     if len(markers) == 0:
-        return PredictedFrame(association, None, enough, residuals, jacobian)
+        return AssociatedFrame(association, None, enough, residuals, jacobian)
     model = body.markers[markers]
     observation = BodyObservation(body, markers, StereoObservations(model, uv_left, uv_right, sigma_left, sigma_right),
                                   blob_left, blob_right, shift_left[markers], shift_right[markers], offsets[markers],
                                   None, source)
     centres = StereoObservations(model, centre_left, centre_right, sigma_left, sigma_right)
     object.__setattr__(observation, "_cached_centres", (rig, centres))  # as BodyObservation.centres keeps them
-    return PredictedFrame(association, observation, enough, residuals, jacobian)
+    return AssociatedFrame(association, observation, enough, residuals, jacobian)
 
 
 _NO_MODEL_SIGMA = np.zeros(0)

@@ -123,7 +123,12 @@ def _end_to_end_ms(tracker: Tracker, frames: list, skip: int | None = None) -> n
     """Per-frame wall time of ``tracker.process``, from frame ``skip`` on (default: once the first frames
     have warmed the caches)."""
     ms = 1e3 * np.array([_times(partial(tracker.process, f.left, f.right, f.t), 1)[0] for f in frames])
-    return ms[min(10, len(ms) // 5) if skip is None else skip:]
+    return ms[_warm_up_frames(len(ms)) if skip is None else skip:]
+
+
+def _warm_up_frames(count: int) -> int:
+    """Frames of a timed run left out while the first ones warm the caches."""
+    return min(10, count // 5)
 
 
 #: frames each of the tracker and AprilTag 3 take in turn while their ratio is timed
@@ -146,7 +151,7 @@ def _interleaved_with_apriltag(tracker: Tracker, frames: list, tag_detect: Calla
             track_ms.append(1e3 * _times(partial(tracker.process, frame.left, frame.right, frame.t), 1)[0])
         for k in range(first, first + _ALTERNATION_BLOCK):
             tag_ms.append(1e3 * _times(partial(tag_detect, tag_images[k % len(tag_images)]), 1)[0])
-    skip = min(10, len(track_ms) // 5)  # as _end_to_end_ms: the first frames warm the caches
+    skip = _warm_up_frames(len(track_ms))
     return np.array(track_ms[skip:]), np.array(tag_ms[skip:])
 
 

@@ -34,7 +34,7 @@ import numba
 import numpy as np
 from scipy.stats import chi2
 
-from mmtrack.associate import Association, associate, associate_at_prediction, associated_observation
+from mmtrack.associate import Association, associate_and_observe
 from mmtrack.bodies import BodyModel, candidate_assignments, distance_tolerance, identify_bodies
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
@@ -259,16 +259,13 @@ class Identifier:
                 free_left: np.ndarray, free_right: np.ndarray) -> Hypothesis | None:
         """Associate every marker at the fitted pose, refit (staying in its minimum), score."""
         rig, refine = self.rig, self.config.pose.refine
-        settings, min_markers = self.config.smoother, self.config.identification.min_markers
+        min_markers = self.config.identification.min_markers
         association = None
         for _ in range(2):  # associate at the fit, refit with what that finds, once more if it changed
-            fast = associate_at_prediction(rig, body, fit.R, fit.t, fit.covariance, blobs_left, blobs_right,
-                                           free_left, free_right, settings.pixel_sigma_scale,
-                                           settings.pixel_sigma_floor, self.marker_gate, row_offset, min_markers,
-                                           "identified", with_residuals=False)
-            found = fast.association if fast is not None else associate(
-                rig, body, fit.R, fit.t, fit.covariance, blobs_left, blobs_right, free_left, free_right,
-                self.pixel_sigma, self.marker_gate, row_offset)
+            frame = associate_and_observe(rig, body, fit.R, fit.t, fit.covariance, blobs_left, blobs_right,
+                                          free_left, free_right, self.config.smoother, self.marker_gate, row_offset,
+                                          min_markers, "identified", with_residuals=False)
+            found = frame.association
             if association is not None and np.array_equal(found.blob_left, association.blob_left) and np.array_equal(
                     found.blob_right, association.blob_right):
                 break
@@ -276,11 +273,8 @@ class Identifier:
             seen = int(np.sum((association.blob_left >= 0) | (association.blob_right >= 0)))
             if seen < min_markers or association.count < seen + 1:
                 return None  # too little left to test a pose with
-            if fast is not None and fast.observation is not None:
-                observation = fast.observation
-            else:
-                observation = associated_observation(rig, body, association, blobs_left, blobs_right,
-                                                     self.pixel_sigma, "identified")
+            assert frame.observation is not None  # markers were seen
+            observation = frame.observation
             fit = fit_observation(rig, observation, fit.R, fit.t, refine, local=True)
         assert association is not None
         observation = replace(observation, fit=fit)

@@ -203,8 +203,8 @@ class BodyWindow:
         params.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(settings.lag, params)
         self.k, self.t, self.t_seen = 0, t, t
-        self._prediction: tuple[int, float, tuple[gtsam.Pose3, np.ndarray]] | None = None
-        self._contract_prediction: tuple[int, float, tuple[np.ndarray, np.ndarray, np.ndarray]] | None = None
+        #: the prediction kept for (newest frame, t): its GTSAM form, and its contract form once asked for
+        self._prediction: tuple[tuple[int, float], list] | None = None
         self._process_noise = np.diag(self.q)
         self.window: deque[tuple[int, float, np.ndarray, np.ndarray]] = deque()  # (k, t, markers, consider)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -251,15 +251,17 @@ class BodyWindow:
         if self.k % _VELOCITY_COVARIANCE_EVERY == 0 or self.k < _VELOCITY_COVARIANCE_EVERY:
             self.velocity_covariance = self.smoother.marginalCovariance(V(self.k))
 
+    def _kept_prediction(self, t: float) -> list:
+        if self._prediction is None or self._prediction[0] != (self.k, t):
+            self._prediction = ((self.k, t), [self._predict(t), None])
+        return self._prediction[1]
+
     def predict_gtsam(self, t: float) -> tuple[gtsam.Pose3, np.ndarray]:
         """Constant-velocity prediction of X at t with a first-order covariance (WNOA process noise).
 
         Kept for the newest frame and t: the gate and the new frame's start both use it.
         """
-        if self._prediction is not None and self._prediction[:2] == (self.k, t):
-            return self._prediction[2]
-        self._prediction = (self.k, t, self._predict(t))
-        return self._prediction[2]
+        return self._kept_prediction(t)[0]
 
     def _predict(self, t: float) -> tuple[gtsam.Pose3, np.ndarray]:
         dt = t - self.t
@@ -268,12 +270,12 @@ class BodyWindow:
                                            dt**3)
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The prediction at t as (R, t, covariance) of T_left_body in the contract's convention (kept as
-        :meth:`predict_gtsam` is: association, the checks and a restart ask for it; its arrays are shared)."""
-        if self._contract_prediction is not None and self._contract_prediction[:2] == (self.k, t):
-            return self._contract_prediction[2]
-        self._contract_prediction = (self.k, t, gtsam_to_contract(*self.predict_gtsam(t)))
-        return self._contract_prediction[2]
+        """The prediction at t as (R, t, covariance) of T_left_body in the contract's convention (kept with
+        :meth:`predict_gtsam`'s: association, the checks and a restart ask for it; its arrays are shared)."""
+        kept = self._kept_prediction(t)
+        if kept[1] is None:
+            kept[1] = gtsam_to_contract(*kept[0])
+        return kept[1]
 
     def add(self, observation: BodyObservation, t: float, residual_at_prediction: float = np.inf) -> list[PoseEstimate]:
         """Add frame t; returns the frames that leave the window (smoothed, final)."""

@@ -31,7 +31,7 @@ import numba
 import numpy as np
 from scipy.stats import chi2
 
-from mmtrack.associate import associate, associate_at_prediction, associated_observation
+from mmtrack.associate import associate_and_observe
 from mmtrack.bodies import BodyModel
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
@@ -192,29 +192,14 @@ class TrackManager:
                 free_right: np.ndarray) -> Followed:
         """Associate the frame's detections with the window's prediction and gate them."""
         R, position, covariance = window.predict(t)
-        settings = self.config.smoother
-        row_offset = self.pipeline.row_offset
-        min_markers = self.config.identification.min_markers
-        fast = associate_at_prediction(self.rig, window.body, R, position, covariance, blobs_left, blobs_right,
-                                       free_left, free_right, settings.pixel_sigma_scale, settings.pixel_sigma_floor,
-                                       self.marker_gate, row_offset, min_markers)
-        if fast is not None:
-            if not fast.enough:
-                return Followed(None, False, np.inf, np.inf)
-            innovation = _innovation_chi2(fast.residuals, fast.jacobian, np.ascontiguousarray(covariance))
-            return Followed(fast.observation, innovation <= self._gate_level(2 * fast.association.count), innovation,
-                            float(np.abs(fast.residuals).max()))
-        pixel_sigma = settings.pixel_sigma
-        association = associate(self.rig, window.body, R, position, covariance, blobs_left, blobs_right, free_left,
-                                free_right, pixel_sigma, self.marker_gate, row_offset)
-        seen_left, seen_right = association.blob_left >= 0, association.blob_right >= 0
-        claimed = int(np.count_nonzero(seen_left)) + int(np.count_nonzero(seen_right))  # detections, both cameras
-        if int(np.count_nonzero(seen_left | seen_right)) < min_markers or claimed < 4:
+        frame = associate_and_observe(self.rig, window.body, R, position, covariance, blobs_left, blobs_right,
+                                      free_left, free_right, self.config.smoother, self.marker_gate,
+                                      self.pipeline.row_offset, self.config.identification.min_markers, "predicted")
+        if not frame.enough:
             return Followed(None, False, np.inf, np.inf)
-        observation = associated_observation(self.rig, window.body, association, blobs_left, blobs_right, pixel_sigma,
-                                             "predicted")
-        innovation, residual = self._innovation(observation, R, position, covariance)
-        return Followed(observation, innovation <= self._gate_level(2 * claimed), innovation, residual)
+        innovation = _innovation_chi2(frame.residuals, frame.jacobian, np.ascontiguousarray(covariance))
+        return Followed(frame.observation, innovation <= self._gate_level(2 * frame.association.count), innovation,
+                        float(np.abs(frame.residuals).max()))
 
     def _innovation(self, observation: BodyObservation, R: np.ndarray, position: np.ndarray,
                     covariance: np.ndarray) -> tuple[float, float]:

@@ -89,7 +89,8 @@ def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() 
     the general path's assignment decides."""
     from dataclasses import replace
 
-    from mmtrack.associate import associate_at_prediction, associated_observation
+    from mmtrack.associate import _compiled_frame, associate_and_observe, associated_observation
+    from mmtrack.config import SmootherConfig
     from mmtrack.geometry import se3, so3_exp
     from mmtrack.match import LinearRowOffset
     from mmtrack.pose import residuals_and_jacobian
@@ -121,13 +122,18 @@ def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() 
                                                                      float(height))
         scale, floor = (1.0, 0.0) if rng.random() < 0.5 else (rng.uniform(0.8, 2.0), rng.uniform(0.0, 0.5))
 
-        fast = associate_at_prediction(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
-                                       scale, floor, GATE, row_offset, 3)
+        fast = _compiled_frame(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right, scale,
+                               floor, GATE, row_offset, 3, "predicted", True)
         association = associate(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
                                 lambda s, scale=scale, floor=floor: np.hypot(np.asarray(s) * scale, floor), GATE,
                                 row_offset)
         if fast is None:
             declined += 1
+            settings = SmootherConfig(pixel_sigma_scale=scale, pixel_sigma_floor=floor)
+            frame = associate_and_observe(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
+                                          settings, GATE, row_offset, 3, "predicted")
+            assert np.array_equal(frame.association.blob_left, association.blob_left)
+            assert np.array_equal(frame.association.blob_right, association.blob_right)
             continue
         compared += 1
         for field in ("blob_left", "blob_right", "distance_left", "distance_right", "in_view_left",
