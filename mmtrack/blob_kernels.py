@@ -513,6 +513,56 @@ def _inverse(H: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
+def _centre_covariance(H: np.ndarray, J: np.ndarray, w: np.ndarray, r: np.ndarray) -> tuple[float, float, float]:
+    """The centre's covariance (var_u, var_v, cov_uv): the (u, v) block of H^-1, or of the sandwich
+    ``H^-1 J^T W diag(r^2) W J H^-1`` (the same covariance from the residuals themselves) where that is the larger.
+    Where the noise model falls short (shot noise not yet learned, a saturated edge) the sandwich is the larger,
+    and then it is the one reported; where the model holds the two agree, up to the sandwich's own noise.
+
+    Only the centre's two columns c_u, c_v of H^-1 are solved for (as :func:`_inverse` solves every column,
+    so they are its numbers), and the sandwich's block is ``a a^T`` with ``a = [c_u, c_v]^T J W diag(r)``:
+    the whole 12x12 inverse and sandwich, three BLAS products, cost ten times this, a sixth of a blob's fit.
+    """
+    ridged = H.copy()
+    ridge = 1e-9 * max(np.max(np.diag(H)), 1e-12)
+    for a in range(N_PARAMS):
+        ridged[a, a] += ridge
+    L, positive = cholesky(ridged)
+    if positive:
+        columns = np.empty((N_PARAMS, 2))
+        y = np.empty(N_PARAMS)
+        for a in range(2):  # cholesky_inverse's operations for columns 0 and 1
+            for i in range(N_PARAMS):
+                v = 1.0 if i == a else 0.0
+                for k in range(i):
+                    v -= L[i, k] * y[k]
+                y[i] = v / L[i, i]
+            for i in range(N_PARAMS - 1, -1, -1):
+                v = y[i]
+                for k in range(i + 1, N_PARAMS):
+                    v -= L[k, i] * columns[k, a]
+                columns[i, a] = v / L[i, i]
+    else:
+        columns = np.ascontiguousarray(np.linalg.pinv(ridged)[:, :2])
+    var_u, var_v, cov_uv = columns[0, 0], columns[1, 1], columns[0, 1]
+    s_uu = s_vv = s_uv = 0.0
+    for n in range(w.shape[0]):
+        a_u = a_v = 0.0
+        for j in range(N_PARAMS):
+            a_u += columns[j, 0] * J[j, n]
+            a_v += columns[j, 1] * J[j, n]
+        weight = w[n] * r[n]
+        a_u *= weight
+        a_v *= weight
+        s_uu += a_u * a_u
+        s_vv += a_v * a_v
+        s_uv += a_u * a_v
+    if s_uu + s_vv > var_u + var_v:
+        return s_uu, s_vv, s_uv
+    return var_u, var_v, cov_uv
+
+
+@numba.njit(cache=True, nogil=True)
 def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
     """A^-1 b for the damped (positive definite) information; through the ridged inverse should rounding say
     otherwise."""
@@ -781,17 +831,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
             stats[n, 4] = pixels
             stats[n, 5] = 2.0
             continue
-        covariance = _inverse(H)
-        # The same covariance from the residuals themselves (the sandwich H^-1 J^T W diag(r^2) W J H^-1):
-        # where the noise model falls short (shot noise not yet learned, a saturated edge) it is the larger,
-        # and then it is the one reported; where the model holds the two agree, up to the sandwich's own noise.
-        scaled = J * (w * r)[None, :]
-        sandwich = covariance @ (scaled @ scaled.T) @ covariance
-        if sandwich[0, 0] + sandwich[1, 1] > covariance[0, 0] + covariance[1, 1]:
-            covariance = sandwich
-        stats[n, 0] = covariance[0, 0]
-        stats[n, 1] = covariance[1, 1]
-        stats[n, 2] = covariance[0, 1]
+        stats[n, 0], stats[n, 1], stats[n, 2] = _centre_covariance(H, J, w, r)
         shot_num = 0.0
         shot_den = 0.0
         saturated = (x1 - x0 + 1) * (y1 - y0 + 1) > 0 and _has_saturated(grey, x0, y0, x1, y1, saturation)
