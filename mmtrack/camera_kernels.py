@@ -459,20 +459,9 @@ def _conditioned_cholesky(H):
 
 
 @numba.njit(cache=True, nogil=True)
-def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
-                 sigma_right, iterations, cauchy_width):
-    """Gauss–Newton on the whitened stereo reprojection error from (R, t), left perturbation.
-
-    With ``cauchy_width > 0`` it is iteratively reweighted: each detection's two
-    rows weighted by Cauchy's ``1 / (1 + |e|^2 / c^2)`` at the current pose, so
-    that a wrong detection loses its pull (the smoother's kernel, per detection).
-
-    ``t <- t + dt``, ``R <- exp([dtheta]x) R``; stops once a step is below a
-    micrometre / microradian or chi2 changes by less than a thousandth (these
-    small-residual problems converge ~30x a step). Returns the pose, the
-    covariance ``(J^T J)^-1`` there (a pseudo-inverse where J is rank-deficient),
-    chi2 and the RMS residual in pixels.
-    """
+def _gauss_newton_steps(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
+                        sigma_right, iterations, cauchy_width):
+    """:func:`gauss_newton`'s iterations: the pose, and the whitened residuals and Jacobian there."""
     R = R.copy()
     t = t.copy()
     r, J = stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
@@ -503,6 +492,26 @@ def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv
         previous, cost = cost, np.dot(r, r)
         if np.abs(step).max() < 1e-6 or abs(previous - cost) < 1e-3:
             break
+    return R, t, r, J
+
+
+@numba.njit(cache=True, nogil=True)
+def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
+                 sigma_right, iterations, cauchy_width):
+    """Gauss–Newton on the whitened stereo reprojection error from (R, t), left perturbation.
+
+    With ``cauchy_width > 0`` it is iteratively reweighted: each detection's two
+    rows weighted by Cauchy's ``1 / (1 + |e|^2 / c^2)`` at the current pose, so
+    that a wrong detection loses its pull (the smoother's kernel, per detection).
+
+    ``t <- t + dt``, ``R <- exp([dtheta]x) R``; stops once a step is below a
+    micrometre / microradian or chi2 changes by less than a thousandth (these
+    small-residual problems converge ~30x a step). Returns the pose, the
+    covariance ``(J^T J)^-1`` there (a pseudo-inverse where J is rank-deficient),
+    chi2 and the RMS residual in pixels.
+    """
+    R, t, r, J = _gauss_newton_steps(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
+                                     sigma_left, sigma_right, iterations, cauchy_width)
     H = J.T @ J
     L, conditioning = _conditioned_cholesky(H)
     covariance = cholesky_inverse(L) if conditioning > 1e-12 else np.linalg.pinv(H)
@@ -516,4 +525,14 @@ def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv
                 squared_px += (r[row] ** 2 + r[row + 1] ** 2) * sigma[i] ** 2
                 row += 2
     return R, t, covariance, np.dot(r, r), len(r), np.sqrt(squared_px / max(len(r), 1))
+
+
+@numba.njit(cache=True, nogil=True)
+def fitted_start(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right, sigma_left,
+                 sigma_right, iterations, cauchy_width):
+    """:func:`gauss_newton`'s pose and the largest whitened residual there, without its covariance and pixel RMS:
+    all a smoother's start asks of the fit (its residuals were evaluated a second time for it)."""
+    R, t, r, _ = _gauss_newton_steps(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
+                                     sigma_left, sigma_right, iterations, cauchy_width)
+    return R, t, np.abs(r).max() if r.shape[0] else 0.0
 

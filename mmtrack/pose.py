@@ -206,6 +206,22 @@ def gauss_newton(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.n
     return _fit(obs, R, t, r, J)
 
 
+def fitted_start(rig: StereoRig, obs: StereoObservations, R: np.ndarray, t: np.ndarray, iterations: int,
+                 cauchy_width: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """:func:`gauss_newton`'s pose from (R, t), and the largest whitened residual there: (R, t, residual)."""
+    if rig.left.kernel_coefficients is not None and rig.right.kernel_coefficients is not None:
+        R, t, residual = camera_kernels.fitted_start(
+            rig.left.kernel_intrinsics, rig.left.kernel_coefficients, rig.right.kernel_intrinsics,
+            rig.right.kernel_coefficients, rig.kernel_rotation, rig.kernel_translation,
+            np.ascontiguousarray(obs.model, dtype=np.float64), np.ascontiguousarray(R, dtype=np.float64),
+            np.array(t, dtype=np.float64), obs.uv_left, obs.uv_right, obs.sigma_left, obs.sigma_right, iterations,
+            float(cauchy_width))
+        return R, t, float(residual)
+    fit = gauss_newton(rig, obs, R, t, iterations, cauchy_width)
+    residuals, _ = residuals_and_jacobian(rig, obs, fit.R, fit.t)
+    return fit.R, fit.t, float(np.abs(residuals).max())
+
+
 def _fit(obs: StereoObservations, R: np.ndarray, t: np.ndarray, r: np.ndarray, J: np.ndarray) -> PoseFit:
     """The fit at (R, t) from its whitened residuals and Jacobian: covariance ``(J^T J)^-1``, chi2, pixel RMS."""
     H = J.T @ J

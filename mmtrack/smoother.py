@@ -57,7 +57,7 @@ from mmtrack.estimate import PoseEstimate, estimate_from_pose
 from mmtrack.factors import MeasurementFactors
 from mmtrack.geometry import se3, skew
 from mmtrack.observation import BodyObservation
-from mmtrack.pose import StereoObservations, gauss_newton, residuals_and_jacobian
+from mmtrack.pose import StereoObservations, fitted_start
 
 #: prior on the first velocity of a track: the body may already be moving
 _FIRST_VELOCITY_SIGMA = np.array([2.0, 2.0, 2.0, 3.0, 3.0, 3.0])  # rad/s, m/s
@@ -324,9 +324,8 @@ class BodyWindow:
         rig = self.factors.rig
         T = predicted.inverse()  # T_left_body
         width = 0.0 if self.settings.robust_kernel == "none" else self.settings.kernel_width
-        fit = gauss_newton(rig, centres, T.rotation().matrix(), T.translation(), _START_ITERATIONS, width)
-        residuals, _ = residuals_and_jacobian(rig, centres, fit.R, fit.t)
-        return gtsam.Pose3(se3(fit.R, fit.t)).inverse(), float(np.abs(residuals).max())
+        R, t, residual = fitted_start(rig, centres, T.rotation().matrix(), T.translation(), _START_ITERATIONS, width)
+        return gtsam.Pose3(se3(R, t)).inverse(), residual
 
     def _smoothed(self, frames: list) -> list[PoseEstimate]:
         if not self.settings.wants_smoothed:

@@ -121,7 +121,7 @@ def without_kernels(rig: StereoRig) -> StereoRig:
 
 
 def test_compiled_gauss_newton_agrees_with_numpy() -> None:
-    from mmtrack.pose import gauss_newton
+    from mmtrack.pose import fitted_start, gauss_newton
 
     rng = np.random.default_rng(6)
     for trial in range(20):
@@ -144,6 +144,14 @@ def test_compiled_gauss_newton_agrees_with_numpy() -> None:
         assert compiled.dof == reference.dof
         np.testing.assert_allclose([compiled.chi2, compiled.reprojection_rms],
                                    [reference.chi2, reference.reprojection_rms], rtol=1e-6)
+        # a smoother's start: the same fit (reweighted on the compiled path) and the largest whitened residual at it
+        for start_rig in (rig, without_kernels(rig)):
+            fit = gauss_newton(start_rig, obs, R0, t0, 5, 3.0)
+            residuals, _ = residuals_and_jacobian(start_rig, obs, fit.R, fit.t)
+            R_start, t_start, largest = fitted_start(start_rig, obs, R0, t0, 5, 3.0)
+            np.testing.assert_allclose(R_start, fit.R, atol=1e-9)
+            np.testing.assert_allclose(t_start, fit.t, atol=1e-9)
+            assert largest == pytest.approx(np.abs(residuals).max(), rel=1e-6)
 
 
 def blobs_at(uv: np.ndarray):
