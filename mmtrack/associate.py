@@ -75,7 +75,7 @@ class Association:
     @property
     def count(self) -> int:
         """Detections claimed, both cameras."""
-        return int(np.sum(self.blob_left >= 0) + np.sum(self.blob_right >= 0))
+        return int(np.count_nonzero(self.blob_left >= 0) + np.count_nonzero(self.blob_right >= 0))
 
     def truncated_chi2(self, gate: float) -> float:
         """Sum over every marker in view of ``min(d^2, gate)``, ``gate`` for a missed one.
@@ -270,7 +270,7 @@ def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarra
     coefficients = NO_ROW_OFFSET if row_offset is None else np.asarray(row_offset.coefficients, dtype=np.float64)
     R = np.ascontiguousarray(R, dtype=np.float64)
     t = np.ascontiguousarray(t, dtype=np.float64).reshape(3)
-    model_sigma = model_sigma_px(rig, body, body.markers @ R.T + t)
+    model_sigma = None if body.marker_sigma is None else model_sigma_px(rig, body, body.markers @ R.T + t)
     (choice, association_arrays, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right,
      centre_left, centre_right, residuals, jacobian, enough) = _associate_and_observe(
         *kernel_rig, body.kernel_markers, body.kernel_normal, R, t, float(body.marker_diameter / 2),
