@@ -101,28 +101,55 @@ def foreground_points(grey: np.ndarray, level: int) -> np.ndarray:
 
     What ``cv2.threshold`` then ``cv2.findNonZero`` list, in one call that
     writes no binary image: each row's maximum first (a reduction the compiler
-    vectorises), then only rows that reach above the level are scanned, twice
-    (count, then fill). A frame of retroreflectors lights a few dozen of its
+    vectorises), then only rows that reach above the level are scanned
+    (:func:`_lit_points`). A frame of retroreflectors lights a few dozen of its
     rows: 19 us a 640x480 frame where the two OpenCV calls took 45.
     """
     height, width = grey.shape
-    lit = np.zeros(height, np.bool_)
+    brightest = np.empty(height, np.uint8)
     for y in range(height):
-        brightest = grey[y, 0]
-        for x in range(1, width):
-            brightest = max(brightest, grey[y, x])
-        lit[y] = brightest > level
+        brightest[y] = _row_maximum(grey, y)
+    return _lit_points(grey, level, brightest)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _row_maximum(grey: np.ndarray, y: int) -> np.uint8:
+    # a select, not max(): the form the compiler turns into vector maxima over the row
+    brightest = grey[y, 0]
+    for x in range(1, grey.shape[1]):
+        value = grey[y, x]
+        brightest = value if value > brightest else brightest
+    return brightest
+
+
+#: pixels of a lit row compared at once before each is looked at: most of a lit row is background
+_CHUNK = 16
+
+
+@numba.njit(cache=True, nogil=True)
+def _lit_points(grey: np.ndarray, level: int, brightest: np.ndarray) -> np.ndarray:
+    """:func:`foreground_points` from each row's brightest pixel: the rows that reach above ``level`` are counted
+    (a vectorised comparison), then listed chunk by chunk, skipping the chunks whose maximum does not reach it."""
+    height, width = grey.shape
     count = 0
     for y in range(height):
-        if lit[y]:
+        if brightest[y] > level:
             for x in range(width):
-                if grey[y, x] > level:
-                    count += 1
+                count += grey[y, x] > level
     points = np.empty((count, 2), np.int64)
     n = 0
     for y in range(height):
-        if lit[y]:
-            for x in range(width):
+        if brightest[y] <= level:
+            continue
+        for start in range(0, width, _CHUNK):
+            end = min(start + _CHUNK, width)
+            chunk = grey[y, start]
+            for x in range(start + 1, end):
+                value = grey[y, x]
+                chunk = value if value > chunk else chunk
+            if chunk <= level:
+                continue
+            for x in range(start, end):
                 if grey[y, x] > level:
                     points[n, 0] = x
                     points[n, 1] = y
@@ -852,31 +879,35 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
 
 
 @numba.njit(cache=True, nogil=True)
-def detect_blobs(grey: np.ndarray, level: int, background: float, noise: float, kappa: float, min_area: float,
-                 max_area: float, min_peak: float, max_elongation: float, max_blobs: int, cluttered_blobs: int,
-                 centroids: bool, psf_sigma: float, margin: int, sigma_floor: float, saturated_floor: float,
-                 owner: np.ndarray):
-    """One frame's blobs from its threshold ``level`` (an integer grey level, see :func:`foreground_points`):
-    foreground, components, the choice among them, and per blob either the model fit or the centroid.
+def detect_blobs(grey: np.ndarray, stride: int, fixed_threshold: float, threshold_sigmas: float, min_contrast: float,
+                 kappa: float, min_area: float, max_area: float, min_peak: float, max_elongation: float, max_blobs: int,
+                 cluttered_blobs: int, centroids: bool, psf_sigma: float, margin: int, sigma_floor: float,
+                 saturated_floor: float, owner: np.ndarray):
+    """One frame's blobs: its background, noise and threshold (:func:`frame_level`; ``fixed_threshold`` NaN for
+    ``auto``), the foreground above the threshold (as :func:`foreground_points`, above the integer grey level
+    ``floor(min(threshold, 254))``, as ``cv2.threshold`` compares 8-bit pixels, so that saturation is
+    foreground), components, the choice among them, and per blob either the model fit or the centroid.
 
-    Returns ``(uv, radius, area, peak, score, sigma, cluttered, fitted, shot_sums)``, the fields of
-    ``mmtrack.detect.Blobs`` (``cluttered``: the candidates' count when there were more than
+    Returns ``(uv, radius, area, peak, score, sigma, cluttered, fitted, shot_sums, background, noise)``, the
+    fields of ``mmtrack.detect.Blobs`` (``cluttered``: the candidates' count when there were more than
     ``cluttered_blobs``, else 0); ``fitted`` whether the model was fitted, and then ``shot_sums`` the converged
     fits' ``sum (r^2 - var_bg) signal`` and ``sum signal^2`` for the caller's estimate of kappa. One call a
     frame: the five kernels and the numpy steps between them cost ~35 us a frame in calls and small arrays.
     """
     empty = np.zeros(0)
     shot_sums = np.zeros(2)
-    points = foreground_points(grey, level)
+    brightest, background, noise, threshold = frame_level(grey, stride, fixed_threshold, threshold_sigmas,
+                                                          min_contrast)
+    points = _lit_points(grey, int(math.floor(min(threshold, 254.0))), brightest)
     if points.shape[0] == 0:
-        return np.zeros((0, 2)), empty, empty, empty, empty, empty, 0, False, shot_sums
+        return np.zeros((0, 2)), empty, empty, empty, empty, empty, 0, False, shot_sums, background, noise
     labels, count = label_foreground(points)
     moments = component_moments(grey, points, labels, count, background)
     chosen, cluttered = choose_components(moments, min_area, max_area, min_peak, max_elongation, max_blobs,
                                           cluttered_blobs)
     n = chosen.shape[0]
     if n == 0:
-        return np.zeros((0, 2)), empty, empty, empty, empty, empty, 0, False, shot_sums
+        return np.zeros((0, 2)), empty, empty, empty, empty, empty, 0, False, shot_sums, background, noise
     area, peak, score = np.empty(n), np.empty(n), np.empty(n)
     floor = np.empty(n)
     for i in range(n):
@@ -891,7 +922,7 @@ def detect_blobs(grey: np.ndarray, level: int, background: float, noise: float, 
             uv[i, 0], uv[i, 1] = moments[k, 3], moments[k, 4]
             radius[i] = 2.0 * np.sqrt(max(0.5 * (moments[k, 5] + moments[k, 6]), 0.0))
             sigma[i] = np.sqrt(noise**2 * moments[k, 13] / score[i] ** 2 + floor[i] ** 2)
-        return uv, radius, area, peak, score, sigma, cluttered, False, shot_sums
+        return uv, radius, area, peak, score, sigma, cluttered, False, shot_sums, background, noise
     params, stats = fit_blobs(grey, points, labels, moments, chosen, background, noise**2, kappa, psf_sigma, margin,
                               255.0, owner)
     for i in range(n):
@@ -901,7 +932,7 @@ def detect_blobs(grey: np.ndarray, level: int, background: float, noise: float, 
         if stats[i, 5] == 1:  # a fit that converged (not one the centroid stood in for)
             shot_sums[0] += stats[i, 6]
             shot_sums[1] += stats[i, 7]
-    return uv, radius, area, peak, score, sigma, cluttered, True, shot_sums
+    return uv, radius, area, peak, score, sigma, cluttered, True, shot_sums, background, noise
 
 
 @numba.njit(cache=True, nogil=True)
@@ -919,21 +950,81 @@ def _histogram_quantile(counts: np.ndarray, first_edge: float, level: float) -> 
     return first_edge + len(counts)
 
 
-@numba.njit(cache=True, nogil=True)
-def sample_statistics(grey: np.ndarray, stride: int) -> tuple[float, float, float, float, float]:
-    """On a sparse grid of pixels and their right neighbours: (q75, q90 of the levels, q25, q75 of the
-    neighbour differences, fraction of black pixels) — what ``detect.background_and_noise`` reads the
-    background and the noise from, in one pass instead of a dozen array calls."""
-    levels = np.zeros(256)
-    differences = np.zeros(511)
-    rows, columns = grey.shape
+@numba.njit(cache=True, nogil=True, inline="always")
+def _sample_row(grey: np.ndarray, v: int, stride: int, levels: np.ndarray, differences: np.ndarray) -> int:
+    """Row v's grid pixels into the histograms of levels and of differences to their right neighbours."""
     n = 0
-    for v in range(0, rows, stride):
-        for u in range(0, columns - 1, stride):
-            value = grey[v, u]
-            levels[value] += 1.0
-            differences[int(value) - int(grey[v, u + 1]) + 255] += 1.0
-            n += 1
+    for u in range(0, grey.shape[1] - 1, stride):
+        value = grey[v, u]
+        levels[value] += 1.0
+        differences[int(value) - int(grey[v, u + 1]) + 255] += 1.0
+        n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _statistics(levels: np.ndarray, differences: np.ndarray, n: int) -> tuple[float, float, float, float, float]:
     return (_histogram_quantile(levels, -0.5, 0.75), _histogram_quantile(levels, -0.5, 0.90),
             _histogram_quantile(differences, -255.5, 0.25), _histogram_quantile(differences, -255.5, 0.75),
             levels[0] / max(n, 1))
+
+
+@numba.njit(cache=True, nogil=True)
+def sample_statistics(grey: np.ndarray, stride: int) -> tuple[float, float, float, float, float]:
+    """On a sparse grid of pixels and their right neighbours: (q75, q90 of the levels, q25, q75 of the
+    neighbour differences, fraction of black pixels) — what :func:`background_and_noise` reads the
+    background and the noise from, in one pass instead of a dozen array calls."""
+    levels = np.zeros(256)
+    differences = np.zeros(511)
+    n = 0
+    for v in range(0, grey.shape[0], stride):
+        n += _sample_row(grey, v, stride, levels, differences)
+    return _statistics(levels, differences, n)
+
+
+#: standard-normal quantiles: z(0.90) - z(0.75), and z(0.75)
+UPPER_QUANTILE_SPAN = 0.6071
+Z75 = 0.6745
+IQR_TO_SIGMA = 1.349
+
+
+@numba.njit(cache=True, nogil=True)
+def background_and_noise(q75: float, q90: float, difference_q25: float, difference_q75: float,
+                         black: float) -> tuple[float, float]:
+    """``mmtrack.detect.background_and_noise`` from a frame's :func:`sample_statistics`."""
+    if black > 0.1:
+        noise = (q90 - q75) / UPPER_QUANTILE_SPAN
+    else:
+        noise = (difference_q75 - difference_q25) / IQR_TO_SIGMA / math.sqrt(2.0)
+    noise = max(noise, 0.5)
+    return q75 - Z75 * noise, noise
+
+
+@numba.njit(cache=True, nogil=True)
+def threshold_for(background: float, noise: float, fixed: float, sigmas: float, min_contrast: float) -> float:
+    """``mmtrack.detect.threshold_for``: ``fixed`` where it is a number, else ``auto`` (NaN)."""
+    if math.isnan(fixed):
+        return background + max(sigmas * noise, min_contrast)
+    return fixed
+
+
+@numba.njit(cache=True, nogil=True)
+def frame_level(grey: np.ndarray, stride: int, fixed: float, sigmas: float,
+                min_contrast: float) -> tuple[np.ndarray, float, float, float]:
+    """Each row's brightest pixel, and the frame's background, noise and threshold, in one pass over the rows.
+
+    The grid rows are sampled (:func:`sample_statistics`, the same numbers) as their maxima are taken, while
+    each row is in the cache: apart, the sample's scattered rows were a second trip to memory for a frame
+    just arrived, 20 us of a 640x480 frame.
+    """
+    height = grey.shape[0]
+    brightest = np.empty(height, np.uint8)
+    levels = np.zeros(256)
+    differences = np.zeros(511)
+    n = 0
+    for y in range(height):
+        brightest[y] = _row_maximum(grey, y)
+        if y % stride == 0:
+            n += _sample_row(grey, y, stride, levels, differences)
+    background, noise = background_and_noise(*_statistics(levels, differences, n))
+    return brightest, background, noise, threshold_for(background, noise, fixed, sigmas, min_contrast)

@@ -154,12 +154,6 @@ def to_grey(image: np.ndarray, config: DetectorConfig) -> np.ndarray:
     return grey
 
 
-#: standard-normal quantiles: z(0.90) - z(0.75), and z(0.75)
-_UPPER_QUANTILE_SPAN = 0.6071
-_Z75 = 0.6745
-_IQR_TO_SIGMA = 1.349
-
-
 def background_and_noise(grey: np.ndarray) -> tuple[float, float]:
     """Background level and noise sigma of a frame, from a sparse sample of pixels and their right neighbours.
 
@@ -172,21 +166,20 @@ def background_and_noise(grey: np.ndarray) -> tuple[float, float]:
     Quantiles are read off histograms with each integer spread over its bin, so
     that they are not rounded to whole grey levels (25 % off at sigma ~2). The
     noise is the background's, quantisation included; never below half a grey level.
+    (Compiled, :func:`mmtrack.blob_kernels.background_and_noise`: the detector computes it within its own pass.)
     """
-    q75, q90, difference_q25, difference_q75, black = blob_kernels.sample_statistics(grey, _SAMPLE_STRIDE)
-    if black > 0.1:
-        noise = float(q90 - q75) / _UPPER_QUANTILE_SPAN
-    else:
-        noise = float(difference_q75 - difference_q25) / _IQR_TO_SIGMA / np.sqrt(2.0)
-    noise = max(noise, 0.5)
-    return float(q75) - _Z75 * noise, noise
+    return blob_kernels.background_and_noise(*blob_kernels.sample_statistics(grey, _SAMPLE_STRIDE))
+
+
+def _fixed_threshold(config: DetectorConfig) -> float:
+    """The configured grey level, or NaN for ``auto``."""
+    return np.nan if config.threshold == "auto" else float(config.threshold)
 
 
 def threshold_for(background: float, noise: float, config: DetectorConfig) -> float:
     """The grey level above which a pixel is a candidate, for a frame of this background and noise."""
-    if config.threshold == "auto":
-        return background + max(config.threshold_sigmas * noise, config.min_contrast)
-    return float(config.threshold)
+    return blob_kernels.threshold_for(background, noise, _fixed_threshold(config), config.threshold_sigmas,
+                                      config.min_contrast)
 
 
 def threshold_level(grey: np.ndarray, config: DetectorConfig) -> tuple[float, float, float]:
@@ -223,18 +216,16 @@ class BlobDetector:
 
     def _detect_components(self, grey: np.ndarray) -> Blobs:
         config = self.config
-        level, background, noise = threshold_level(grey, config)
         # A blob the model fits poorly — two markers merged, a big disc bent by a strong lens — keeps its place:
         # the fit then reports the light's centroid with its disagreement from the model's centre added to the
         # uncertainty, and it is the gates downstream that tell a merged blob from its markers' predictions.
-        uv, radius, area, peak, score, sigma, cluttered, fitted, shot_sums = blob_kernels.detect_blobs(
-            np.ascontiguousarray(grey),
-            # above floor(level), as cv2.threshold compares 8-bit pixels; at most 254, so saturation is foreground
-            int(np.floor(min(level, 254.0))), float(background), float(noise), float(self.kappa),
-            float(config.min_area), float(config.max_area), float(config.min_peak), float(config.max_elongation),
-            int(config.max_blobs), int(config.cluttered_blobs), config.method == "centroid",
-            float(config.psf_sigma_px), int(config.fit_margin_px), float(config.sigma_floor_px),
-            float(config.saturated_floor_px), self._owner)
+        (uv, radius, area, peak, score, sigma, cluttered, fitted, shot_sums, background,
+         noise) = blob_kernels.detect_blobs(
+            np.ascontiguousarray(grey), _SAMPLE_STRIDE, _fixed_threshold(config), float(config.threshold_sigmas),
+            float(config.min_contrast), float(self.kappa), float(config.min_area), float(config.max_area),
+            float(config.min_peak), float(config.max_elongation), int(config.max_blobs), int(config.cluttered_blobs),
+            config.method == "centroid", float(config.psf_sigma_px), int(config.fit_margin_px),
+            float(config.sigma_floor_px), float(config.saturated_floor_px), self._owner)
         if fitted:
             self._learn_shot_noise(shot_sums)
         return Blobs(uv, radius, area, peak, score, sigma, background, noise, int(cluttered))

@@ -99,6 +99,32 @@ def test_background_and_noise_estimates() -> None:
     assert abs(background - 20) <= 1 and abs(noise - 4.0) < 0.5
 
 
+def test_the_detectors_one_pass_measures_the_frame_as_the_separate_statistics_do() -> None:
+    """The detector takes each frame's background, noise and threshold in its pass over the rows: the same numbers,
+    bit for bit, as ``background_and_noise`` and ``threshold_for`` on their own, on frames of any size (rows not
+    a multiple of the sampling stride), clipped at black or not, with dots, at auto and fixed thresholds."""
+    from mmtrack import blob_kernels
+    from mmtrack.detect import threshold_for
+
+    rng = np.random.default_rng(11)
+    for trial in range(40):
+        shape = (int(rng.integers(9, 130)), int(rng.integers(9, 170)))
+        image = rng.normal(rng.uniform(-5.0, 60.0), rng.uniform(0.5, 8.0), shape)
+        for _ in range(int(rng.integers(0, 4))):
+            row, column = int(rng.integers(0, shape[0])), int(rng.integers(0, shape[1]))
+            image[max(row - 2, 0):row + 2, max(column - 2, 0):column + 2] += rng.uniform(30.0, 250.0)
+        grey = np.clip(image, 0, 255).astype(np.uint8)
+        config = DetectorConfig(threshold="auto" if trial % 3 else float(rng.uniform(10.0, 200.0)))
+        blobs = BlobDetector(config).detect(grey)
+        background, noise = background_and_noise(grey)
+        assert (blobs.background, blobs.noise) == (background, noise)
+        brightest, _, _, level = blob_kernels.frame_level(grey, 8, np.nan if config.threshold == "auto" else
+                                                          float(config.threshold), config.threshold_sigmas,
+                                                          config.min_contrast)
+        np.testing.assert_array_equal(brightest, grey.max(axis=1))
+        assert level == threshold_for(background, noise, config)
+
+
 def test_empty_frame_gives_no_blobs() -> None:
     assert len(detect(np.zeros((480, 640), np.uint8))) == 0
 
