@@ -325,7 +325,7 @@ class BodyWindow:
         T = predicted.inverse()  # T_left_body
         width = 0.0 if self.settings.robust_kernel == "none" else self.settings.kernel_width
         R, t, residual = fitted_start(rig, centres, T.rotation().matrix(), T.translation(), _START_ITERATIONS, width)
-        return gtsam.Pose3(se3(R, t)).inverse(), residual
+        return gtsam.Pose3(gtsam.Rot3(R), t).inverse(), residual
 
     def _smoothed(self, frames: list) -> list[PoseEstimate]:
         if not self.settings.wants_smoothed:
