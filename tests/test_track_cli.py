@@ -306,6 +306,30 @@ sys.exit(main())
     assert result.returncode == 130 and result.stderr.strip().splitlines() == ["interrupted"], result.stderr
 
 
+def test_ctrl_c_that_an_extension_swallows_is_still_one_line() -> None:
+    """numpy's C core turns a SIGINT while it imports ``datetime`` into ``ImportError: PyCapsule_Import could not
+    import module "datetime"``, the KeyboardInterrupt gone from the chain (seen in CI, on a slow host): the
+    command's own handler saw the signal, so it is still a Ctrl-C."""
+    script = """
+import os, signal, sys, time
+class Swallowing:
+    def find_spec(self, name, path=None, target=None):
+        if name == "gtsam":
+            try:
+                os.kill(os.getpid(), signal.SIGINT)
+                time.sleep(1.0)
+            except KeyboardInterrupt:
+                pass
+            raise ImportError('PyCapsule_Import could not import module "datetime"')
+sys.meta_path.insert(0, Swallowing())
+sys.argv = ["mmtrack", "bench", "--frames", "5"]
+from mmtrack.__main__ import main
+sys.exit(main())
+"""
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 130 and result.stderr.strip().splitlines() == ["interrupted"], result.stderr
+
+
 @pytest.mark.parametrize("entry", ["mmtrack.__main__", "mmtrack.cli"])
 def test_ctrl_c_while_an_extension_initializes_is_one_line(entry: str) -> None:
     """pybind11 turns a SIGINT during GTSAM's module initialization into ``ImportError: initialization
