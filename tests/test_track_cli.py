@@ -326,7 +326,12 @@ sys.argv = ["mmtrack", "bench", "--frames", "5"]
 from mmtrack.__main__ import main
 sys.exit(main())
 """
-    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    import signal
+
+    # Ctrl-C as a terminal delivers it, whatever this run's parent does with it (a CI job in the background
+    # ignores SIGINT, and Python then leaves it ignored in the child)
+    result = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     assert result.returncode == 130 and result.stderr.strip().splitlines() == ["interrupted"], result.stderr
 
 
