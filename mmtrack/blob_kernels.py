@@ -45,7 +45,7 @@ from collections.abc import Callable
 import numba
 import numpy as np
 
-from mmtrack.small_linalg import cholesky, cholesky_inverse, cholesky_solve
+from mmtrack.small_linalg import cholesky, cholesky_inverse_columns, cholesky_solve
 
 SQRT2 = math.sqrt(2.0)
 SQRT2PI = math.sqrt(2.0 * math.pi)
@@ -529,14 +529,20 @@ def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int
 def _inverse(H: np.ndarray) -> np.ndarray:
     """H^-1; a window with too few usable pixels (saturated, crowded, no light) leaves parameters undetermined,
     which a ridge of 1e-9 of the largest information then pins to their priors."""
+    return _ridged_inverse_columns(H, N_PARAMS)
+
+
+@numba.njit(cache=True, nogil=True)
+def _ridged_inverse_columns(H: np.ndarray, count: int) -> np.ndarray:
+    """The first ``count`` columns of :func:`_inverse`'s H^-1, ridged alike."""
     ridged = H.copy()
     ridge = 1e-9 * max(np.max(np.diag(H)), 1e-12)
     for a in range(N_PARAMS):
         ridged[a, a] += ridge
     L, positive = cholesky(ridged)
     if not positive:
-        return np.ascontiguousarray(np.linalg.pinv(ridged))
-    return cholesky_inverse(L)
+        return np.ascontiguousarray(np.linalg.pinv(ridged)[:, :count])
+    return cholesky_inverse_columns(L, count)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -546,31 +552,11 @@ def _centre_covariance(H: np.ndarray, J: np.ndarray, w: np.ndarray, r: np.ndarra
     Where the noise model falls short (shot noise not yet learned, a saturated edge) the sandwich is the larger,
     and then it is the one reported; where the model holds the two agree, up to the sandwich's own noise.
 
-    Only the centre's two columns c_u, c_v of H^-1 are solved for (as :func:`_inverse` solves every column,
-    so they are its numbers), and the sandwich's block is ``a a^T`` with ``a = [c_u, c_v]^T J W diag(r)``:
-    the whole 12x12 inverse and sandwich, three BLAS products, cost ten times this, a sixth of a blob's fit.
+    Only the centre's two columns c_u, c_v of H^-1 are solved for (:func:`_inverse`'s numbers), and the
+    sandwich's block is ``a a^T`` with ``a = [c_u, c_v]^T J W diag(r)``: the whole 12x12 inverse and sandwich,
+    three BLAS products, cost ten times this, a sixth of a blob's fit.
     """
-    ridged = H.copy()
-    ridge = 1e-9 * max(np.max(np.diag(H)), 1e-12)
-    for a in range(N_PARAMS):
-        ridged[a, a] += ridge
-    L, positive = cholesky(ridged)
-    if positive:
-        columns = np.empty((N_PARAMS, 2))
-        y = np.empty(N_PARAMS)
-        for a in range(2):  # cholesky_inverse's operations for columns 0 and 1
-            for i in range(N_PARAMS):
-                v = 1.0 if i == a else 0.0
-                for k in range(i):
-                    v -= L[i, k] * y[k]
-                y[i] = v / L[i, i]
-            for i in range(N_PARAMS - 1, -1, -1):
-                v = y[i]
-                for k in range(i + 1, N_PARAMS):
-                    v -= L[k, i] * columns[k, a]
-                columns[i, a] = v / L[i, i]
-    else:
-        columns = np.ascontiguousarray(np.linalg.pinv(ridged)[:, :2])
+    columns = _ridged_inverse_columns(H, 2)
     var_u, var_v, cov_uv = columns[0, 0], columns[1, 1], columns[0, 1]
     s_uu = s_vv = s_uv = 0.0
     for n in range(w.shape[0]):

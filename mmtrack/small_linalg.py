@@ -76,12 +76,18 @@ def spd_inverse(A: np.ndarray) -> np.ndarray:
 @numba.njit(cache=True, nogil=True)
 def cholesky_inverse(L: np.ndarray) -> np.ndarray:
     """(L L^T)^-1, column by column."""
+    return cholesky_inverse_columns(L, L.shape[0])
+
+
+@numba.njit(cache=True, nogil=True)
+def cholesky_inverse_columns(L: np.ndarray, count: int) -> np.ndarray:
+    """The first ``count`` columns of (L L^T)^-1, (n, count): where only some of the inverse is wanted."""
     # cholesky_solve of each unit vector, written out so that no column allocates its two vectors (24 of a
     # blob fit's 12x12, half the inverse's time); the same operations in the same order
     n = L.shape[0]
-    inverse = np.empty((n, n))
+    inverse = np.empty((n, count))
     y = np.empty(n)
-    for a in range(n):
+    for a in range(count):
         for i in range(n):
             v = 1.0 if i == a else 0.0
             for k in range(i):
