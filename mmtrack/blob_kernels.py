@@ -114,9 +114,11 @@ def foreground_points(grey: np.ndarray, level: int) -> np.ndarray:
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _row_maximum(grey: np.ndarray, y: int) -> np.uint8:
-    # a select, not max(): the form the compiler turns into vector maxima over the row
-    brightest = grey[y, 0]
-    for x in range(1, grey.shape[1]):
+    # a select, not max(), from zero, not from the row's first pixel: the form the compiler turns into vector
+    # maxima over the whole row (started at the first pixel, the loop compiled to code 2.8x slower on a row in
+    # the cache)
+    brightest = np.uint8(0)
+    for x in range(grey.shape[1]):
         value = grey[y, x]
         brightest = value if value > brightest else brightest
     return brightest
