@@ -131,7 +131,12 @@ _CHUNK = 16
 @numba.njit(cache=True, nogil=True)
 def _lit_points(grey: np.ndarray, level: int, brightest: np.ndarray) -> np.ndarray:
     """:func:`foreground_points` from each row's brightest pixel: the rows that reach above ``level`` are counted
-    (a vectorised comparison), then listed chunk by chunk, skipping the chunks whose maximum does not reach it."""
+    (a vectorised comparison), then listed chunk by chunk, skipping the chunks whose maximum does not reach it.
+
+    A chunk's maximum is a loop of the fixed ``_CHUNK`` pixels, from zero, which compiles to one vector maximum;
+    the row's last, shorter chunk is listed pixel by pixel. Chunks cut at the row's end, of a variable length,
+    compiled to a scalar loop: the listing took 2.8x as long on the bench's frames.
+    """
     height, width = grey.shape
     count = 0
     for y in range(height):
@@ -140,22 +145,27 @@ def _lit_points(grey: np.ndarray, level: int, brightest: np.ndarray) -> np.ndarr
                 count += grey[y, x] > level
     points = np.empty((count, 2), np.int64)
     n = 0
+    whole_chunks = width - width % _CHUNK
     for y in range(height):
         if brightest[y] <= level:
             continue
-        for start in range(0, width, _CHUNK):
-            end = min(start + _CHUNK, width)
-            chunk = grey[y, start]
-            for x in range(start + 1, end):
-                value = grey[y, x]
+        for start in range(0, whole_chunks, _CHUNK):
+            chunk = np.uint8(0)
+            for i in range(_CHUNK):
+                value = grey[y, start + i]
                 chunk = value if value > chunk else chunk
             if chunk <= level:
                 continue
-            for x in range(start, end):
+            for x in range(start, start + _CHUNK):
                 if grey[y, x] > level:
                     points[n, 0] = x
                     points[n, 1] = y
                     n += 1
+        for x in range(whole_chunks, width):
+            if grey[y, x] > level:
+                points[n, 0] = x
+                points[n, 1] = y
+                n += 1
     return points
 
 
