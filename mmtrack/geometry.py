@@ -9,16 +9,14 @@ Conventions (``contracts.md``):
 * a rotation vector is axis times angle (radians), the log of SO(3).
 
 Functions accept one item or a stack of them (leading axes), as evo's
-``core/lie_algebra`` does, and compute with scipy, OpenCV or GTSAM, whichever
-is fastest at that size.
+``core/lie_algebra`` does, and compute with scipy or OpenCV, whichever is
+fastest at that size (compiled where one item's call overhead would be the cost).
 """
 
 from __future__ import annotations
 
-from typing import Any
-
 import cv2
-import gtsam
+import numba
 import numpy as np
 import numpy.typing as npt
 from scipy.spatial.transform import Rotation
@@ -79,10 +77,48 @@ def rotation_angles(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
 
 
 def quaternion_xyzw(R: np.ndarray) -> np.ndarray:
-    """(qx, qy, qz, qw) of one rotation matrix, qw >= 0 (GTSAM's conversion: ~50x faster than scipy's for one)."""
-    q: Any = gtsam.Rot3(np.asarray(R, dtype=np.float64)).toQuaternion()  # GTSAM's stubs leave its type unknown
-    xyzw = np.array([q.x(), q.y(), q.z(), q.w()])
-    return -xyzw if xyzw[3] < 0 else xyzw
+    """(qx, qy, qz, qw) of one rotation matrix, qw >= 0 (:func:`quaternion_of_matrix`)."""
+    return quaternion_of_matrix(np.ascontiguousarray(R, dtype=np.float64))
+
+
+@numba.njit(cache=True, nogil=True)
+def quaternion_of_matrix(R: np.ndarray) -> np.ndarray:
+    """(qx, qy, qz, qw) of a 3x3 rotation matrix, qw >= 0: Eigen's conversion (GTSAM's ``Rot3.toQuaternion``),
+    the same bits on every rotation tried (200k, near 0 and pi among them).
+
+    With the trace ``tr = R00 + (R11 + R22)`` (summed in Eigen's order) positive, ``qw = sqrt(tr + 1) / 2`` and
+    the vector part from the skew part of R over ``4 qw``; otherwise from the largest diagonal element i,
+    ``q_i = sqrt(R_ii - R_jj - R_kk + 1) / 2``, the rest from the symmetric and skew parts over ``4 q_i``.
+    Compiled: through GTSAM a conversion is a Rot3 built from numpy and five calls, most of what an estimate's
+    read-back costs.
+    """
+    q = np.empty(4)
+    trace = R[0, 0] + (R[1, 1] + R[2, 2])
+    if trace > 0.0:
+        s = np.sqrt(trace + 1.0)
+        q[3] = 0.5 * s
+        s = 0.5 / s
+        q[0] = (R[2, 1] - R[1, 2]) * s
+        q[1] = (R[0, 2] - R[2, 0]) * s
+        q[2] = (R[1, 0] - R[0, 1]) * s
+    else:
+        i = 0
+        if R[1, 1] > R[0, 0]:
+            i = 1
+        if R[2, 2] > R[i, i]:
+            i = 2
+        j = (i + 1) % 3
+        k = (j + 1) % 3
+        s = np.sqrt(R[i, i] - R[j, j] - R[k, k] + 1.0)
+        q[i] = 0.5 * s
+        s = 0.5 / s
+        q[3] = (R[k, j] - R[j, k]) * s
+        q[j] = (R[j, i] + R[i, j]) * s
+        q[k] = (R[k, i] + R[i, k]) * s
+    if q[3] < 0.0:
+        for a in range(4):
+            q[a] = -q[a]
+    return q
 
 
 def quaternions_xyzw(R: np.ndarray) -> np.ndarray:

@@ -53,9 +53,9 @@ from gtsam.symbol_shorthand import L, V, X
 
 from mmtrack.bodies import BodyModel
 from mmtrack.config import SmootherConfig
-from mmtrack.estimate import PoseEstimate, estimate_from_pose
+from mmtrack.estimate import PoseEstimate
 from mmtrack.factors import MeasurementFactors
-from mmtrack.geometry import se3, skew
+from mmtrack.geometry import quaternion_of_matrix, se3, skew
 from mmtrack.observation import BodyObservation
 from mmtrack.pose import StereoObservations, fitted_start
 
@@ -126,6 +126,18 @@ def _contract_covariance(t: np.ndarray, C: np.ndarray) -> np.ndarray:
             out[3 + c, r] = out[r, 3 + c]
             out[3 + r, 3 + c] = C[r, c]
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _estimate_terms(R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
+                    consider: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An estimate's quaternion (:func:`mmtrack.geometry.quaternion_of_matrix`) and contract covariance
+    (:func:`_contract_covariance`) plus its consider covariance, from T_left_body's R and t and X's marginal."""
+    contract = _contract_covariance(t, covariance)
+    for i in range(6):
+        for j in range(6):
+            contract[i, j] += consider[i, j]
+    return quaternion_of_matrix(R), contract
 
 
 @numba.njit(cache=True, nogil=True)
@@ -332,18 +344,26 @@ class BodyWindow:
             return []
         out = []
         for k, t, markers, consider in frames:
-            R, position, covariance = gtsam_to_contract(self.smoother.calculateEstimatePose3(X(k)),
-                                                        self.smoother.marginalCovariance(X(k)))
-            out.append(estimate_from_pose(self.body.name, t, R, position, covariance + consider, True, markers,
-                                          "smoothed"))
+            out.append(self._estimate(t, self.smoother.calculateEstimatePose3(X(k)),
+                                      self.smoother.marginalCovariance(X(k)), consider, True, markers, "smoothed"))
         return out
 
     def estimate(self, t: float, valid: bool, markers: np.ndarray) -> PoseEstimate:
         """The newest estimate (``valid``) or the prediction at t (coasting)."""
         pose, covariance = (self.pose, self.covariance) if valid else self.predict_gtsam(t)
-        R, position, cov = gtsam_to_contract(pose, covariance)
-        return estimate_from_pose(self.body.name, t, R, position, cov + self.consider, valid, markers,
-                                  "filtered" if valid else "predicted")
+        return self._estimate(t, pose, covariance, self.consider, valid, markers,
+                              "filtered" if valid else "predicted")
+
+    def _estimate(self, t: float, T_body_left: gtsam.Pose3, covariance: np.ndarray, consider: np.ndarray,
+                  valid: bool, markers: np.ndarray, kind: str) -> PoseEstimate:
+        """:func:`gtsam_to_contract` and :func:`mmtrack.estimate.estimate_from_pose` in one compiled call, with
+        the consider covariance added: the same numbers."""
+        T = T_body_left.inverse()
+        position = T.translation()
+        quaternion, contract_covariance = _estimate_terms(
+            T.rotation().matrix(), position, np.ascontiguousarray(covariance, dtype=np.float64), consider)
+        return PoseEstimate(self.body.name, float(t), position, quaternion, contract_covariance, bool(valid),
+                            np.asarray(markers, dtype=int), kind)
 
     def close(self) -> list[PoseEstimate]:
         """End the track: its frames still in the window become final as they are."""
