@@ -130,11 +130,17 @@ def _gated_distances(predicted, J, in_view, covariance, uv, sigmas, free, gate):
     per_detection = np.zeros(detections, np.int64)
     choice = False
     for m in range(markers):
-        # the pose's share of the innovation covariance, J C J^T (2 x 2)
-        JC = J[m] @ covariance
-        p00 = JC[0] @ J[m, 0]
-        p01 = JC[0] @ J[m, 1]
-        p11 = JC[1] @ J[m, 1]
+        # the pose's share of the innovation covariance, J C J^T (2 x 2), written out: as numba's products, a
+        # BLAS call and two allocations per marker and camera
+        p00 = p01 = p11 = 0.0
+        for b in range(6):
+            c0 = c1 = 0.0  # (J C)[:, b]
+            for a in range(6):
+                c0 += J[m, 0, a] * covariance[a, b]
+                c1 += J[m, 1, a] * covariance[a, b]
+            p00 += c0 * J[m, 0, b]
+            p01 += c0 * J[m, 1, b]
+            p11 += c1 * J[m, 1, b]
         inside = 0
         for n in range(detections):
             j = candidates[n]

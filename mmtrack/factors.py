@@ -40,7 +40,7 @@ from mmtrack.geometry import se3, se3_inverse
 from mmtrack.observation import BodyObservation
 from mmtrack.pose import StereoObservations
 from mmtrack.rig import StereoRig
-from mmtrack.small_linalg import spd_inverse, spd_solve
+from mmtrack.small_linalg import sandwich, spd_inverse, spd_solve
 
 _ESTIMATORS: dict[str, Any] = {"huber": gtsam.noiseModel.mEstimator.Huber, "cauchy": gtsam.noiseModel.mEstimator.Cauchy,
                "geman_mcclure": gtsam.noiseModel.mEstimator.GemanMcClure}
@@ -154,8 +154,7 @@ def consider_covariance(model: np.ndarray, R0: np.ndarray, t0: np.ndarray, infor
                 spread[a, b] = R0[a, 0] * s0 * R0[b, 0] + R0[a, 1] * s1 * R0[b, 1] + R0[a, 2] * s2 * R0[b, 2]
         _times_3x6(spread, WJ, SWJ)
         _add_transpose_times(WJ, SWJ, B)
-    H_inv = spd_inverse(H)
-    return H_inv @ B @ H_inv
+    return sandwich(spd_inverse(H), B)  # H^-1 is symmetric
 
 
 @numba.njit(cache=True, nogil=True)

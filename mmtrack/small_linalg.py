@@ -99,3 +99,29 @@ def cholesky_inverse_columns(L: np.ndarray, count: int) -> np.ndarray:
                 v -= L[k, i] * inverse[k, a]
             inverse[i, a] = v / L[i, i]
     return inverse
+
+
+@numba.njit(cache=True, nogil=True)
+def sandwich(A: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """``A C A^T`` for an (n, k) A and a symmetric (k, k) C: the upper triangle summed, the lower its mirror.
+
+    numba's ``@`` is a BLAS call for each product, whose fixed cost (~1.5k instructions) is several times the
+    arithmetic of a gate's 16x6 or a pose's 6x6; and the result is exactly symmetric, as a covariance is.
+    """
+    n, k = A.shape
+    AC = np.empty((n, k))
+    for i in range(n):
+        for b in range(k):
+            v = 0.0
+            for a in range(k):
+                v += A[i, a] * C[a, b]
+            AC[i, b] = v
+    out = np.empty((n, n))
+    for i in range(n):
+        for j in range(i, n):
+            v = 0.0
+            for b in range(k):
+                v += AC[i, b] * A[j, b]
+            out[i, j] = v
+            out[j, i] = v
+    return out

@@ -43,7 +43,7 @@ from mmtrack.observation import BodyObservation
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
 from mmtrack.pose import residuals_and_jacobian
 from mmtrack.rig import StereoRig
-from mmtrack.small_linalg import spd_solve
+from mmtrack.small_linalg import sandwich, spd_solve
 from mmtrack.smoother import BodyWindow
 
 #: the decisions that change a track (acquire, restart, drop, a rebuilt window) at INFO; gate rejections at DEBUG
@@ -268,7 +268,7 @@ class TrackManager:
 def _innovation_chi2(r: np.ndarray, J: np.ndarray, covariance: np.ndarray) -> float:
     """``r^T (J C J^T + I)^-1 r``, compiled: numpy's overhead on a 16x16 system was most of a gate's cost.
     S is at least the identity: positive definite and well conditioned."""
-    S = J @ covariance @ J.T
+    S = sandwich(J, covariance)
     for i in range(len(r)):
         S[i, i] += 1.0
     return float(r @ spd_solve(S, r))

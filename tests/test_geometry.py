@@ -62,3 +62,21 @@ def test_quaternions_round_trip_with_the_scalar_last_and_w_non_negative() -> Non
     assert np.allclose(rotations_from_xyzw(quaternions_xyzw(R)), R)
     positions = RNG.normal(size=(8, 3))
     assert np.allclose(transforms_from_xyzw(positions, quaternions_xyzw(R)), se3(R, positions))
+
+
+def test_the_compiled_quaternion_is_gtsams_bit_for_bit_at_every_angle() -> None:
+    """The estimates' quaternion is GTSAM's ``Rot3.toQuaternion`` (Eigen's conversion), written out: the same bits,
+    on rotations of every size, down to 1e-4 rad and up to within 1e-3 rad of a half turn, where the conversion
+    changes branch (the trace's sign)."""
+    import gtsam
+
+    rng = np.random.default_rng(17)
+    for n in range(4000):
+        axis = rng.normal(size=3)
+        angle = (rng.uniform(0.0, np.pi), rng.uniform(0.0, 1e-4), np.pi - rng.uniform(0.0, 1e-3),
+                 rng.uniform(2.0, np.pi))[n % 4]
+        rotation = gtsam.Rot3.Expmap(axis / np.linalg.norm(axis) * angle)
+        reference = rotation.toQuaternion()
+        expected = np.array([reference.x(), reference.y(), reference.z(), reference.w()])
+        expected = -expected if expected[3] < 0 else expected
+        np.testing.assert_array_equal(quaternion_xyzw(rotation.matrix()), expected)
