@@ -296,6 +296,46 @@ def marker_outline_centroids(K, D, centres, normals, radius, sphere, count):
     return outline_centroids(K, D, middles, e1, e2, rings, count)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _transformed(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``points @ R.T + t``, written out: numba's product is a BLAS call whose fixed cost is many times the
+    arithmetic of a body's few markers."""
+    out = np.empty((points.shape[0], 3))
+    for i in range(points.shape[0]):
+        for r in range(3):
+            out[i, r] = R[r, 0] * points[i, 0] + R[r, 1] * points[i, 1] + R[r, 2] * points[i, 2] + t[r]
+    return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _normal_equations(J: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(J^T J, J^T r)`` for a (rows, 6) J, written out (the upper triangle, mirrored), for the BLAS calls'
+    fixed cost as in :func:`_transformed`."""
+    H = np.empty((6, 6))
+    g = np.empty(6)
+    for a in range(6):
+        for b in range(a, 6):
+            v = 0.0
+            for row in range(J.shape[0]):
+                v += J[row, a] * J[row, b]
+            H[a, b] = v
+            H[b, a] = v
+        v = 0.0
+        for row in range(J.shape[0]):
+            v += J[row, a] * r[row]
+        g[a] = v
+    return H, g
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _product_3x3(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return out
+
+
 @numba.njit(cache=True, nogil=True)
 def stereo_centroid_shifts(K_left, D_left, K_right, D_right, R_rig, T_rig, model, normal, R, t, radius, sphere,
                            count):
@@ -304,15 +344,15 @@ def stereo_centroid_shifts(K_left, D_left, K_right, D_right, R_rig, T_rig, model
     :func:`marker_outline_centroids` minus :func:`project` in both cameras, in one call: the tracker asks
     for it at every followed frame, where six calls' overheads were most of its cost.
     """
-    centres = model @ R.T + t
+    centres = _transformed(model, R, t)
     normals = np.empty_like(centres)
     direction = R @ normal
     for i in range(centres.shape[0]):
         normals[i] = direction
     left = marker_outline_centroids(K_left, D_left, centres, normals, radius, sphere, count) - project(
         K_left, D_left, centres)
-    centres_right = centres @ R_rig.T + T_rig
-    normals_right = normals @ R_rig.T
+    centres_right = _transformed(centres, R_rig, T_rig)
+    normals_right = _transformed(normals, R_rig, np.zeros(3))
     right = marker_outline_centroids(K_right, D_right, centres_right, normals_right, radius, sphere, count) - \
         project(K_right, D_right, centres_right)
     return left, right
@@ -474,11 +514,9 @@ def _gauss_newton_steps(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R
                 root = 1.0 / np.sqrt(1.0 + (r[row] ** 2 + r[row + 1] ** 2) / cauchy_width**2)
                 weighted_r[row:row + 2] *= root
                 weighted_J[row:row + 2] *= root
-            H = weighted_J.T @ weighted_J
-            g = weighted_J.T @ weighted_r
+            H, g = _normal_equations(weighted_J, weighted_r)
         else:
-            H = J.T @ J
-            g = J.T @ r
+            H, g = _normal_equations(J, r)
         # a (nearly) rank-deficient system — too few detections — takes no step: the caller sees it in the
         # covariance
         L, conditioning = _conditioned_cholesky(H)
@@ -486,7 +524,7 @@ def _gauss_newton_steps(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R
             break
         step = cholesky_solve(L, g)
         t = t + step[:3]
-        R = rodrigues(step[3], step[4], step[5]) @ R
+        R = _product_3x3(rodrigues(step[3], step[4], step[5]), R)
         r, J = stereo_residuals(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
                                 sigma_left, sigma_right)
         previous, cost = cost, np.dot(r, r)
@@ -512,7 +550,7 @@ def gauss_newton(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv
     """
     R, t, r, J = _gauss_newton_steps(K_left, D_left, K_right, D_right, R_rig, T_rig, model, R, t, uv_left, uv_right,
                                      sigma_left, sigma_right, iterations, cauchy_width)
-    H = J.T @ J
+    H, _ = _normal_equations(J, r)
     L, conditioning = _conditioned_cholesky(H)
     covariance = cholesky_inverse(L) if conditioning > 1e-12 else np.linalg.pinv(H)
     covariance = 0.5 * (covariance + covariance.T)
