@@ -45,6 +45,7 @@ map converts the covariance.
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 
 import gtsam
 import numba
@@ -92,6 +93,23 @@ _VELOCITY_COVARIANCE_EVERY = 5
 _MARGINALIZE_EVERY = 5
 #: the lag between marginalisations: nothing is old enough to leave
 _KEEP_ALL = float("inf")
+
+
+def _pose_insertion() -> Callable[[gtsam.Values, int, gtsam.Pose3], None]:
+    """``Values.insert`` of a Pose3 by its keyword names where this GTSAM takes them, else positionally.
+
+    Positionally, pybind11 tries the nine overloads before Pose3's in turn, and each failed one costs ~1 us
+    (11 us an insert, against 7 by keyword): a frame's largest single glue cost. The names (``j``,
+    ``pose3``) are those of GTSAM's wrapper; a build that renamed them is caught here, once.
+    """
+    try:
+        gtsam.Values().insert(j=0, pose3=gtsam.Pose3())
+    except TypeError:
+        return lambda values, key, pose: values.insert(key, pose)
+    return lambda values, key, pose: values.insert(j=key, pose3=pose)
+
+
+_insert_pose = _pose_insertion()
 
 
 def _tangent_map(t: np.ndarray) -> np.ndarray:
@@ -302,7 +320,7 @@ class BodyWindow:
         start = predicted
         if residual_at_prediction > _ONE_STEP_RESIDUAL:
             start, residual_at_prediction = self._robust_start(predicted, centres)
-        values.insert(X(k), start)
+        _insert_pose(values, X(k), start)
         values.insert(V(k), self.velocity)
         graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), self.t),
                                               gtsam.StateData(X(k), V(k), t), self.q))

@@ -446,3 +446,27 @@ def test_auto_refines_the_markers_of_a_file_that_states_their_sigmas() -> None:
     for body in (plain, measured):
         assert fixed_markers(body, SmootherConfig(markers="fixed"))
         assert not fixed_markers(body, SmootherConfig(markers="estimated"))
+
+
+def test_a_pose_goes_into_the_values_by_keyword_or_else_by_position(monkeypatch) -> None:
+    """The smoother's keyword insert, and its fallback for a GTSAM whose wrapper names the arguments otherwise."""
+    import gtsam
+
+    from mmtrack import smoother
+
+    pose = gtsam.Pose3(gtsam.Rot3.Rz(0.3), np.array([1.0, -2.0, 0.5]))
+    values = gtsam.Values()
+    smoother._insert_pose(values, 7, pose)
+    assert values.atPose3(7).equals(pose, 0.0)
+
+    class PositionalValues(gtsam.Values):
+        def insert(self, *args, **kwargs):
+            if kwargs:
+                raise TypeError("insert(): incompatible function arguments")
+            return super().insert(*args)
+
+    monkeypatch.setattr(smoother.gtsam, "Values", PositionalValues)
+    fallback = smoother._pose_insertion()
+    values = PositionalValues()
+    fallback(values, 8, pose)
+    assert values.atPose3(8).equals(pose, 0.0)
