@@ -47,6 +47,7 @@ from mmtrack.observation import (
 )
 from mmtrack.pose import StereoObservations, project_body, residuals_and_jacobian
 from mmtrack.rig import StereoRig
+from mmtrack.small_linalg import sandwich
 
 #: cost given to a marker-detection pair outside the gate
 _OUTSIDE = 1e9
@@ -130,17 +131,9 @@ def _gated_distances(predicted, J, in_view, covariance, uv, sigmas, free, gate):
     per_detection = np.zeros(detections, np.int64)
     choice = False
     for m in range(markers):
-        # the pose's share of the innovation covariance, J C J^T (2 x 2), written out: as numba's products, a
-        # BLAS call and two allocations per marker and camera
-        p00 = p01 = p11 = 0.0
-        for b in range(6):
-            c0 = c1 = 0.0  # (J C)[:, b]
-            for a in range(6):
-                c0 += J[m, 0, a] * covariance[a, b]
-                c1 += J[m, 1, a] * covariance[a, b]
-            p00 += c0 * J[m, 0, b]
-            p01 += c0 * J[m, 1, b]
-            p11 += c1 * J[m, 1, b]
+        # the pose's share of the innovation covariance, J C J^T (2 x 2)
+        pose_share = sandwich(J[m], covariance)
+        p00, p01, p11 = pose_share[0, 0], pose_share[0, 1], pose_share[1, 1]
         inside = 0
         for n in range(detections):
             j = candidates[n]

@@ -386,13 +386,10 @@ def predicted_marker_images(K_left, D_left, K_right, D_right, R_rig, T_rig, M_le
     shift_left, shift_right = stereo_centroid_shifts(K_left, D_left, K_right, D_right, R_rig, T_rig, model, normal,
                                                      R, t, radius, sphere, count)
     centres = np.empty((n, 3))
-    centres_right = np.empty((n, 3))
     for i in range(n):
         for r in range(3):
             centres[i, r] = rotated[i, r] + t[r]
-        for r in range(3):
-            centres_right[i, r] = R_rig[r, 0] * centres[i, 0] + R_rig[r, 1] * centres[i, 1] + \
-                R_rig[r, 2] * centres[i, 2] + T_rig[r]
+    centres_right = _transformed(centres, R_rig, T_rig)
     row_offset = np.zeros(n)
     if np.any(row_coefficients != 0.0):
         c0, c1, c2, c3 = row_coefficients[0], row_coefficients[1], row_coefficients[2], row_coefficients[3]
