@@ -117,6 +117,17 @@ class Blobs:
                              background=float(self.background), noise=float(self.noise),
                              cluttered=int(self.cluttered))
 
+    @classmethod
+    def from_kernel(cls, uv: np.ndarray, radius: np.ndarray, area: np.ndarray, peak: np.ndarray, score: np.ndarray,
+                    sigma: np.ndarray, background: float, noise: float, cluttered: int) -> Blobs:
+        """Blobs from :func:`mmtrack.blob_kernels.detect_blobs`' results, which are in the one layout and plain
+        numbers already: ``__post_init__``'s conversions would return them as they are, and with the frozen
+        init they cost 3.3 us a frame's Blobs, against 0.7 written straight to the instance's dict."""
+        blobs = object.__new__(cls)
+        blobs.__dict__.update(uv=uv, radius=radius, area=area, peak=peak, score=score, sigma=sigma,
+                              background=background, noise=noise, cluttered=cluttered)
+        return blobs
+
     def __len__(self) -> int:
         return len(self.uv)
 
@@ -187,6 +198,12 @@ def threshold_level(grey: np.ndarray, config: DetectorConfig) -> tuple[float, fl
     return threshold_for(background, noise, config), background, noise
 
 
+#: :func:`blob_kernels.detect_blobs`' settings from the config: fixed threshold, threshold sigmas, min contrast
+_SettingsBeforeKappa = tuple[float, float, float]
+#: ...and min/max area, min peak, max elongation, max/cluttered blobs, centroids only, psf sigma, fit margin, floors
+_SettingsAfterKappa = tuple[float, float, float, float, int, int, bool, float, int, float, float]
+
+
 class BlobDetector:
     """Configured once, then asked for the blobs of each frame of one camera.
 
@@ -203,8 +220,11 @@ class BlobDetector:
         self.config = config or DetectorConfig()
         # sized by the first frame: the fit's pixel-owner map (-1 everywhere between calls)
         self._owner: np.ndarray = np.empty((0, 0), np.int64)
-        self._shot_sums = np.zeros(2)
+        self._shot_sums = (0.0, 0.0)
         self.kappa = 0.0
+        #: the config the kernel's settings were read from, and those before kappa and after it
+        self._settings_of: DetectorConfig | None = None
+        self._settings: tuple[_SettingsBeforeKappa, _SettingsAfterKappa] | None = None
 
     def detect(self, image: np.ndarray) -> Blobs:
         grey = to_grey(image, self.config)
@@ -214,27 +234,38 @@ class BlobDetector:
             return _detect_paper(grey, self.config)
         return self._detect_components(grey)
 
-    def _detect_components(self, grey: np.ndarray) -> Blobs:
+    def _kernel_settings(self) -> tuple[_SettingsBeforeKappa, _SettingsAfterKappa]:
+        """The config's numbers as :func:`blob_kernels.detect_blobs` takes them, before and after kappa; read
+        again only when ``config`` is replaced (it is frozen)."""
         config = self.config
+        if self._settings is None or self._settings_of is not config:
+            before = (_fixed_threshold(config), float(config.threshold_sigmas), float(config.min_contrast))
+            after = (float(config.min_area), float(config.max_area), float(config.min_peak),
+                     float(config.max_elongation), int(config.max_blobs), int(config.cluttered_blobs),
+                     config.method == "centroid", float(config.psf_sigma_px), int(config.fit_margin_px),
+                     float(config.sigma_floor_px), float(config.saturated_floor_px))
+            self._settings_of, self._settings = config, (before, after)
+        return self._settings
+
+    def _detect_components(self, grey: np.ndarray) -> Blobs:
         # A blob the model fits poorly — two markers merged, a big disc bent by a strong lens — keeps its place:
         # the fit then reports the light's centroid with its disagreement from the model's centre added to the
         # uncertainty, and it is the gates downstream that tell a merged blob from its markers' predictions.
+        (fixed_threshold, threshold_sigmas, min_contrast), after = self._kernel_settings()
         (uv, radius, area, peak, score, sigma, cluttered, fitted, shot_sums, background,
-         noise) = blob_kernels.detect_blobs(
-            np.ascontiguousarray(grey), _SAMPLE_STRIDE, _fixed_threshold(config), float(config.threshold_sigmas),
-            float(config.min_contrast), float(self.kappa), float(config.min_area), float(config.max_area),
-            float(config.min_peak), float(config.max_elongation), int(config.max_blobs), int(config.cluttered_blobs),
-            config.method == "centroid", float(config.psf_sigma_px), int(config.fit_margin_px),
-            float(config.sigma_floor_px), float(config.saturated_floor_px), self._owner)
+         noise) = blob_kernels.detect_blobs(np.ascontiguousarray(grey), _SAMPLE_STRIDE, fixed_threshold,
+                                            threshold_sigmas, min_contrast, self.kappa, *after, self._owner)
         if fitted:
-            self._learn_shot_noise(shot_sums)
-        return Blobs(uv, radius, area, peak, score, sigma, background, noise, int(cluttered))
+            self._learn_shot_noise(float(shot_sums[0]), float(shot_sums[1]))
+        return Blobs.from_kernel(uv, radius, area, peak, score, sigma, background, noise, cluttered)
 
-    def _learn_shot_noise(self, shot_sums: np.ndarray) -> None:
+    def _learn_shot_noise(self, residual_sum: float, signal_sum: float) -> None:
         """``kappa = sum (r^2 - var_bg) signal / sum signal^2`` over the converged fits of recent frames."""
-        self._shot_sums = self.SHOT_NOISE_MEMORY * self._shot_sums + shot_sums
-        if self._shot_sums[1] > 0:
-            self.kappa = max(float(self._shot_sums[0] / self._shot_sums[1]), 0.0)
+        memory = self.SHOT_NOISE_MEMORY
+        residuals, signals = memory * self._shot_sums[0] + residual_sum, memory * self._shot_sums[1] + signal_sum
+        self._shot_sums = (residuals, signals)
+        if signals > 0:
+            self.kappa = max(residuals / signals, 0.0)
 
 
 def detect(image: np.ndarray, config: DetectorConfig | None = None) -> Blobs:

@@ -82,16 +82,17 @@ class Tracker:
         """Refuse images the rig cannot have taken (see :meth:`process`)."""
         width, height = self.rig.image_size
         for side, image in (("left", left_image), ("right", right_image)):
-            if not isinstance(image, np.ndarray) or image.dtype.kind not in "uif":
-                kind = f"a {image.dtype} array" if isinstance(image, np.ndarray) else type(image).__name__
-                raise FrameError(f"{side} image must be a numeric numpy array (as cv2.imread gives), got {kind}")
-            if image.dtype.kind == "f" and not np.isfinite(image).all():
+            kind = image.dtype.kind if isinstance(image, np.ndarray) else ""
+            if kind not in ("u", "i", "f"):
+                given = f"a {image.dtype} array" if isinstance(image, np.ndarray) else type(image).__name__
+                raise FrameError(f"{side} image must be a numeric numpy array (as cv2.imread gives), got {given}")
+            if kind == "f" and not np.isfinite(image).all():
                 raise FrameError(f"{side} image has NaN or infinite pixels")
-            if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3, 4)):
-                raise FrameError(f"{side} image must be grey (H, W) or BGR/BGRA (H, W, 3|4), got shape {image.shape}")
-            shape = np.shape(image)
-            if len(shape) < 2 or (shape[1], shape[0]) != (width, height):
-                size = f"{shape[1]}x{shape[0]}" if len(shape) >= 2 else f"of shape {shape}"
+            shape = image.shape
+            if len(shape) not in (2, 3) or (len(shape) == 3 and shape[2] not in (1, 3, 4)):
+                raise FrameError(f"{side} image must be grey (H, W) or BGR/BGRA (H, W, 3|4), got shape {shape}")
+            if shape[1] != width or shape[0] != height:
+                size = f"{shape[1]}x{shape[0]}"
                 raise FrameError(f"{side} image is {size}, but the rig was calibrated at {width}x{height} "
                                  f"(rig image_size{f': {self.rig.source}' if self.rig.source else ''})")
 

@@ -113,7 +113,7 @@ class TrackManager:
                 logger.info("%s at t=%.6f: track dropped (frame gap %.3f s, unseen for %.3f s)", name, t, gap,
                             t - window.t_seen)
                 smoothed += self._drop(name)
-        free_left, free_right = np.ones(len(blobs_left), bool), np.ones(len(blobs_right), bool)
+        free_left, free_right = _all_free(len(blobs_left)), _all_free(len(blobs_right))
         followed: dict[str, Followed] = {}
         for name, window in self.windows.items():
             followed[name] = self._follow(window, t, blobs_left, blobs_right, free_left, free_right)
@@ -262,6 +262,13 @@ class TrackManager:
         for name in list(self.windows):
             out += self._drop(name)
         return sorted(out, key=lambda e: (e.t, e.body))
+
+
+def _all_free(count: int) -> np.ndarray:
+    """(count,) True: no detection claimed yet (``np.ones`` is a Python function: 1.6 us against 0.7)."""
+    free = np.empty(count, np.bool_)
+    free.fill(True)
+    return free
 
 
 @numba.njit(cache=True, nogil=True)

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mmtrack.detect import BlobDetector, DetectorConfig, background_and_noise, detect
+from mmtrack.detect import BlobDetector, Blobs, DetectorConfig, background_and_noise, detect
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.testbed import get_scenario, paper_rig
 from tests.helpers import nearest_errors, true_image_centres
@@ -123,6 +123,32 @@ def test_the_detectors_one_pass_measures_the_frame_as_the_separate_statistics_do
                                                           config.min_contrast)
         np.testing.assert_array_equal(brightest, grey.max(axis=1))
         assert level == threshold_for(background, noise, config)
+
+
+def test_a_replaced_config_takes_effect_and_kernel_blobs_are_in_the_one_layout() -> None:
+    """The detector reads the kernel's settings once per config: replacing ``config`` must still change what it
+    does, and the Blobs it builds without ``__post_init__`` must be what that conversion would have made."""
+    frame = next(iter(render_frames(get_scenario("static-d0.90-a+0.00"), RIG, seed=1, frames=1)))
+    detector = BlobDetector()
+    fitted = detector.detect(frame.left)
+    detector.config = DetectorConfig(method="centroid")
+    by_centroid = detector.detect(frame.left)
+    fresh = BlobDetector(DetectorConfig(method="centroid")).detect(frame.left)
+    assert len(fitted) == len(by_centroid) == len(fresh) >= 3
+    np.testing.assert_array_equal(by_centroid.uv, fresh.uv)
+    assert np.abs(by_centroid.uv - fitted.uv).max() > 1e-6  # not the fit's centres: the new config was read
+    detector.config = DetectorConfig(min_area=4000)  # no marker here is that big
+    assert len(detector.detect(frame.left)) == 0
+    for blobs in (fitted, by_centroid):
+        converted = Blobs(*(getattr(blobs, name) for name in ("uv", "radius", "area", "peak", "score", "sigma",
+                                                               "background", "noise", "cluttered")))
+        for name in ("uv", "radius", "area", "peak", "score", "sigma"):
+            value = getattr(blobs, name)
+            assert value.dtype == np.float64 and value.flags.c_contiguous
+            np.testing.assert_array_equal(value, getattr(converted, name))
+        for name in ("background", "noise", "cluttered"):
+            assert type(getattr(blobs, name)) is type(getattr(converted, name))
+            assert getattr(blobs, name) == getattr(converted, name)
 
 
 def test_empty_frame_gives_no_blobs() -> None:
