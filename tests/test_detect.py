@@ -316,6 +316,29 @@ def _template_model(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, sweeps: int) 
     return -r, J
 
 
+def test_one_discs_template_is_the_general_loops_for_one_copy() -> None:
+    """The unswept disc's own loop must give the numbers the general loop gives for one copy, exactly: the fits,
+    and the pipelined mode's bit-for-bit agreement, rest on it."""
+    from mmtrack.blob_kernels import N_PARAMS, _evaluate_copies, _evaluate_disc
+
+    rng = np.random.default_rng(5)
+    grid = np.arange(4.0, 37.0)
+    xs, ys = (a.ravel().copy() for a in np.meshgrid(grid, grid))
+    values = rng.uniform(0.0, 255.0, len(xs))
+    for _ in range(60):
+        p = np.array([20.0 + rng.uniform(-1, 1), 20.0 + rng.uniform(-1, 1), rng.uniform(5, 250), rng.uniform(0, 30),
+                      rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.05, 12.0), rng.uniform(0.25, 4.0),
+                      *rng.uniform(-0.6, 0.6, 2), *rng.uniform(-5, 5, 2)])
+        var_bg, kappa = rng.uniform(0.5, 20.0), rng.uniform(0.0, 2.0)
+        outputs = []
+        for evaluate, copies in ((_evaluate_copies, (1,)), (_evaluate_disc, ())):
+            J, r, w, signal = (rng.uniform(-9, 9, (N_PARAMS, len(xs))), *rng.uniform(-9, 9, (3, len(xs))))
+            evaluate(p, xs, ys, values, 19.5, 20.5, var_bg, kappa, *copies, J, r, w, signal)
+            outputs.append((J, r, w, signal))
+        for general, disc in zip(*outputs, strict=True):  # equal as numbers: -0.0 == 0.0
+            np.testing.assert_array_equal(disc, general)
+
+
 def test_the_blob_template_and_its_derivatives_on_random_discs_and_sweeps() -> None:
     """The compiled template against the disc formula (exact erf) and its Jacobian against central differences,
     on random radii, blurs, ellipses and sweeps over a window that spans inside, rim and outside."""
