@@ -209,36 +209,42 @@ class AssociatedFrame:
     """A body's frame as :func:`associate_and_observe` assembles it.
 
     Attributes:
-        association: which detection each marker is, per camera (:func:`associate`).
+        association: which detection each marker is, per camera (:func:`associate`); None where the caller
+            did not ask for it (``with_association``).
         observation: every marker associated in at least one camera (:func:`associated_observation`),
             its centres already computed; None where none was.
         enough: at least ``min_markers`` markers and four detections were associated (what a track
             needs to be followed); only then, and if asked for, are ``residuals`` and ``jacobian`` computed:
             the observation's sigma-whitened residuals at the pose associated at and their Jacobian
             (:func:`mmtrack.pose.residuals_and_jacobian`), else empty.
+        claimed: the detections associated, both cameras (``Association.count``).
     """
 
-    association: Association
+    association: Association | None
     observation: BodyObservation | None
     enough: bool
     residuals: np.ndarray
     jacobian: np.ndarray
+    claimed: int
 
 
 def associate_and_observe(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
                           blobs_left: Blobs, blobs_right: Blobs, free_left: np.ndarray, free_right: np.ndarray,
                           settings: SmootherConfig, gate: float, row_offset: RowOffsetModel | None, min_markers: int,
-                          source: str, with_residuals: bool = True) -> AssociatedFrame:
+                          source: str, with_residuals: bool = True,
+                          with_association: bool = True) -> AssociatedFrame:
     """:func:`associate` at (R, t), :func:`associated_observation` of what it finds, and the observation's
     residuals there, with the measurement sigmas of ``settings.pixel_sigma``.
 
     One compiled call (:func:`_compiled_frame`) where it applies, the same numbers bit for bit as the calls
     it stands for, whose dozen kernel and numpy steps were most of a followed frame's association (0.20 ms
-    a body against 0.13, per call on the bench's frames); those calls where it does not.
+    a body against 0.13, per call on the bench's frames); those calls where it does not. A caller that only
+    needs the observation (a followed body) leaves out the association (``with_association=False``): its
+    nine per-marker arrays are then not brought back from the compiled call.
     """
     compiled = _compiled_frame(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
                                settings.pixel_sigma_scale, settings.pixel_sigma_floor, gate, row_offset, min_markers,
-                               source, with_residuals)
+                               source, with_residuals, with_association)
     if compiled is not None:
         return compiled
     association = associate(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
@@ -251,16 +257,19 @@ def associate_and_observe(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.
     if enough and with_residuals:
         assert observation is not None
         residuals, jacobian = residuals_and_jacobian(rig, observation.centres(rig), R, t)
-    return AssociatedFrame(association, observation, enough, residuals, np.ascontiguousarray(jacobian))
+    return AssociatedFrame(association if with_association else None, observation, enough, residuals,
+                           np.ascontiguousarray(jacobian), association.count)
 
 
 def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
                     blobs_left: Blobs, blobs_right: Blobs, free_left: np.ndarray, free_right: np.ndarray,
                     sigma_scale: float, sigma_floor: float, gate: float, row_offset: RowOffsetModel | None,
-                    min_markers: int, source: str, with_residuals: bool) -> AssociatedFrame | None:
-    """:func:`associate_and_observe` in one compiled call (:func:`_associate_and_observe`), for measurement
-    sigmas ``hypot(scale sigma, floor)``; None where that call does not apply: a lens or row-offset model the
-    kernels lack, or a gate that leaves some marker a choice of detections (scipy's assignment decides there).
+                    min_markers: int, source: str, with_residuals: bool,
+                    with_association: bool = True) -> AssociatedFrame | None:
+    """:func:`associate_and_observe` in one compiled call (:func:`_associate_and_observe`, or
+    :func:`_observe_associated` without the association), for measurement sigmas ``hypot(scale sigma, floor)``;
+    None where that call does not apply: a lens or row-offset model the kernels lack, or a gate that leaves
+    some marker a choice of detections (scipy's assignment decides there).
     """
     kernel_rig = rig.kernel_stereo
     if kernel_rig is None or not (row_offset is None or isinstance(row_offset, LinearRowOffset)):
@@ -270,32 +279,68 @@ def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarra
     R = np.ascontiguousarray(R, dtype=np.float64)
     t = np.ascontiguousarray(t, dtype=np.float64).reshape(3)
     model_sigma = None if body.marker_sigma is None else model_sigma_px(rig, body, body.markers @ R.T + t)
-    (choice, association_arrays, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right,
-     centre_left, centre_right, residuals, jacobian, enough) = _associate_and_observe(
-        *kernel_rig, body.kernel_markers, body.kernel_normal, R, t, float(body.marker_diameter / 2),
-        body.marker_type == "sphere", body.marker_type == "disc", OUTLINE_POINTS, coefficients, float(width),
-        float(height), np.ascontiguousarray(covariance, dtype=np.float64), blobs_left.uv, blobs_left.sigma, free_left,
-        blobs_right.uv, blobs_right.sigma, free_right, float(sigma_scale), float(sigma_floor), float(gate),
-        _NO_MODEL_SIGMA if model_sigma is None else model_sigma, int(min_markers), bool(with_residuals))
-    if choice:
-        return None
-    (blob_left_all, blob_right_all, distance_left, distance_right, in_view_left, in_view_right, shift_left,
-     shift_right, offsets) = association_arrays
-    corrections = MarkerCorrections(shift_left, shift_right, offsets, model_sigma)
-    association = Association(blob_left_all, blob_right_all, distance_left, distance_right, in_view_left,
-                              in_view_right, corrections)
+    arguments = (*kernel_rig, body.kernel_markers, body.kernel_normal, R, t, float(body.marker_diameter / 2),
+                 body.marker_type == "sphere", body.marker_type == "disc", OUTLINE_POINTS, coefficients, float(width),
+                 float(height), np.ascontiguousarray(covariance, dtype=np.float64), blobs_left.uv, blobs_left.sigma,
+                 free_left, blobs_right.uv, blobs_right.sigma, free_right, float(sigma_scale), float(sigma_floor),
+                 float(gate), _NO_MODEL_SIGMA if model_sigma is None else model_sigma, int(min_markers),
+                 bool(with_residuals))
+    association = None
+    if with_association:
+        (choice, association_arrays, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right,
+         centre_left, centre_right, residuals, jacobian, enough) = _associate_and_observe(*arguments)
+        if choice:
+            return None
+        (blob_left_all, blob_right_all, distance_left, distance_right, in_view_left, in_view_right, shift_left_all,
+         shift_right_all, offsets_all) = association_arrays
+        corrections = MarkerCorrections(shift_left_all, shift_right_all, offsets_all, model_sigma)
+        association = Association(blob_left_all, blob_right_all, distance_left, distance_right, in_view_left,
+                                  in_view_right, corrections)
+        claimed = association.count
+        shift_left, shift_right, offsets = shift_left_all[markers], shift_right_all[markers], offsets_all[markers]
+        model = body.markers[markers]
+    else:
+        (choice, claimed, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, centre_left,
+         centre_right, residuals, jacobian, enough, shift_left, shift_right, offsets,
+         model) = _observe_associated(*arguments)
+        if choice:
+            return None
     if len(markers) == 0:
-        return AssociatedFrame(association, None, enough, residuals, jacobian)
-    model = body.markers[markers]
+        return AssociatedFrame(association, None, enough, residuals, jacobian, claimed)
     observation = BodyObservation(body, markers, StereoObservations(model, uv_left, uv_right, sigma_left, sigma_right),
-                                  blob_left, blob_right, shift_left[markers], shift_right[markers], offsets[markers],
-                                  None, source)
+                                  blob_left, blob_right, shift_left, shift_right, offsets, None, source)
     centres = StereoObservations(model, centre_left, centre_right, sigma_left, sigma_right)
     object.__setattr__(observation, "_cached_centres", (rig, centres))  # as BodyObservation.centres keeps them
-    return AssociatedFrame(association, observation, enough, residuals, jacobian)
+    return AssociatedFrame(association, observation, enough, residuals, jacobian, claimed)
 
 
 _NO_MODEL_SIGMA = np.zeros(0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _observe_associated(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse, model,
+                        normal, R, t, radius, sphere, disc, count, row_coefficients, width, height, covariance,
+                        uv_left_all, sigma_left_all, free_left, uv_right_all, sigma_right_all, free_right,
+                        sigma_scale, sigma_floor, gate, model_sigma, min_markers, with_residuals):
+    """:func:`_associate_and_observe` without its association: (choice, detections claimed, the observation's
+    arrays, residuals, Jacobian, enough, and the seen markers' shifts, row offsets and body-frame positions).
+
+    What a followed body needs: each array brought back from a compiled call to Python costs ~0.5 us, and the
+    association's nine (with the Python-side selection of the seen markers' rows) were a tenth of a follow.
+    """
+    (choice, association, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, centre_left,
+     centre_right, residuals, jacobian, enough) = _associate_and_observe(
+        K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse, model, normal, R, t,
+        radius, sphere, disc, count, row_coefficients, width, height, covariance, uv_left_all, sigma_left_all,
+        free_left, uv_right_all, sigma_right_all, free_right, sigma_scale, sigma_floor, gate, model_sigma,
+        min_markers, with_residuals)
+    blob_left_all, blob_right_all = association[0], association[1]
+    claimed = 0
+    for m in range(blob_left_all.shape[0]):
+        claimed += (blob_left_all[m] >= 0) + (blob_right_all[m] >= 0)
+    return (choice, claimed, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, centre_left,
+            centre_right, residuals, jacobian, enough, association[6][markers], association[7][markers],
+            association[8][markers], model[markers])
 
 
 @numba.njit(cache=True, nogil=True)

@@ -266,6 +266,7 @@ class Identifier:
                                           free_left, free_right, self.config.smoother, self.marker_gate, row_offset,
                                           min_markers, "identified", with_residuals=False)
             found = frame.association
+            assert found is not None  # asked for (with_association)
             if association is not None and np.array_equal(found.blob_left, association.blob_left) and np.array_equal(
                     found.blob_right, association.blob_right):
                 break

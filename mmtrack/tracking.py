@@ -194,11 +194,12 @@ class TrackManager:
         R, position, covariance = window.predict(t)
         frame = associate_and_observe(self.rig, window.body, R, position, covariance, blobs_left, blobs_right,
                                       free_left, free_right, self.config.smoother, self.marker_gate,
-                                      self.pipeline.row_offset, self.config.identification.min_markers, "predicted")
+                                      self.pipeline.row_offset, self.config.identification.min_markers, "predicted",
+                                      with_association=False)
         if not frame.enough:
             return Followed(None, False, np.inf, np.inf)
         innovation = _innovation_chi2(frame.residuals, frame.jacobian, np.ascontiguousarray(covariance))
-        return Followed(frame.observation, innovation <= self._gate_level(2 * frame.association.count), innovation,
+        return Followed(frame.observation, innovation <= self._gate_level(2 * frame.claimed), innovation,
                         float(np.abs(frame.residuals).max()))
 
     def _innovation(self, observation: BodyObservation, R: np.ndarray, position: np.ndarray,

@@ -124,6 +124,22 @@ def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() 
 
         fast = _compiled_frame(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right, scale,
                                floor, GATE, row_offset, 3, "predicted", True)
+        # a followed body's call, without the association: the same observation, residuals and count
+        lean = _compiled_frame(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right, scale,
+                               floor, GATE, row_offset, 3, "predicted", True, with_association=False)
+        assert (lean is None) == (fast is None)
+        if fast is not None and lean is not None:
+            assert lean.association is None and lean.claimed == fast.claimed == fast.association.count
+            assert lean.enough == fast.enough
+            assert np.array_equal(lean.residuals, fast.residuals) and np.array_equal(lean.jacobian, fast.jacobian)
+            assert (lean.observation is None) == (fast.observation is None)
+            if fast.observation is not None and lean.observation is not None:
+                for field in ("marker_index", "blob_left", "blob_right", "shift_left", "shift_right", "row_offset"):
+                    assert np.array_equal(getattr(lean.observation, field), getattr(fast.observation, field)), field
+                for field in ("model", "uv_left", "uv_right", "sigma_left", "sigma_right"):
+                    for ours_o, theirs_o in ((lean.observation.observations, fast.observation.observations),
+                                             (lean.observation.centres(rig), fast.observation.centres(rig))):
+                        assert np.array_equal(getattr(ours_o, field), getattr(theirs_o, field), equal_nan=True)
         association = associate(rig, body, R, t, covariance, blobs_left, blobs_right, free_left, free_right,
                                 lambda s, scale=scale, floor=floor: np.hypot(np.asarray(s) * scale, floor), GATE,
                                 row_offset)
