@@ -488,17 +488,19 @@ def _evaluate_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.nda
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)
-def _gram_block(J: np.ndarray, w: np.ndarray, r: np.ndarray, A: int, B: int, H: np.ndarray, g: np.ndarray) -> None:
-    """The 4x4 block ``H[A:A+4, B:B+4] = sum_n w_n J[A+i, n] J[B+j, n]`` (its upper triangle where A == B, which
-    also gives ``g[A:A+4] = sum_n w_n J[A+i, n] r_n``), mirrored below the diagonal.
+def _gram_rows(J: np.ndarray, w: np.ndarray, r: np.ndarray, A: int, B: int, H: np.ndarray, g: np.ndarray) -> None:
+    """Rows A, A+1 by columns B..B+3 of ``H = sum_n w_n J[:, n] J[:, n]^T`` (those on or above the diagonal, mirrored
+    below it), and where B == A also ``g[A:A+2] = sum_n w_n J[A:A+2, n] r_n``.
 
-    Sixteen sums in registers over one pass of the pixels, eight at a time in vector instructions: each pixel's
-    eight loads feed sixteen multiply-adds, where one dot product per entry loaded two values for each.
+    Eight sums over one pass of the pixels, four pixels at a time in vector instructions: each pixel's seven
+    loads feed eight multiply-adds. A 4x4 block's sixteen sums, with its loads, did not fit the sixteen vector
+    registers, and spilling them made the whole information 1.44x as slow (1.65 us against 1.15 on 171
+    pixels); the sums are the same.
     """
-    s00 = s01 = s02 = s03 = s10 = s11 = s12 = s13 = s20 = s21 = s22 = s23 = s30 = s31 = s32 = s33 = 0.0
-    g0 = g1 = g2 = g3 = 0.0
+    s00 = s01 = s02 = s03 = s10 = s11 = s12 = s13 = 0.0
+    g0 = g1 = 0.0
     for n in range(w.shape[0]):
-        a0, a1, a2, a3 = w[n] * J[A, n], w[n] * J[A + 1, n], w[n] * J[A + 2, n], w[n] * J[A + 3, n]
+        a0, a1 = w[n] * J[A, n], w[n] * J[A + 1, n]
         b0, b1, b2, b3 = J[B, n], J[B + 1, n], J[B + 2, n], J[B + 3, n]
         s00 += a0 * b0
         s01 += a0 * b1
@@ -508,27 +510,48 @@ def _gram_block(J: np.ndarray, w: np.ndarray, r: np.ndarray, A: int, B: int, H: 
         s11 += a1 * b1
         s12 += a1 * b2
         s13 += a1 * b3
-        s20 += a2 * b0
-        s21 += a2 * b1
-        s22 += a2 * b2
-        s23 += a2 * b3
-        s30 += a3 * b0
-        s31 += a3 * b1
-        s32 += a3 * b2
-        s33 += a3 * b3
         if A == B:  # the same for every pixel: the compiler takes it out of the loop
             g0 += a0 * r[n]
             g1 += a1 * r[n]
-            g2 += a2 * r[n]
-            g3 += a3 * r[n]
-    block = ((s00, s01, s02, s03), (s10, s11, s12, s13), (s20, s21, s22, s23), (s30, s31, s32, s33))
-    for i in range(4):
+    block = ((s00, s01, s02, s03), (s10, s11, s12, s13))
+    for i in range(2):
         for j in range(4):
-            if A < B or j >= i:
+            if B + j >= A + i:
                 H[A + i, B + j] = block[i][j]
                 H[B + j, A + i] = block[i][j]
     if A == B:
-        g[A], g[A + 1], g[A + 2], g[A + 3] = g0, g1, g2, g3
+        g[A], g[A + 1] = g0, g1
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True)
+def _gram_diagonal(J: np.ndarray, w: np.ndarray, r: np.ndarray, A: int, H: np.ndarray, g: np.ndarray) -> None:
+    """The 2x2 diagonal block ``H[A:A+2, A:A+2]`` and ``g[A:A+2]`` (:func:`_gram_rows`' sums, three of four)."""
+    s00 = s01 = s11 = 0.0
+    g0 = g1 = 0.0
+    for n in range(w.shape[0]):
+        a0, a1 = w[n] * J[A, n], w[n] * J[A + 1, n]
+        b0, b1 = J[A, n], J[A + 1, n]
+        s00 += a0 * b0
+        s01 += a0 * b1
+        s11 += a1 * b1
+        g0 += a0 * r[n]
+        g1 += a1 * r[n]
+    H[A, A], H[A, A + 1], H[A + 1, A], H[A + 1, A + 1] = s00, s01, s01, s11
+    g[A], g[A + 1] = g0, g1
+
+
+@numba.njit(cache=True, fastmath=True, nogil=True)
+def _gram(J: np.ndarray, w: np.ndarray, r: np.ndarray, H: np.ndarray, g: np.ndarray) -> None:
+    """``H = J W J^T`` and ``g = J W r`` for the (N_PARAMS, pixels) Jacobian and weights w: the upper triangle two
+    rows at a time (:func:`_gram_rows`), from the diagonal on in blocks of four columns, a pair of rows that starts
+    mid-block with its own 2x2 diagonal (:func:`_gram_diagonal`)."""
+    for A in range(0, N_PARAMS, 2):
+        first = A
+        if A % 4 == 2:
+            _gram_diagonal(J, w, r, A, H, g)
+            first = A + 2
+        for B in range(first, N_PARAMS, 4):
+            _gram_rows(J, w, r, A, B, H, g)
 
 
 @numba.njit(cache=True, fastmath=True, nogil=True)
@@ -541,9 +564,8 @@ def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarr
     residuals' cost under the weights ``w_ref`` (another point's; ``w`` itself
     gives the cost twice).
 
-    H is summed in 4x4 blocks (:func:`_gram_block`), the six of its upper
-    triangle; an unswept disc's sweep rows are zero and cost their share of
-    the last blocks, less than splitting them off would.
+    H and g are summed by :func:`_gram`; an unswept disc's sweep rows are zero
+    and cost their share of the last blocks, less than splitting them off would.
     """
     pixels = xs.shape[0]
     _evaluate(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal)
@@ -551,9 +573,7 @@ def _information(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarr
     for n in range(pixels):
         chi2 += w[n] * r[n] * r[n]
         chi2_ref += w_ref[n] * r[n] * r[n]
-    for A in range(0, N_PARAMS, 4):
-        for B in range(A, N_PARAMS, 4):
-            _gram_block(J, w, r, A, B, H, g)
+    _gram(J, w, r, H, g)
     ds = (p[7] - s0) / S_PRIOR_SIGMA
     H[7, 7] += 1.0 / (S_PRIOR_SIGMA * S_PRIOR_SIGMA)
     g[7] -= ds / S_PRIOR_SIGMA

@@ -316,6 +316,24 @@ def _template_model(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, sweeps: int) 
     return -r, J
 
 
+def test_the_fits_information_is_j_w_j_transpose() -> None:
+    """The blocked sums of the fit's information and gradient against numpy's products, on random Jacobians and
+    weights and pixel counts that are not multiples of the vector width: every entry (the blocks must tile
+    the whole matrix), exactly symmetric, within the rounding of a sum of that many terms."""
+    from mmtrack.blob_kernels import N_PARAMS, _gram
+
+    rng = np.random.default_rng(8)
+    for pixels in (13, 64, 171, 402):
+        J, w, r = rng.normal(size=(N_PARAMS, pixels)), rng.uniform(0.01, 3.0, pixels), rng.normal(size=pixels)
+        H, g = np.full((N_PARAMS, N_PARAMS), np.nan), np.full(N_PARAMS, np.nan)
+        _gram(J, w, r, H, g)
+        np.testing.assert_array_equal(H, H.T)
+        bound = 4 * pixels * np.finfo(float).eps
+        scale = (np.abs(J) * w) @ np.abs(J).T
+        assert np.all(np.abs(H - (J * w) @ J.T) <= bound * scale)
+        assert np.all(np.abs(g - (J * w) @ r) <= bound * (np.abs(J) * w) @ np.abs(r))
+
+
 def test_one_discs_template_is_the_general_loops_for_one_copy() -> None:
     """The unswept disc's own loop must give the numbers the general loop gives for one copy, exactly: the fits,
     and the pipelined mode's bit-for-bit agreement, rest on it."""
