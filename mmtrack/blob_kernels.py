@@ -45,7 +45,7 @@ from collections.abc import Callable
 import numba
 import numpy as np
 
-from mmtrack.small_linalg import cholesky, cholesky_inverse_columns, cholesky_solve
+from mmtrack.small_linalg import cholesky, cholesky_into, cholesky_inverse_columns, cholesky_solve_into
 
 SQRT2 = math.sqrt(2.0)
 SQRT2PI = math.sqrt(2.0 * math.pi)
@@ -682,13 +682,13 @@ def _centre_covariance(H: np.ndarray, J: np.ndarray, w: np.ndarray, r: np.ndarra
 
 
 @numba.njit(cache=True, nogil=True)
-def _solve(A: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """A^-1 b for the damped (positive definite) information; through the ridged inverse should rounding say
-    otherwise."""
-    L, positive = cholesky(A)
-    if positive:
-        return cholesky_solve(L, b)
-    return _inverse(A) @ b
+def _solve_into(A: np.ndarray, b: np.ndarray, L: np.ndarray, y: np.ndarray, x: np.ndarray) -> None:
+    """x = A^-1 b for the damped (positive definite) information, with the factor L (upper triangle zero) and y
+    as workspace; through the ridged inverse should rounding say otherwise."""
+    if cholesky_into(A, L):
+        cholesky_solve_into(L, b, y, x)
+    else:
+        x[:] = _inverse(A) @ b
 
 
 @numba.njit(cache=True, nogil=True)
@@ -766,15 +766,19 @@ def _levenberg_marquardt_kernel(adaptive: bool) -> Callable[..., tuple[float, fl
         H_trial = np.empty((N_PARAMS, N_PARAMS))
         g_trial = np.empty(N_PARAMS)
         w_current = np.empty_like(w)
+        # each pass's damped system, its factor and solution, allocated once (three allocations a pass otherwise)
+        damped = np.empty((N_PARAMS, N_PARAMS))
+        factor = np.zeros((N_PARAMS, N_PARAMS))
+        forward, step = np.empty(N_PARAMS), np.empty(N_PARAMS)
         lam = damping
         cost, _ = _information(p, xs, ys, values, xc, yc, var_bg, kappa, s0, sweeps, H, g, J, r, w, signal, w)
         converged = 0.0
         current = True  # r, w, signal were evaluated at p
         for _ in range(MAX_ITERATIONS):
-            damped = H.copy()
+            damped[:, :] = H
             for a in range(N_PARAMS):
                 damped[a, a] += lam * max(H[a, a], 1e-12) + 1e-12
-            step = _solve(damped, g)
+            _solve_into(damped, g, factor, forward, step)
             if lam <= DECREMENT_DAMPING and np.dot(g, step) < CONVERGED_DECREMENT:
                 converged = 1.0
                 break

@@ -19,40 +19,52 @@ import numpy as np
 @numba.njit(cache=True, nogil=True)
 def cholesky(A: np.ndarray) -> tuple[np.ndarray, bool]:
     """Lower-triangular L with L L^T = A, and whether A was positive definite."""
+    L = np.zeros(A.shape)
+    return L, cholesky_into(A, L)
+
+
+@numba.njit(cache=True, nogil=True)
+def cholesky_into(A: np.ndarray, L: np.ndarray) -> bool:
+    """:func:`cholesky` into L's lower triangle (its upper one is not touched: zero it once); whether A was positive
+    definite. For a loop that factors a system of one size again and again without allocating."""
     n = A.shape[0]
-    L = np.zeros((n, n))
     for j in range(n):
         d = A[j, j]
         for k in range(j):
             d -= L[j, k] * L[j, k]
         if not d > 0.0:
-            return L, False
+            return False
         L[j, j] = math.sqrt(d)
         for i in range(j + 1, n):
             v = A[i, j]
             for k in range(j):
                 v -= L[i, k] * L[j, k]
             L[i, j] = v / L[j, j]
-    return L, True
+    return True
 
 
 @numba.njit(cache=True, nogil=True)
 def cholesky_solve(L: np.ndarray, b: np.ndarray) -> np.ndarray:
     """x with L L^T x = b (forward, then back substitution)."""
+    x = np.empty(L.shape[0])
+    cholesky_solve_into(L, b, np.empty(L.shape[0]), x)
+    return x
+
+
+@numba.njit(cache=True, nogil=True)
+def cholesky_solve_into(L: np.ndarray, b: np.ndarray, y: np.ndarray, x: np.ndarray) -> None:
+    """:func:`cholesky_solve` into x, with y the forward substitution's workspace."""
     n = L.shape[0]
-    y = np.empty(n)
     for i in range(n):
         v = b[i]
         for k in range(i):
             v -= L[i, k] * y[k]
         y[i] = v / L[i, i]
-    x = np.empty(n)
     for i in range(n - 1, -1, -1):
         v = y[i]
         for k in range(i + 1, n):
             v -= L[k, i] * x[k]
         x[i] = v / L[i, i]
-    return x
 
 
 @numba.njit(cache=True, nogil=True)
