@@ -604,9 +604,15 @@ def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int
     # the window's corners are background far from a round blob: keep the inscribed ellipse (plus a pixel)
     cy, cx = 0.5 * (h - 1), 0.5 * (w - 1)
     ry, rx = 0.5 * h + 0.5, 0.5 * w + 0.5
+    # ((j - cy) / ry) ** 2 + ((i - cx) / rx) ** 2, its quotients once per row and column (an exact integer test
+    # would differ from it on the rim, where the rounding decides)
+    across = np.empty(w)
+    for i in range(w):
+        across[i] = ((i - cx) / rx) ** 2
     for j in range(h):
+        down = ((j - cy) / ry) ** 2
         for i in range(w):
-            if ((j - cy) / ry) ** 2 + ((i - cx) / rx) ** 2 > 1.0:
+            if down + across[i] > 1.0:
                 use[j, i] = False
                 continue
             o = owner[y0 + j, x0 + i]
@@ -664,18 +670,22 @@ def _centre_covariance(H: np.ndarray, J: np.ndarray, w: np.ndarray, r: np.ndarra
     """
     columns = _ridged_inverse_columns(H, 2)
     var_u, var_v, cov_uv = columns[0, 0], columns[1, 1], columns[0, 1]
+    pixels = w.shape[0]
+    # a's two rows parameter by parameter, pixels innermost (J's rows are contiguous): each pixel's sums run in the
+    # parameters' order as in a loop over pixels outermost, the same numbers, four pixels at a time
+    a_u, a_v = np.zeros(pixels), np.zeros(pixels)
+    for j in range(N_PARAMS):
+        c_u, c_v = columns[j, 0], columns[j, 1]
+        for n in range(pixels):
+            a_u[n] += c_u * J[j, n]
+            a_v[n] += c_v * J[j, n]
     s_uu = s_vv = s_uv = 0.0
-    for n in range(w.shape[0]):
-        a_u = a_v = 0.0
-        for j in range(N_PARAMS):
-            a_u += columns[j, 0] * J[j, n]
-            a_v += columns[j, 1] * J[j, n]
+    for n in range(pixels):
         weight = w[n] * r[n]
-        a_u *= weight
-        a_v *= weight
-        s_uu += a_u * a_u
-        s_vv += a_v * a_v
-        s_uv += a_u * a_v
+        u_n, v_n = a_u[n] * weight, a_v[n] * weight
+        s_uu += u_n * u_n
+        s_vv += v_n * v_n
+        s_uv += u_n * v_n
     if s_uu + s_vv > var_u + var_v:
         return s_uu, s_vv, s_uv
     return var_u, var_v, cov_uv
