@@ -426,6 +426,46 @@ def _evaluate(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray,
         _evaluate_copies(p, xs, ys, values, xc, yc, var_bg, kappa, sweeps, J, r, w, signal)
 
 
+@numba.njit(cache=True, fastmath={"nnan", "ninf", "nsz"}, nogil=True, error_model="numpy", inline="always")
+def _rim_near_side(x: float, y: float, u: float, v: float, R: float, e1: float, e2: float, inv: float,
+                   inside2: float, outside2: float) -> tuple[float, float, float, float, float, bool, float, float,
+                                                             float]:
+    """A pixel's offset from the disc (dx, dy), its metric image (Mx, My), the elliptical radius rho, whether it is
+    inside the flat top, on the rim, and exp(-a^2), erf(a) of the rim's near side a = (R - rho) / (sqrt2 s)."""
+    dx, dy = x - u, y - v
+    Mx = (1.0 + e1) * dx + e2 * dy
+    My = e2 * dx + (1.0 - e1) * dy
+    rho2 = dx * Mx + dy * My
+    inside = rho2 <= inside2
+    rim = 1.0 if rho2 < outside2 and not inside else 0.0
+    rho = math.sqrt(max(rho2, 1e-18))
+    near = min(max((R - rho) * inv, -FLAT_ERF), FLAT_ERF)
+    ea = _exp_of_negative(-near * near)
+    erf_a = _erf_of_positive(abs(near), ea)
+    return dx, dy, Mx, My, rho, inside, rim, ea, (erf_a if near >= 0 else -erf_a)
+
+
+@numba.njit(cache=True, fastmath={"nnan", "ninf", "nsz"}, nogil=True, error_model="numpy", inline="always")
+def _rim_far_side(rho: float, R: float, inv: float) -> tuple[float, float]:
+    """exp(-b^2) and erf(b) of the rim's far side b = (R + rho) / (sqrt2 s): flat, 0 and 1, beyond FLAT_ERF."""
+    b = min((R + rho) * inv, FLAT_ERF + 0.5)
+    far = b > FLAT_ERF
+    eb = 0.0 if far else _exp_of_negative(-b * b)
+    return eb, (1.0 if far else _erf_of_positive(b, eb))
+
+
+@numba.njit(cache=True, fastmath={"nnan", "ninf", "nsz"}, nogil=True, error_model="numpy", inline="always")
+def _disc_terms(dx: float, dy: float, Mx: float, My: float, rho: float, inside: bool, rim: float, ea: float,
+                erf_a: float, eb: float, erf_b: float, R: float, norm: float, inv_s: float,
+                A: float) -> tuple[float, float, float, float, float, float, float]:
+    """One pixel's template T and the amplitude-scaled derivatives of the model in R, s, u, v, e1, e2 (J's rows
+    2, 6, 7, 0, 1, 8, 9), from both sides of the rim."""
+    k = (eb - ea) * norm / rho * rim
+    return (0.5 * (erf_a + erf_b) * rim + (1.0 if inside else 0.0), ((ea + eb) * norm * rim) * A,
+            -(((R - rho) * ea + (R + rho) * eb) * norm * inv_s * rim) * A, (-k * Mx) * A, (-k * My) * A,
+            (0.5 * k * (dx * dx - dy * dy)) * A, (k * dx * dy) * A)
+
+
 @numba.njit(cache=True, fastmath={"nnan", "ninf", "nsz"}, nogil=True, error_model="numpy")
 def _evaluate_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                    var_bg: float, kappa: float, J: np.ndarray, r: np.ndarray, w: np.ndarray,
@@ -447,31 +487,35 @@ def _evaluate_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.nda
     inside2 = (R - flat) ** 2 if R > flat else -1.0
     outside2 = (R + flat) ** 2
     pixels = xs.shape[0]
-    # the template, then the plane and the weights: one loop that also wrote r, w and signal did not vectorise
+    # The template, then the plane and the weights: one loop that also wrote r, w and signal did not vectorise.
+    # The rim's far side, b = (R + rho) / (sqrt2 s), is flat (0 and 1) beyond FLAT_ERF for all but the pixels
+    # within ~FLAT_ERF sqrt2 s - R of a small disc's centre: every pixel is computed without it, then those few
+    # again with it (listed first: a conditional loop body was vectorised, every pixel paying for it), the same
+    # arithmetic. Its exp and erf were a third of the loop's work.
+    for n in range(pixels):
+        dx, dy, Mx, My, rho, inside, rim, ea, erf_a = _rim_near_side(xs[n], ys[n], u, v, R, e1, e2, inv, inside2,
+                                                                       outside2)
+        (J[2, n], J[6, n], J[7, n], J[0, n], J[1, n], J[8, n],
+         J[9, n]) = _disc_terms(dx, dy, Mx, My, rho, inside, rim, ea, erf_a, 0.0, 1.0, R, norm, inv_s, A)
+    # The far side may not be flat where rho <= reach; rho^2 >= (1 - |e|)(dx^2 + dy^2) (the metric's smaller
+    # eigenvalue), so no pixel farther than within2 from the centre needs it: a margin of 1 % and 1e-9 px^2
+    # covers the rounding of rho and of the test itself, and a metric not positive definite lists every pixel.
+    reach = max(FLAT_ERF / inv - R, 0.0)
+    shrink = 1.0 - math.sqrt(e1 * e1 + e2 * e2)
+    within2 = (1.01 * reach * reach + 1e-9) / shrink if shrink > 1e-3 else np.inf
+    central = np.empty(pixels, np.int64)
+    count = 0
     for n in range(pixels):
         dx, dy = xs[n] - u, ys[n] - v
-        Mx = (1.0 + e1) * dx + e2 * dy
-        My = e2 * dx + (1.0 - e1) * dy
-        rho2 = dx * Mx + dy * My
-        inside = rho2 <= inside2
-        rim = 1.0 if rho2 < outside2 and not inside else 0.0
-        rho = math.sqrt(max(rho2, 1e-18))
-        near = min(max((R - rho) * inv, -FLAT_ERF), FLAT_ERF)
-        ea = _exp_of_negative(-near * near)
-        erf_a = _erf_of_positive(abs(near), ea)
-        erf_a = erf_a if near >= 0 else -erf_a
-        b = min((R + rho) * inv, FLAT_ERF + 0.5)
-        far = b > FLAT_ERF
-        eb = 0.0 if far else _exp_of_negative(-b * b)
-        erf_b = 1.0 if far else _erf_of_positive(b, eb)
-        J[2, n] = 0.5 * (erf_a + erf_b) * rim + (1.0 if inside else 0.0)
-        k = (eb - ea) * norm / rho * rim
-        J[6, n] = ((ea + eb) * norm * rim) * A
-        J[7, n] = -(((R - rho) * ea + (R + rho) * eb) * norm * inv_s * rim) * A
-        J[0, n] = (-k * Mx) * A
-        J[1, n] = (-k * My) * A
-        J[8, n] = (0.5 * k * (dx * dx - dy * dy)) * A
-        J[9, n] = (k * dx * dy) * A
+        central[count] = n
+        count += dx * dx + dy * dy <= within2
+    for m in range(count):
+        n = central[m]
+        dx, dy, Mx, My, rho, inside, rim, ea, erf_a = _rim_near_side(xs[n], ys[n], u, v, R, e1, e2, inv, inside2,
+                                                                       outside2)
+        eb, erf_b = _rim_far_side(rho, R, inv)
+        (J[2, n], J[6, n], J[7, n], J[0, n], J[1, n], J[8, n],
+         J[9, n]) = _disc_terms(dx, dy, Mx, My, rho, inside, rim, ea, erf_a, eb, erf_b, R, norm, inv_s, A)
     for n in range(pixels):
         x, y = xs[n], ys[n]
         T = J[2, n]

@@ -343,10 +343,16 @@ def test_one_discs_template_is_the_general_loops_for_one_copy() -> None:
     grid = np.arange(4.0, 37.0)
     xs, ys = (a.ravel().copy() for a in np.meshgrid(grid, grid))
     values = rng.uniform(0.0, 255.0, len(xs))
-    for _ in range(60):
+    for case in range(90):
         p = np.array([20.0 + rng.uniform(-1, 1), 20.0 + rng.uniform(-1, 1), rng.uniform(5, 250), rng.uniform(0, 30),
                       rng.uniform(-1, 1), rng.uniform(-1, 1), rng.uniform(0.05, 12.0), rng.uniform(0.25, 4.0),
                       *rng.uniform(-0.6, 0.6, 2), *rng.uniform(-5, 5, 2)])
+        if case >= 60:  # the disc loop takes the rim's far side flat away from the centre: its edge cases
+            p[:2] = np.round(p[:2]) + rng.choice([0.0, 1e-7, 0.5])  # the centre on a pixel, or beside one
+            p[7] = 0.7
+            p[6] = 4.0 * np.sqrt(2.0) * 0.7 * (1.0 + rng.choice([-1e-3, -1e-12, 0.0, 1e-12, 1e-3]))
+            angle, size = rng.uniform(0, np.pi), rng.choice([0.0, 0.5, 0.95, 0.9995, 1.2])
+            p[8], p[9] = size * np.cos(angle), size * np.sin(angle)
         var_bg, kappa = rng.uniform(0.5, 20.0), rng.uniform(0.0, 2.0)
         outputs = []
         for evaluate, copies in ((_evaluate_copies, (1,)), (_evaluate_disc, ())):
