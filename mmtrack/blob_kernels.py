@@ -1086,11 +1086,9 @@ def detect_blobs(grey: np.ndarray, stride: int, fixed_threshold: float, threshol
 
 
 @numba.njit(cache=True, nogil=True)
-def _histogram_quantile(counts: np.ndarray, first_edge: float, level: float) -> float:
-    """Quantile of integer data from its histogram, each value spread evenly over its unit bin."""
-    total = 0.0
-    for c in counts:
-        total += c
+def _histogram_quantile(counts: np.ndarray, first_edge: float, level: float, total: float) -> float:
+    """Quantile of integer data from its histogram (whose counts sum to ``total``), each value spread evenly over
+    its unit bin."""
     target = level * total
     cumulative = 0.0
     for i in range(len(counts)):
@@ -1100,23 +1098,43 @@ def _histogram_quantile(counts: np.ndarray, first_edge: float, level: float) -> 
     return first_edge + len(counts)
 
 
+#: sub-histograms a row's samples are counted into in turn: consecutive samples of a flat background hit the same
+#: bin, and each increment waits for the one before it (store to load); a 640x480 frame's statistics took 9.3 us
+#: in cache with one histogram, 8.0 with four
+_HISTOGRAM_LANES = 4
+
+
 @numba.njit(cache=True, nogil=True, inline="always")
 def _sample_row(grey: np.ndarray, v: int, stride: int, levels: np.ndarray, differences: np.ndarray) -> int:
-    """Row v's grid pixels into the histograms of levels and of differences to their right neighbours."""
+    """Row v's grid pixels into the (lanes, bins) integer histograms of levels and of differences to their right
+    neighbours, sample k into lane k mod lanes."""
     n = 0
     for u in range(0, grey.shape[1] - 1, stride):
         value = grey[v, u]
-        levels[value] += 1.0
-        differences[int(value) - int(grey[v, u + 1]) + 255] += 1.0
+        lane = n % _HISTOGRAM_LANES
+        levels[lane, value] += 1
+        differences[lane, int(value) - int(grey[v, u + 1]) + 255] += 1
         n += 1
     return n
 
 
 @numba.njit(cache=True, nogil=True)
 def _statistics(levels: np.ndarray, differences: np.ndarray, n: int) -> tuple[float, float, float, float, float]:
-    return (_histogram_quantile(levels, -0.5, 0.75), _histogram_quantile(levels, -0.5, 0.90),
-            _histogram_quantile(differences, -255.5, 0.25), _histogram_quantile(differences, -255.5, 0.75),
-            levels[0] / max(n, 1))
+    """The quantiles of :func:`sample_statistics` from its lanes' counts (summed: exact, as the float counts of
+    one histogram were)."""
+    level_counts = np.zeros(levels.shape[1])
+    difference_counts = np.zeros(differences.shape[1])
+    for lane in range(levels.shape[0]):
+        for i in range(levels.shape[1]):
+            level_counts[i] += levels[lane, i]
+        for i in range(differences.shape[1]):
+            difference_counts[i] += differences[lane, i]
+    # both histograms count the n samples: their sums are n exactly (integers, well below 2^53), which the quantiles
+    # summed again before, serially, a third of this function's time
+    total = float(n)
+    return (_histogram_quantile(level_counts, -0.5, 0.75, total), _histogram_quantile(level_counts, -0.5, 0.90, total),
+            _histogram_quantile(difference_counts, -255.5, 0.25, total),
+            _histogram_quantile(difference_counts, -255.5, 0.75, total), level_counts[0] / max(n, 1))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1124,8 +1142,8 @@ def sample_statistics(grey: np.ndarray, stride: int) -> tuple[float, float, floa
     """On a sparse grid of pixels and their right neighbours: (q75, q90 of the levels, q25, q75 of the
     neighbour differences, fraction of black pixels) — what :func:`background_and_noise` reads the
     background and the noise from, in one pass instead of a dozen array calls."""
-    levels = np.zeros(256)
-    differences = np.zeros(511)
+    levels = np.zeros((_HISTOGRAM_LANES, 256), np.int64)
+    differences = np.zeros((_HISTOGRAM_LANES, 511), np.int64)
     n = 0
     for v in range(0, grey.shape[0], stride):
         n += _sample_row(grey, v, stride, levels, differences)
@@ -1169,8 +1187,8 @@ def frame_level(grey: np.ndarray, stride: int, fixed: float, sigmas: float,
     """
     height = grey.shape[0]
     brightest = np.empty(height, np.uint8)
-    levels = np.zeros(256)
-    differences = np.zeros(511)
+    levels = np.zeros((_HISTOGRAM_LANES, 256), np.int64)
+    differences = np.zeros((_HISTOGRAM_LANES, 511), np.int64)
     n = 0
     for y in range(height):
         brightest[y] = _row_maximum(grey, y)
