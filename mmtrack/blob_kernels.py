@@ -171,38 +171,52 @@ def _lit_points(grey: np.ndarray, level: int, brightest: np.ndarray) -> np.ndarr
 
 @numba.njit(cache=True, nogil=True)
 def label_foreground(points: np.ndarray) -> tuple[np.ndarray, int]:
-    """Component label (0..n_components-1) of each of (n, 2) int (x, y) foreground pixels in raster order."""
+    """Component label (0..n_components-1) of each of (n, 2) int (x, y) foreground pixels in raster order, numbered
+    in the order of the components' first pixels.
+
+    Union-find over the rows' runs of consecutive pixels, each run joined to the runs of the row above that touch
+    it (8-connected: overlapping or diagonal): a blob's dozen runs instead of its hundred pixels, each of which
+    was joined to its left and upper neighbours (18 ns a pixel, against 4 for the runs).
+    """
     n = points.shape[0]
-    parent = np.arange(n)
-    above = 0  # first candidate index in the previous row
-    row_start = 0
+    run_of = np.empty(n, np.int64)
+    run_y, run_first, run_last = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    runs = 0
     for i in range(n):
         x, y = points[i, 0], points[i, 1]
-        if i > 0 and points[i - 1, 1] != y:
-            row_start = i
-        if i > row_start and points[i - 1, 0] == x - 1:
-            a, b = _find(parent, i), _find(parent, i - 1)
-            if a != b:
-                parent[max(a, b)] = min(a, b)
-        # the row above: pixels with y - 1 and x - 1 <= x' <= x + 1
-        while above < row_start and (points[above, 1] < y - 1 or (points[above, 1] == y - 1
-                                                                    and points[above, 0] < x - 1)):
+        if runs == 0 or y != run_y[runs - 1] or x != run_last[runs - 1] + 1:
+            run_y[runs], run_first[runs] = y, x
+            runs += 1
+        run_last[runs - 1] = x
+        run_of[i] = runs - 1
+    parent = np.arange(runs)
+    above = 0  # the first run of the row above that may still touch a run of this row
+    row_start = 0
+    for r in range(runs):
+        y = run_y[r]
+        if r > 0 and run_y[r - 1] != y:
+            row_start = r
+        while above < row_start and (run_y[above] < y - 1 or (run_y[above] == y - 1
+                                                              and run_last[above] < run_first[r] - 1)):
             above += 1
         j = above
-        while j < row_start and points[j, 1] == y - 1 and points[j, 0] <= x + 1:
-            a, b = _find(parent, i), _find(parent, j)
+        while j < row_start and run_y[j] == y - 1 and run_first[j] <= run_last[r] + 1:
+            a, b = _find(parent, r), _find(parent, j)
             if a != b:
                 parent[max(a, b)] = min(a, b)
             j += 1
-    labels = np.empty(n, np.int64)
+    run_label = np.empty(runs, np.int64)
+    remap = np.full(runs, -1, np.int64)
     count = 0
-    remap = np.full(n, -1, np.int64)
-    for i in range(n):
-        root = _find(parent, i)
+    for r in range(runs):  # runs are in raster order, as their pixels are
+        root = _find(parent, r)
         if remap[root] < 0:
             remap[root] = count
             count += 1
-        labels[i] = remap[root]
+        run_label[r] = remap[root]
+    labels = np.empty(n, np.int64)
+    for i in range(n):
+        labels[i] = run_label[run_of[i]]
     return labels, count
 
 

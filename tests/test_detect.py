@@ -220,8 +220,10 @@ def test_connected_components_match_opencv() -> None:
     from mmtrack import blob_kernels
 
     rng = np.random.default_rng(4)
-    for _ in range(5):
-        binary = ((rng.random((60, 80)) < 0.3) * 255).astype(np.uint8)
+    for case in range(15):
+        binary = ((rng.random((60, 80)) < (0.1, 0.3, 0.6)[case % 3]) * 255).astype(np.uint8)
+        if case % 5 == 4:  # wide runs: a blob's rows, bridged diagonally, and a run touching two below it
+            binary = cv2.dilate(binary, np.ones((1, 5), np.uint8))
         points = cv2.findNonZero(binary).reshape(-1, 2).astype(np.int64)
         labels, count = blob_kernels.label_foreground(points)
         reference_count, reference = cv2.connectedComponents(binary, connectivity=8)
@@ -230,6 +232,9 @@ def test_connected_components_match_opencv() -> None:
         for (x, y), label in zip(points, labels, strict=True):
             ours.setdefault(label, set()).add(int(reference[y, x]))
         assert all(len(v) == 1 for v in ours.values())  # each of our components is one of OpenCV's
+        # numbered by their first pixels in raster order (what the components' order downstream rests on)
+        first = [int(np.argmax(labels == label)) for label in range(count)]
+        assert first == sorted(first)
 
 
 def test_foreground_points_are_opencvs_threshold_then_find_non_zero() -> None:
