@@ -47,7 +47,7 @@ from mmtrack.observation import (
 )
 from mmtrack.pose import StereoObservations, project_body, residuals_and_jacobian
 from mmtrack.rig import StereoRig
-from mmtrack.small_linalg import sandwich
+from mmtrack.small_linalg import sandwich, spd_solve
 
 #: cost given to a marker-detection pair outside the gate
 _OUTSIDE = 1e9
@@ -218,6 +218,8 @@ class AssociatedFrame:
             the observation's sigma-whitened residuals at the pose associated at and their Jacobian
             (:func:`mmtrack.pose.residuals_and_jacobian`), else empty.
         claimed: the detections associated, both cameras (``Association.count``).
+        innovation: with the residuals, their :func:`innovation_chi2` under the covariance associated with,
+            and largest_residual their largest magnitude; inf without them.
     """
 
     association: Association | None
@@ -226,6 +228,8 @@ class AssociatedFrame:
     residuals: np.ndarray
     jacobian: np.ndarray
     claimed: int
+    innovation: float = np.inf
+    largest_residual: float = np.inf
 
 
 def associate_and_observe(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
@@ -257,8 +261,13 @@ def associate_and_observe(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.
     if enough and with_residuals:
         assert observation is not None
         residuals, jacobian = residuals_and_jacobian(rig, observation.centres(rig), R, t)
-    return AssociatedFrame(association if with_association else None, observation, enough, residuals,
-                           np.ascontiguousarray(jacobian), association.count)
+    jacobian = np.ascontiguousarray(jacobian)
+    innovation = largest = np.inf
+    if len(residuals):
+        innovation = innovation_chi2(residuals, jacobian, np.ascontiguousarray(covariance, dtype=np.float64))
+        largest = float(np.abs(residuals).max())
+    return AssociatedFrame(association if with_association else None, observation, enough, residuals, jacobian,
+                           association.count, innovation, largest)
 
 
 def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarray, covariance: np.ndarray,
@@ -279,9 +288,10 @@ def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarra
     R = np.ascontiguousarray(R, dtype=np.float64)
     t = np.ascontiguousarray(t, dtype=np.float64).reshape(3)
     model_sigma = None if body.marker_sigma is None else model_sigma_px(rig, body, body.markers @ R.T + t)
+    covariance = np.ascontiguousarray(covariance, dtype=np.float64)
     arguments = (*kernel_rig, body.kernel_markers, body.kernel_normal, R, t, float(body.marker_diameter / 2),
                  body.marker_type == "sphere", body.marker_type == "disc", OUTLINE_POINTS, coefficients, float(width),
-                 float(height), np.ascontiguousarray(covariance, dtype=np.float64), blobs_left.uv, blobs_left.sigma,
+                 float(height), covariance, blobs_left.uv, blobs_left.sigma,
                  free_left, blobs_right.uv, blobs_right.sigma, free_right, float(sigma_scale), float(sigma_floor),
                  float(gate), _NO_MODEL_SIGMA if model_sigma is None else model_sigma, int(min_markers),
                  bool(with_residuals))
@@ -299,22 +309,37 @@ def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarra
         claimed = association.count
         shift_left, shift_right, offsets = shift_left_all[markers], shift_right_all[markers], offsets_all[markers]
         model = body.markers[markers]
+        innovation = largest = np.inf
+        if len(residuals):
+            innovation = innovation_chi2(residuals, jacobian, covariance)
+            largest = float(np.abs(residuals).max())
     else:
         (choice, claimed, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, centre_left,
-         centre_right, residuals, jacobian, enough, shift_left, shift_right, offsets,
-         model) = _observe_associated(*arguments)
+         centre_right, residuals, jacobian, enough, shift_left, shift_right, offsets, model, innovation,
+         largest) = _observe_associated(*arguments)
         if choice:
             return None
     if len(markers) == 0:
-        return AssociatedFrame(association, None, enough, residuals, jacobian, claimed)
+        return AssociatedFrame(association, None, enough, residuals, jacobian, claimed, innovation, largest)
     observation = BodyObservation(body, markers, StereoObservations(model, uv_left, uv_right, sigma_left, sigma_right),
                                   blob_left, blob_right, shift_left, shift_right, offsets, None, source)
     centres = StereoObservations(model, centre_left, centre_right, sigma_left, sigma_right)
     object.__setattr__(observation, "_cached_centres", (rig, centres))  # as BodyObservation.centres keeps them
-    return AssociatedFrame(association, observation, enough, residuals, jacobian, claimed)
+    return AssociatedFrame(association, observation, enough, residuals, jacobian, claimed, innovation, largest)
 
 
 _NO_MODEL_SIGMA = np.zeros(0)
+
+
+@numba.njit(cache=True, nogil=True)
+def innovation_chi2(r: np.ndarray, J: np.ndarray, covariance: np.ndarray) -> float:
+    """``r^T (J C J^T + I)^-1 r`` for whitened residuals r with Jacobian J at a pose of covariance C: the
+    innovation's chi-square. Compiled: numpy's overhead on a 16x16 system was most of a gate's cost. S is at
+    least the identity: positive definite and well conditioned."""
+    S = sandwich(J, covariance)
+    for i in range(len(r)):
+        S[i, i] += 1.0
+    return float(r @ spd_solve(S, r))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -323,7 +348,8 @@ def _observe_associated(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, 
                         uv_left_all, sigma_left_all, free_left, uv_right_all, sigma_right_all, free_right,
                         sigma_scale, sigma_floor, gate, model_sigma, min_markers, with_residuals):
     """:func:`_associate_and_observe` without its association: (choice, detections claimed, the observation's
-    arrays, residuals, Jacobian, enough, and the seen markers' shifts, row offsets and body-frame positions).
+    arrays, residuals, Jacobian, enough, the seen markers' shifts, row offsets and body-frame positions, and the
+    residuals' :func:`innovation_chi2` under the covariance and largest magnitude, inf without residuals).
 
     What a followed body needs: each array brought back from a compiled call to Python costs ~0.5 us, and the
     association's nine (with the Python-side selection of the seen markers' rows) were a tenth of a follow.
@@ -338,9 +364,13 @@ def _observe_associated(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, 
     claimed = 0
     for m in range(blob_left_all.shape[0]):
         claimed += (blob_left_all[m] >= 0) + (blob_right_all[m] >= 0)
+    innovation = largest = np.inf
+    if residuals.shape[0]:
+        innovation = innovation_chi2(residuals, jacobian, covariance)
+        largest = np.abs(residuals).max()
     return (choice, claimed, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, centre_left,
             centre_right, residuals, jacobian, enough, association[6][markers], association[7][markers],
-            association[8][markers], model[markers])
+            association[8][markers], model[markers], innovation, largest)
 
 
 @numba.njit(cache=True, nogil=True)

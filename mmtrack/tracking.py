@@ -27,11 +27,10 @@ import logging
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
-import numba
 import numpy as np
 from scipy.stats import chi2
 
-from mmtrack.associate import associate_and_observe
+from mmtrack.associate import associate_and_observe, innovation_chi2
 from mmtrack.bodies import BodyModel
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
@@ -43,7 +42,6 @@ from mmtrack.observation import BodyObservation
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
 from mmtrack.pose import residuals_and_jacobian
 from mmtrack.rig import StereoRig
-from mmtrack.small_linalg import sandwich, spd_solve
 from mmtrack.smoother import BodyWindow
 
 #: the decisions that change a track (acquire, restart, drop, a rebuilt window) at INFO; gate rejections at DEBUG
@@ -198,9 +196,8 @@ class TrackManager:
                                       with_association=False)
         if not frame.enough:
             return Followed(None, False, np.inf, np.inf)
-        innovation = _innovation_chi2(frame.residuals, frame.jacobian, np.ascontiguousarray(covariance))
-        return Followed(frame.observation, innovation <= self._gate_level(2 * frame.claimed), innovation,
-                        float(np.abs(frame.residuals).max()))
+        return Followed(frame.observation, frame.innovation <= self._gate_level(2 * frame.claimed), frame.innovation,
+                        frame.largest_residual)
 
     def _innovation(self, observation: BodyObservation, R: np.ndarray, position: np.ndarray,
                     covariance: np.ndarray) -> tuple[float, float]:
@@ -211,7 +208,7 @@ class TrackManager:
         ``J`` the whitened Jacobian): one linearisation, no fitting.
         """
         r, J = residuals_and_jacobian(self.rig, observation.centres(self.rig), R, position)
-        return _innovation_chi2(r, np.ascontiguousarray(J), np.ascontiguousarray(covariance)), float(np.abs(r).max())
+        return innovation_chi2(r, np.ascontiguousarray(J), np.ascontiguousarray(covariance)), float(np.abs(r).max())
 
     def _agrees(self, found: BodyObservation, R: np.ndarray, position: np.ndarray, covariance: np.ndarray) -> bool:
         """Whether an identified pose lies where the prediction says, within both uncertainties (not a jump)."""
@@ -270,16 +267,6 @@ def _all_free(count: int) -> np.ndarray:
     free = np.empty(count, np.bool_)
     free.fill(True)
     return free
-
-
-@numba.njit(cache=True, nogil=True)
-def _innovation_chi2(r: np.ndarray, J: np.ndarray, covariance: np.ndarray) -> float:
-    """``r^T (J C J^T + I)^-1 r``, compiled: numpy's overhead on a 16x16 system was most of a gate's cost.
-    S is at least the identity: positive definite and well conditioned."""
-    S = sandwich(J, covariance)
-    for i in range(len(r)):
-        S[i, i] += 1.0
-    return float(r @ spd_solve(S, r))
 
 
 def _disagree(found: BodyObservation, followed: BodyObservation, followed_R: np.ndarray) -> bool:

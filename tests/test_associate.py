@@ -131,6 +131,14 @@ def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() 
         if fast is not None and lean is not None:
             assert lean.association is None and lean.claimed == fast.claimed == fast.association.count
             assert lean.enough == fast.enough
+            assert lean.innovation == fast.innovation and lean.largest_residual == fast.largest_residual
+            if len(fast.residuals):
+                from mmtrack.associate import innovation_chi2
+
+                assert fast.innovation == innovation_chi2(fast.residuals, fast.jacobian, covariance)
+                assert fast.largest_residual == np.abs(fast.residuals).max()
+            else:
+                assert fast.innovation == fast.largest_residual == np.inf
             assert np.array_equal(lean.residuals, fast.residuals) and np.array_equal(lean.jacobian, fast.jacobian)
             assert (lean.observation is None) == (fast.observation is None)
             if fast.observation is not None and lean.observation is not None:
