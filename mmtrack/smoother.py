@@ -169,6 +169,14 @@ def _predicted_covariance(C: np.ndarray, C_velocity: np.ndarray, Q: np.ndarray, 
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _predicted_covariances(C: np.ndarray, C_velocity: np.ndarray, Q: np.ndarray, dt2: float, dt3: float,
+                           t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_predicted_covariance` and its :func:`_contract_covariance` at T_left_body's translation t."""
+    predicted = _predicted_covariance(C, C_velocity, Q, dt2, dt3)
+    return predicted, _contract_covariance(t, predicted)
+
+
 def gtsam_to_contract(T_body_left: gtsam.Pose3, covariance: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """X = T_body_left with its GTSAM marginal → (R, t, covariance) of T_left_body in the contract's convention."""
     T = T_body_left.inverse()
@@ -233,8 +241,9 @@ class BodyWindow:
         params.findUnusedFactorSlots = True
         self.smoother = gtsam.IncrementalFixedLagSmoother(settings.lag, params)
         self.k, self.t, self.t_seen = 0, t, t
-        #: the prediction kept for (newest frame, t): its GTSAM form, and its contract form once asked for
-        self._prediction: tuple[tuple[int, float], list] | None = None
+        #: the prediction kept for (newest frame, t): its GTSAM form and its contract form
+        self._prediction: tuple[tuple[int, float], tuple[tuple[gtsam.Pose3, np.ndarray],
+                                                          tuple[np.ndarray, np.ndarray, np.ndarray]]] | None = None
         self._process_noise = np.diag(self.q)
         self.window: deque[tuple[int, float, np.ndarray, np.ndarray]] = deque()  # (k, t, markers, consider)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -281,9 +290,10 @@ class BodyWindow:
         if self.k % _VELOCITY_COVARIANCE_EVERY == 0 or self.k < _VELOCITY_COVARIANCE_EVERY:
             self.velocity_covariance = self.smoother.marginalCovariance(V(self.k))
 
-    def _kept_prediction(self, t: float) -> list:
+    def _kept_prediction(self, t: float) -> tuple[tuple[gtsam.Pose3, np.ndarray], tuple[np.ndarray, np.ndarray,
+                                                                                       np.ndarray]]:
         if self._prediction is None or self._prediction[0] != (self.k, t):
-            self._prediction = ((self.k, t), [self._predict(t), None])
+            self._prediction = ((self.k, t), self._predict(t))
         return self._prediction[1]
 
     def predict_gtsam(self, t: float) -> tuple[gtsam.Pose3, np.ndarray]:
@@ -293,19 +303,21 @@ class BodyWindow:
         """
         return self._kept_prediction(t)[0]
 
-    def _predict(self, t: float) -> tuple[gtsam.Pose3, np.ndarray]:
+    def _predict(self, t: float) -> tuple[tuple[gtsam.Pose3, np.ndarray], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """The prediction at t in GTSAM's form and in the contract's (:func:`gtsam_to_contract`), both at once:
+        every followed frame asks for both, and their covariances are one compiled call."""
         dt = t - self.t
         pose = self.pose.compose(gtsam.Pose3.Expmap(self.velocity * dt))
-        return pose, _predicted_covariance(self.covariance, self.velocity_covariance, self._process_noise, dt**2,
-                                           dt**3)
+        T = pose.inverse()
+        translation = T.translation()
+        covariance, contract = _predicted_covariances(self.covariance, self.velocity_covariance, self._process_noise,
+                                                      dt**2, dt**3, translation)
+        return (pose, covariance), (T.rotation().matrix(), translation, contract)
 
     def predict(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The prediction at t as (R, t, covariance) of T_left_body in the contract's convention (kept with
         :meth:`predict_gtsam`'s: association, the checks and a restart ask for it; its arrays are shared)."""
-        kept = self._kept_prediction(t)
-        if kept[1] is None:
-            kept[1] = gtsam_to_contract(*kept[0])
-        return kept[1]
+        return self._kept_prediction(t)[1]
 
     def add(self, observation: BodyObservation, t: float, residual_at_prediction: float = np.inf) -> list[PoseEstimate]:
         """Add frame t; returns the frames that leave the window (smoothed, final)."""
