@@ -218,8 +218,8 @@ class AssociatedFrame:
             the observation's sigma-whitened residuals at the pose associated at and their Jacobian
             (:func:`mmtrack.pose.residuals_and_jacobian`), else empty.
         claimed: the detections associated, both cameras (``Association.count``).
-        innovation: with the residuals, their :func:`innovation_chi2` under the covariance associated with,
-            and largest_residual their largest magnitude; inf without them.
+        innovation, largest_residual: with the residuals, their :func:`innovation_terms` under the covariance
+            associated with; inf without them.
     """
 
     association: Association | None
@@ -262,10 +262,7 @@ def associate_and_observe(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.
         assert observation is not None
         residuals, jacobian = residuals_and_jacobian(rig, observation.centres(rig), R, t)
     jacobian = np.ascontiguousarray(jacobian)
-    innovation = largest = np.inf
-    if len(residuals):
-        innovation = innovation_chi2(residuals, jacobian, np.ascontiguousarray(covariance, dtype=np.float64))
-        largest = float(np.abs(residuals).max())
+    innovation, largest = innovation_terms(residuals, jacobian, np.ascontiguousarray(covariance, dtype=np.float64))
     return AssociatedFrame(association if with_association else None, observation, enough, residuals, jacobian,
                            association.count, innovation, largest)
 
@@ -309,10 +306,7 @@ def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarra
         claimed = association.count
         shift_left, shift_right, offsets = shift_left_all[markers], shift_right_all[markers], offsets_all[markers]
         model = body.markers[markers]
-        innovation = largest = np.inf
-        if len(residuals):
-            innovation = innovation_chi2(residuals, jacobian, covariance)
-            largest = float(np.abs(residuals).max())
+        innovation, largest = innovation_terms(residuals, jacobian, covariance)
     else:
         (choice, claimed, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, centre_left,
          centre_right, residuals, jacobian, enough, shift_left, shift_right, offsets, model, innovation,
@@ -343,6 +337,14 @@ def innovation_chi2(r: np.ndarray, J: np.ndarray, covariance: np.ndarray) -> flo
 
 
 @numba.njit(cache=True, nogil=True)
+def innovation_terms(r: np.ndarray, J: np.ndarray, covariance: np.ndarray) -> tuple[float, float]:
+    """(:func:`innovation_chi2`, largest |r|): what a gate asks of residuals at a prediction; (inf, inf) for none."""
+    if r.shape[0] == 0:
+        return np.inf, np.inf
+    return innovation_chi2(r, J, covariance), np.abs(r).max()
+
+
+@numba.njit(cache=True, nogil=True)
 def _observe_associated(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse, model,
                         normal, R, t, radius, sphere, disc, count, row_coefficients, width, height, covariance,
                         uv_left_all, sigma_left_all, free_left, uv_right_all, sigma_right_all, free_right,
@@ -364,10 +366,7 @@ def _observe_associated(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, 
     claimed = 0
     for m in range(blob_left_all.shape[0]):
         claimed += (blob_left_all[m] >= 0) + (blob_right_all[m] >= 0)
-    innovation = largest = np.inf
-    if residuals.shape[0]:
-        innovation = innovation_chi2(residuals, jacobian, covariance)
-        largest = np.abs(residuals).max()
+    innovation, largest = innovation_terms(residuals, jacobian, covariance)
     return (choice, claimed, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, centre_left,
             centre_right, residuals, jacobian, enough, association[6][markers], association[7][markers],
             association[8][markers], model[markers], innovation, largest)

@@ -484,14 +484,13 @@ def _disc_terms(dx: float, dy: float, Mx: float, My: float, rho: float, inside: 
 def _evaluate_disc(p: np.ndarray, xs: np.ndarray, ys: np.ndarray, values: np.ndarray, xc: float, yc: float,
                    var_bg: float, kappa: float, J: np.ndarray, r: np.ndarray, w: np.ndarray,
                    signal: np.ndarray) -> None:
-    """:func:`_evaluate` for one copy (an unswept disc, most blobs' every pass): two passes over the pixels
-    where the general case makes three and clears nine rows first.
+    """:func:`_evaluate` for one copy (an unswept disc, most blobs' every pass).
 
     The same arithmetic in the same order, with what one copy makes trivial left out: its place along the
     sweep is f = 0, so ``d - f l`` is ``d`` and the sweep's rows are zero; the rows need no clearing before
     one copy writes them, and the amplitude's scaling is applied as each is written rather than in a
     third pass. The numbers are the general loop's (up to the sign of a zero, which fast-math's no-signed-
-    zeros already leaves to the compiler): 2.0 us a pass over a bench blob's 171 pixels, against 2.35.
+    zeros already leaves to the compiler): 1.8 us a pass over a bench blob's 171 pixels, against 2.35.
     """
     u, v, A, b0, bx, by, R, s, e1, e2 = p[0], p[1], p[2], p[3], p[4], p[5], p[6], p[7], p[8], p[9]
     inv = 1.0 / (SQRT2 * s)

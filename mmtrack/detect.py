@@ -223,8 +223,7 @@ class BlobDetector:
         self._shot_sums = (0.0, 0.0)
         self.kappa = 0.0
         #: the config the kernel's settings were read from, and those before kappa and after it
-        self._settings_of: DetectorConfig | None = None
-        self._settings: tuple[_SettingsBeforeKappa, _SettingsAfterKappa] | None = None
+        self._settings: tuple[DetectorConfig, _SettingsBeforeKappa, _SettingsAfterKappa] | None = None
 
     def detect(self, image: np.ndarray) -> Blobs:
         grey = to_grey(image, self.config)
@@ -238,14 +237,14 @@ class BlobDetector:
         """The config's numbers as :func:`blob_kernels.detect_blobs` takes them, before and after kappa; read
         again only when ``config`` is replaced (it is frozen)."""
         config = self.config
-        if self._settings is None or self._settings_of is not config:
+        if self._settings is None or self._settings[0] is not config:
             before = (_fixed_threshold(config), float(config.threshold_sigmas), float(config.min_contrast))
             after = (float(config.min_area), float(config.max_area), float(config.min_peak),
                      float(config.max_elongation), int(config.max_blobs), int(config.cluttered_blobs),
                      config.method == "centroid", float(config.psf_sigma_px), int(config.fit_margin_px),
                      float(config.sigma_floor_px), float(config.saturated_floor_px))
-            self._settings_of, self._settings = config, (before, after)
-        return self._settings
+            self._settings = (config, before, after)
+        return self._settings[1], self._settings[2]
 
     def _detect_components(self, grey: np.ndarray) -> Blobs:
         # A blob the model fits poorly — two markers merged, a big disc bent by a strong lens — keeps its place:

@@ -30,7 +30,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import chi2
 
-from mmtrack.associate import associate_and_observe, innovation_chi2
+from mmtrack.associate import associate_and_observe, innovation_terms
 from mmtrack.bodies import BodyModel
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
@@ -208,7 +208,7 @@ class TrackManager:
         ``J`` the whitened Jacobian): one linearisation, no fitting.
         """
         r, J = residuals_and_jacobian(self.rig, observation.centres(self.rig), R, position)
-        return innovation_chi2(r, np.ascontiguousarray(J), np.ascontiguousarray(covariance)), float(np.abs(r).max())
+        return innovation_terms(np.ascontiguousarray(r), np.ascontiguousarray(J), np.ascontiguousarray(covariance))
 
     def _agrees(self, found: BodyObservation, R: np.ndarray, position: np.ndarray, covariance: np.ndarray) -> bool:
         """Whether an identified pose lies where the prediction says, within both uncertainties (not a jump)."""
