@@ -1,7 +1,7 @@
 """One body's sliding-window factor graph: its observations in, smoothed poses with covariances out.
 
-GTSAM's ``IncrementalFixedLagSmoother`` (iSAM2 with variables older than the
-lag marginalised out, every fifth update: ``_MARGINALIZE_EVERY``). Variables, per frame k:
+iSAM2, with the frames older than the lag marginalised out every few updates
+(:meth:`BodyWindow._marginalize`). Variables, per frame k:
 
 * ``X(k)``: ``Pose3`` of the **left camera in the body frame**, ``T_body_left``
   (the inverse of the output ``T_left_body``). This is GTSAM's own setting —
@@ -85,14 +85,12 @@ _START_ITERATIONS = 5
 #: frames between refreshes of the velocity's marginal covariance
 _VELOCITY_COVARIANCE_EVERY = 5
 #: frames between marginalisations: the window keeps everything for this many updates, then lets go at once of
-#: what is older than the lag (so it spans the lag to the lag plus this many frames, never less). GTSAM's
-#: fixed-lag smoother otherwise marginalises at every update, under an ordering that keeps the leaving keys first
-#: and puts the newest frame anywhere; between marginalisations iSAM2's own ordering puts the newest frame at
-#: the root, where its marginal covariance is cheapest (33 us instead of 102). A followed frame's tracking took
-#: 0.86x as long at 5 frames (interleaved, one body), and 10 measured no faster; filtered positions within 5e-8 m.
-_MARGINALIZE_EVERY = 5
-#: the lag between marginalisations: nothing is old enough to leave
-_KEEP_ALL = float("inf")
+#: what is older than the lag (so it spans the lag to the lag plus this many frames, never less). With the
+#: markers fixed an update's cost does not depend on the window's length, and each marginalisation costs ~110 us
+#: (its check of the tree, 65 us, and GTSAM's own): a followed frame took 3 % less at 20 than at 5, 10 between.
+#: With the markers as variables every update re-eliminates every frame of the window: fewer frames win there.
+_MARGINALIZE_EVERY_FIXED = 20
+_MARGINALIZE_EVERY_ESTIMATED = 5
 
 
 def _pose_insertion() -> Callable[[gtsam.Values, int, gtsam.Pose3], None]:
@@ -190,6 +188,32 @@ def contract_to_gtsam(T_left_body: np.ndarray, covariance: np.ndarray) -> tuple[
     return gtsam.Pose3(T_left_body).inverse(), M_inverse @ covariance @ M_inverse.T
 
 
+def leaves_of(tree: str, keys: set[str]) -> bool:
+    """Whether iSAM2 can marginalise ``keys`` out of its Bayes tree (``ISAM2.dot()``, keys named by GTSAM's
+    default formatter): whether they are leaves.
+
+    That is what ``ISAM2::marginalizeLeaves`` assumes: every clique below a clique
+    holding one of them holds them alone, and within a clique they were eliminated
+    first (its conditional is split after its leading keys). ``dot()`` lists the
+    cliques depth first from the root, so a clique's descendants follow it; this
+    asks, more strictly, that every clique after the first holding one of ``keys``
+    holds them alone. A window's tree is a chain of frames, where the two agree;
+    a branched tree may be refused that could have been marginalised, never the
+    reverse.
+    """
+    seen = False
+    for label in tree.split('[label="')[1:]:
+        names = label.split('"', 1)[0].split(" : ", 1)[0].split(", ")
+        leaving = sum(name in keys for name in names)
+        if seen and leaving < len(names):
+            return False
+        if leaving and not seen:
+            if not keys.issuperset(names[:leaving]):
+                return False
+            seen = True
+    return True
+
+
 def marker_sigmas(body: BodyModel, settings: SmootherConfig) -> np.ndarray:
     """(M, 3) how well the body file knows each marker: its own sigmas where the file gives them, else
     ``landmark_sigma`` along every axis."""
@@ -235,11 +259,13 @@ class BodyWindow:
             thresholds.insert((symbol, np.full(dimension, threshold)))
         params.setRelinearizeThreshold(thresholds)
         params.relinearizeSkip = 1
-        # GTSAM's fixed-lag smoother marginalises old factors but, by default, never reuses their slots: the graph
-        # and every update's cost grow with the stream (1.5 -> 6.5 ms an update over 40k frames). Reusing them
-        # keeps both flat for hours.
+        # Marginalisation removes old factors but iSAM2, by default, never reuses their slots: the graph and every
+        # update's cost grow with the stream (1.5 -> 6.5 ms an update over 40k frames). Reusing them keeps both
+        # flat for hours.
         params.findUnusedFactorSlots = True
-        self.smoother = gtsam.IncrementalFixedLagSmoother(settings.lag, params)
+        self.smoother = gtsam.ISAM2(params)
+        #: frames past the lag, still in the graph until the next marginalisation
+        self._past_lag: deque[int] = deque()
         self.k, self.t, self.t_seen = 0, t, t
         #: the prediction kept for (newest frame, t): its GTSAM form and its contract form
         self._prediction: tuple[tuple[int, float], tuple[tuple[gtsam.Pose3, np.ndarray],
@@ -251,29 +277,27 @@ class BodyWindow:
         values.insert(X(0), pose)
         values.insert(V(0), np.zeros(6))
         graph.add(gtsam.PriorFactorVector(V(0), np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(_FIRST_VELOCITY_SIGMA)))
-        stamps: dict[int, float] = {X(0): t, V(0): t}
         self.marker_sigma = marker_sigmas(body, settings)
         self.fixed_markers = fixed_markers(body, settings)
+        self._marginalize_every = _MARGINALIZE_EVERY_FIXED if self.fixed_markers else _MARGINALIZE_EVERY_ESTIMATED
         if not self.fixed_markers:
             for i, marker in enumerate(body.markers):
                 values.insert(L(i), gtsam.Point3(marker))
                 graph.add(gtsam.PriorFactorPoint3(L(i), gtsam.Point3(marker),
                                                   gtsam.noiseModel.Diagonal.Sigmas(self.marker_sigma[i])))
-        consider = self._add_measurements(graph, stamps, observation, 0, t, se3(observation.fit.R, observation.fit.t))
-        self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
+        consider = self._add_measurements(graph, observation, 0, se3(observation.fit.R, observation.fit.t))
+        self.smoother.update(graph, values)
         self.window.append((0, t, observation.marker_index, consider))
         self._read_back()
 
-    def _add_measurements(self, graph: gtsam.NonlinearFactorGraph, stamps: dict[int, float],
-                          observation: BodyObservation, k: int, t: float, T_left_body: np.ndarray,
-                          centres: StereoObservations | None = None) -> np.ndarray:
-        """Frame k's measurement factors (markers fixed, or as variables stamped t); returns the frame's
-        consider covariance (zero where the markers are variables: their prior carries it)."""
+    def _add_measurements(self, graph: gtsam.NonlinearFactorGraph, observation: BodyObservation, k: int,
+                          T_left_body: np.ndarray, centres: StereoObservations | None = None) -> np.ndarray:
+        """Frame k's measurement factors (markers fixed, or as variables); returns the frame's consider
+        covariance (zero where the markers are variables: their prior carries it)."""
         if self.fixed_markers:
             return self.factors.add_fixed(graph, observation, X(k), T_left_body,
                                           self.marker_sigma[observation.marker_index], centres)
         self.factors.add(graph, observation, X(k), L, centres)
-        stamps.update({L(i): t for i in range(len(self.body))})
         return np.zeros((6, 6))
 
     @property
@@ -324,6 +348,7 @@ class BodyWindow:
         leaving = []
         while self.window and self.window[0][1] < t - self.settings.lag:
             leaving.append(self.window.popleft())
+            self._past_lag.append(leaving[-1][0])
         smoothed = self._smoothed(leaving)
         k = self.k + 1
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
@@ -336,20 +361,68 @@ class BodyWindow:
         values.insert(V(k), self.velocity)
         graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), self.t),
                                               gtsam.StateData(X(k), V(k), t), self.q))
-        stamps: dict[int, float] = {X(k): t, V(k): t}
-        consider = self._add_measurements(graph, stamps, observation, k, t, start.inverse().matrix(), centres)
-        self.smoother.setSmootherLag(self.settings.lag if k % _MARGINALIZE_EVERY == 0 else _KEEP_ALL)
-        self.smoother.update(graph, values, stamps)  # type: ignore[arg-type]  # the stub's key map is invariant
+        consider = self._add_measurements(graph, observation, k, start.inverse().matrix(), centres)
+        self.smoother.update(graph, values)
+        if k % self._marginalize_every == 0 and self._past_lag:
+            self._marginalize(k)
         # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started. Where even the
         # robust start misses the detections by more than their noise (an outlier, too few detections to fit),
         # the robust weights evaluated there under-count the frame's information and the pose is a step short
         # of the optimum: a second, empty update relinearises at the new estimate.
         if residual_at_prediction > _ONE_STEP_RESIDUAL:
-            self.smoother.update()
+            # iSAM2 keeps an update's new variables last (at the root); an empty update has none, and would let
+            # frame k go anywhere: it is kept last here too (see _marginalize)
+            newest = gtsam.KeyGroupMap()
+            newest.insert2(X(k), 1)
+            newest.insert2(V(k), 1)
+            self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], newest)
         self.k, self.t, self.t_seen = k, t, t
         self.window.append((k, t, observation.marker_index, consider))
         self._read_back()
         return smoothed
+
+    def _marginalize(self, k: int) -> None:
+        """Marginalise the frames past the lag out of the graph (newest frame k).
+
+        iSAM2 can only marginalise leaves of its Bayes tree (:func:`leaves_of`). Its default
+        ordering puts each update's new frame at the root and, on this chain of
+        frames, eliminates the re-eliminated ones oldest first (the old end of the
+        chain has the fewest neighbours), so the leaving frames, the oldest, are the
+        leaves, and the newest frame stays at the root, where its marginal
+        covariance is cheapest. (GTSAM's ``IncrementalFixedLagSmoother``
+        re-orders the whole window at each marginalisation instead, leaving the
+        newest frame anywhere: its marginalising frames cost 1.5x a plain one.)
+        The tree is checked before each marginalisation, because a release build of
+        GTSAM does not check and would corrupt the window; where it fails, the
+        whole window is re-eliminated with the leaving frames first, which makes
+        them leaves by construction.
+        """
+        leaving = []
+        while self._past_lag:
+            j = self._past_lag.popleft()
+            leaving += [X(j), V(j)]
+        if not leaves_of(self.smoother.dot(), {gtsam.DefaultKeyFormatter(key) for key in leaving}):
+            self._eliminate_first(leaving, k)
+        keys = gtsam.KeyList()
+        for key in leaving:
+            keys.push_back(key)
+        self.smoother.marginalizeLeaves(keys)
+
+    def _eliminate_first(self, leaving: list[int], k: int) -> None:
+        """Re-eliminate the whole window with ``leaving`` first and frame k last (the fallback of
+        :meth:`_marginalize`): every variable eliminated before a leaving one is then leaving too."""
+        groups, everything = gtsam.KeyGroupMap(), gtsam.KeyList()
+        for key in self.smoother.getLinearizationPoint().keys():
+            groups.insert2(key, 1)
+            everything.push_back(key)
+        for key in leaving:
+            groups.erase(key)
+            groups.insert2(key, 0)
+        for key in (X(k), V(k)):
+            groups.erase(key)
+            groups.insert2(key, 2)
+        # held where they are: the re-elimination changes the order, not the linearisation
+        self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups, everything, everything)
 
     def _robust_start(self, predicted: gtsam.Pose3, centres: StereoObservations) -> tuple[gtsam.Pose3, float]:
         """Where a frame that the prediction misses should start: its own robust fit from the prediction.

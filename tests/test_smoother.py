@@ -398,21 +398,14 @@ def test_smoothed_estimates_only_when_asked_for() -> None:
     assert all(e.kind == "smoothed" and np.all(np.isfinite(e.covariance)) for e in smoothed.values())
 
 
-def test_the_window_holds_a_bounded_graph_over_a_long_stream() -> None:
-    """iSAM2 reuses the slots of marginalised factors: the graph, and so the cost a frame, stays flat.
-
-    Without slot reuse GTSAM's fixed-lag smoother keeps every factor slot it
-    ever filled, and an update grew from 1.5 to 6.5 ms over 40k frames.
-    """
-    from mmtrack.factors import MeasurementFactors
+def _demo_observations(seed: int):
+    """The demo body swaying 1.3 m ahead, observed directly (detections 0.02 px off): ``observation(k)``."""
     from mmtrack.observation import MarkerCorrections, observe
     from mmtrack.pose import PoseFit
-    from mmtrack.smoother import BodyWindow
 
-    scenario = get_scenario("demo")
-    body, settings = scenario.bodies[0], TrackerConfig().smoother
+    body, settings = get_scenario("demo").bodies[0], TrackerConfig().smoother
     markers = len(body.markers)
-    rng = np.random.default_rng(1)
+    rng = np.random.default_rng(seed)
 
     def observation(k: int):
         R, t = np.eye(3), np.array([0.02 * np.sin(k / 50), 0.0, 1.3])
@@ -425,14 +418,99 @@ def test_the_window_holds_a_bounded_graph_over_a_long_stream() -> None:
         return observe(RIG, body, index, *blobs, index, index, MarkerCorrections(zero, zero, np.zeros(markers)),
                        settings.pixel_sigma, "predicted", PoseFit(R, t, 1e-6 * np.eye(6), 0.0, 2 * markers - 6, 0.02))
 
+    return body, settings, observation
+
+
+def test_the_window_holds_a_bounded_graph_over_a_long_stream() -> None:
+    """iSAM2 reuses the slots of marginalised factors: the graph, and so the cost a frame, stays flat.
+
+    Without slot reuse iSAM2 keeps every factor slot it ever filled, and an
+    update grew from 1.5 to 6.5 ms over 40k frames.
+    """
+    from mmtrack.factors import MeasurementFactors
+    from mmtrack.smoother import BodyWindow
+
+    body, settings, observation = _demo_observations(1)
     fps = 60.0
     window = BodyWindow(body, MeasurementFactors(RIG, settings), settings, observation(0), 0.0)
-    sizes = []
+    sizes, variables = [], []
     for k in range(1, 1500):
         window.add(observation(k), k / fps)
         if k % 250 == 0:
-            sizes.append(window.smoother.getFactors().size())
+            sizes.append(window.smoother.getFactorsUnsafe().size())
+            variables.append(window.smoother.getLinearizationPoint().size())
     assert max(sizes) == min(sizes), sizes
+    # the lag (0.3 s: 18 frames) plus up to the frames between marginalisations, two variables each
+    assert max(variables) <= 2 * (int(settings.lag * fps) + 1 + window._marginalize_every), variables
+
+
+def test_leaves_of_reads_the_bayes_tree() -> None:
+    """A chain with the oldest frame at the bottom has it as a leaf; a frame with a newer one below it is not."""
+    from mmtrack.smoother import leaves_of
+
+    chain = ('digraph G{\n1[label="x2, v2, x3, v3"];\n1->2\n2[label="x1, v1 : v2, x2"];\n2->3\n'
+             '3[label="v0, x0 : v1, x1"];\n}')
+    assert leaves_of(chain, {"x0", "v0"}) and leaves_of(chain, {"x0", "v0", "x1", "v1"})
+    assert not leaves_of(chain, {"x1", "v1"})  # frame 0 hangs below it
+    assert not leaves_of(chain, {"x2"})  # a clique partly leaving with a staying one below
+    scrambled = ('digraph G{\n1[label="x2, v2, x3, v3"];\n1->2\n2[label="v0, x0 : v2, x2"];\n2->3\n'
+                 '3[label="x1, v1 : v0, x0"];\n}')
+    assert not leaves_of(scrambled, {"x0", "v0"})
+    merged = 'digraph G{\n1[label="x2, v2, x3, v3"];\n1->2\n2[label="v1, x1, x0, v0 : v2, x2"];\n}'
+    assert leaves_of(merged, {"x1", "v1"}) and leaves_of(merged, {"x1", "v1", "x0", "v0"})
+    assert not leaves_of(merged, {"x0", "v0"})  # eliminated after a staying frame in their clique
+
+
+def test_a_window_whose_tree_is_not_in_time_order_is_reordered_before_it_marginalises(monkeypatch) -> None:
+    """Marginalisation needs the leaving frames at the leaves of iSAM2's tree. Where an update has put a newer
+    frame below them, the window must re-eliminate first (not crash, not corrupt the graph: a release build
+    of GTSAM does not check) and give the estimates of a window whose tree stayed in time order."""
+    import gtsam
+
+    from mmtrack import smoother
+    from mmtrack.factors import MeasurementFactors
+
+    body, settings, observation = _demo_observations(2)
+    observations = [observation(k) for k in range(200)]
+    reordered = []
+    eliminate_first = smoother.BodyWindow._eliminate_first
+    monkeypatch.setattr(smoother.BodyWindow, "_eliminate_first",
+                        lambda self, *args: (reordered.append(self.k), eliminate_first(self, *args)))
+
+    def track(scatter: bool):
+        window = smoother.BodyWindow(body, MeasurementFactors(RIG, settings), settings, observations[0], 0.0)
+        out = []
+        for k in range(1, len(observations)):
+            window.add(observations[k], k / 60.0)
+            # Before each marginalisation, the whole window is re-eliminated, with the same relinearisation
+            # either way: only the ordering differs. In order, the newest frame goes last; scattered, the oldest
+            # frame that will stay goes first, to the bottom of the tree, below a frame about to leave.
+            if (k + 1) % window._marginalize_every == 0:
+                staying = min(j for j, t, *_ in window.window if t >= (k + 1) / 60.0 - settings.lag)
+                first = staying if scatter else k
+                everything, groups = gtsam.KeyList(), gtsam.KeyGroupMap()
+                for key in window.smoother.getLinearizationPoint().keys():
+                    everything.push_back(key)
+                    groups.insert2(key, 1 if scatter else 0)
+                for key in (gtsam.symbol("x", first), gtsam.symbol("v", first)):
+                    groups.erase(key)
+                    groups.insert2(key, 0 if scatter else 1)
+                window.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], groups, None, everything)
+            window._read_back()
+            out.append((window.pose.matrix(), window.covariance, window.smoother.getLinearizationPoint().keys()))
+        return out
+
+    in_order = track(False)
+    assert reordered == []
+    scattered = track(True)
+    assert reordered, "the scattering update never left a leaving frame above a staying one"
+    # iSAM2 relinearises and back-substitutes only past thresholds, so its estimates depend on the tree's shape,
+    # by thousandths of a sigma here; a lost or corrupted frame would move them by sigmas
+    for (pose, covariance, keys), (pose_ref, covariance_ref, keys_ref) in zip(scattered, in_order, strict=True):
+        assert list(keys) == list(keys_ref)
+        sigma = np.sqrt(np.diag(covariance_ref))
+        assert np.all(np.abs(gtsam.Pose3.Logmap(gtsam.Pose3(pose_ref).between(gtsam.Pose3(pose)))) < 0.01 * sigma)
+        assert np.all(np.abs(covariance - covariance_ref) < 1e-3 * np.outer(sigma, sigma))
 
 
 def test_auto_refines_the_markers_of_a_file_that_states_their_sigmas() -> None:
