@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from mmtrack import camera_kernels
 from mmtrack.match import StereoMatches
 from mmtrack.rig import StereoRig
 
@@ -163,6 +164,86 @@ def point_covariance(rig: StereoRig, points: np.ndarray, sigma_left: np.ndarray,
     return rect.R1.T @ rect_cov @ rect.R1
 
 
+@numba.njit(cache=True, nogil=True)
+def _covariance_terms(points: np.ndarray, sigma_left: np.ndarray, sigma_right: np.ndarray, R1: np.ndarray, f: float,
+                      b: float) -> np.ndarray:
+    """:func:`point_covariance`'s numbers, point by point (the same first-order model, written out)."""
+    n = points.shape[0]
+    out = np.empty((n, 3, 3))
+    J = np.zeros((3, 3))
+    JM = np.empty((3, 3))
+    rect = np.empty((3, 3))
+    for p in range(n):
+        X = points[p, 0] * R1[0, 0] + points[p, 1] * R1[0, 1] + points[p, 2] * R1[0, 2]
+        Y = points[p, 0] * R1[1, 0] + points[p, 1] * R1[1, 1] + points[p, 2] * R1[1, 2]
+        Z = points[p, 0] * R1[2, 0] + points[p, 1] * R1[2, 1] + points[p, 2] * R1[2, 2]
+        x, y = X / Z, Y / Z
+        dZ = Z**2 / (f * b)
+        J[2, 0], J[2, 1] = -dZ, dZ
+        J[0, 0], J[0, 1] = Z / f - x * dZ, x * dZ
+        J[1, 0], J[1, 1], J[1, 2] = -y * dZ, y * dZ, Z / f
+        variances = (sigma_left[p] ** 2, sigma_right[p] ** 2,
+                     1.0 / (1.0 / sigma_left[p] ** 2 + 1.0 / sigma_right[p] ** 2))
+        for i in range(3):
+            for j in range(3):
+                JM[i, j] = J[i, j] * variances[j]
+        for i in range(3):
+            for j in range(3):
+                rect[i, j] = JM[i, 0] * J[j, 0] + JM[i, 1] * J[j, 1] + JM[i, 2] * J[j, 2]
+        for i in range(3):  # (R1^T rect) R1, as numpy associates it
+            for j in range(3):
+                JM[i, j] = R1[0, i] * rect[0, j] + R1[1, i] * rect[1, j] + R1[2, i] * rect[2, j]
+        for i in range(3):
+            for j in range(3):
+                out[p, i, j] = JM[i, 0] * R1[0, j] + JM[i, 1] * R1[1, j] + JM[i, 2] * R1[2, j]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _triangulated(K_left, D_left, K_right, D_right, R, T, M_right, M_right_inverse, uv_left, uv_right, offset,
+                  shift, sigma_left, sigma_right, R1, f, b, max_reprojection_px):
+    """:func:`triangulate_matches`' numbers in one compiled call: the kept pairs' index, points, reprojection
+    errors and covariances. The stage runs on every frame a body is searched for; as numpy calls on a handful
+    of points it cost ~0.15 ms a frame."""
+    if shift:
+        uv_right = camera_kernels.shift_rectified_rows(K_right, D_right, M_right, M_right_inverse, uv_right, offset)
+    n = uv_left.shape[0]
+    xy_left = camera_kernels.normalize(K_left, D_left, uv_left)
+    xy_right = camera_kernels.normalize(K_right, D_right, uv_right)
+    P_left = np.zeros((3, 4))
+    P_right = np.empty((3, 4))
+    for i in range(3):
+        P_left[i, i] = 1.0
+        for j in range(3):
+            P_right[i, j] = R[i, j]
+        P_right[i, 3] = T[i]
+    points = _iterative_ls(P_left, P_right, xy_left, xy_right, MAX_ITERATIONS)
+    in_right = np.empty((n, 3))
+    for p in range(n):
+        for i in range(3):
+            in_right[p, i] = points[p, 0] * R[i, 0] + points[p, 1] * R[i, 1] + points[p, 2] * R[i, 2] + T[i]
+    projected_left = camera_kernels.project(K_left, D_left, points)
+    projected_right = camera_kernels.project(K_right, D_right, in_right)
+    kept = np.empty(n, np.int64)
+    errors = np.empty(n)
+    count = 0
+    for p in range(n):
+        left = (projected_left[p, 0] - uv_left[p, 0]) ** 2 + (projected_left[p, 1] - uv_left[p, 1]) ** 2
+        right = (projected_right[p, 0] - uv_right[p, 0]) ** 2 + (projected_right[p, 1] - uv_right[p, 1]) ** 2
+        error = np.sqrt(0.5 * (left + right))
+        if error <= max_reprojection_px and points[p, 2] > 0 and in_right[p, 2] > 0:
+            kept[count] = p
+            errors[count] = error
+            count += 1
+    kept, errors = kept[:count], errors[:count]
+    kept_points = np.empty((count, 3))
+    kept_left, kept_right = np.empty(count), np.empty(count)
+    for row in range(count):
+        kept_points[row] = points[kept[row]]
+        kept_left[row], kept_right[row] = sigma_left[kept[row]], sigma_right[kept[row]]
+    return kept, kept_points, errors, _covariance_terms(kept_points, kept_left, kept_right, R1, f, b)
+
+
 def remove_epipolar_offset(rig: StereoRig, uv_right: np.ndarray, offset: np.ndarray) -> np.ndarray:
     """Move right detections by the learned rectified-row offset, so the pair's rays meet."""
     return rig.shift_rectified_rows(uv_right, offset, "right")
@@ -176,8 +257,25 @@ def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection
     from the right detection first; the reported pixels stay the raw ones.
     """
     uv_right = matches.uv_right
-    if matches.epipolar_offset is not None and len(uv_right) and np.abs(matches.epipolar_offset).max() > 1e-3:
-        uv_right = remove_epipolar_offset(rig, uv_right, matches.epipolar_offset)
+    offset = matches.epipolar_offset
+    shift = offset is not None and len(uv_right) > 0 and np.abs(offset).max() > 1e-3
+    kernel_rig = rig.kernel_stereo
+    if kernel_rig is not None and sigma_left is not None and sigma_right is not None and len(uv_right):
+        rect = rig.rectification
+        offset = offset if shift else np.zeros(len(uv_right))
+        kept, points, error, covariance = _triangulated(
+            *kernel_rig[:6], kernel_rig[7], kernel_rig[8], np.ascontiguousarray(matches.uv_left, dtype=np.float64),
+            np.ascontiguousarray(uv_right, dtype=np.float64), np.ascontiguousarray(offset, dtype=np.float64),
+            bool(shift), np.ascontiguousarray(sigma_left, dtype=np.float64),
+            np.ascontiguousarray(sigma_right, dtype=np.float64), np.ascontiguousarray(rect.R1, dtype=np.float64),
+            float(rect.fx), float(rect.baseline), float(max_reprojection_px))
+        return MarkerPoints(points=points, reprojection_error=error, uv_left=matches.uv_left[kept],
+                            uv_right=matches.uv_right[kept], left_index=matches.left_index[kept],
+                            right_index=matches.right_index[kept], radius_px=matches.radius_px[kept],
+                            covariance=covariance, row_offset=matches.epipolar_offset[kept]
+                            if matches.epipolar_offset is not None else np.zeros(len(kept)))
+    if shift and offset is not None:
+        uv_right = remove_epipolar_offset(rig, uv_right, offset)
     points, error = triangulate_pixels(rig, matches.uv_left, uv_right)
     if len(points):
         depth_right = rig.to_right_frame(points)[:, 2]
