@@ -63,13 +63,15 @@ from mmtrack.pose import StereoObservations, fitted_start
 #: prior on the first velocity of a track: the body may already be moving
 _FIRST_VELOCITY_SIGMA = np.array([2.0, 2.0, 2.0, 3.0, 3.0, 3.0])  # rad/s, m/s
 #: iSAM2 relinearises a variable whose update moved it further than this (tangent units). A pose: its factors
-#: are kept linear in it meanwhile, wrong by their second order, (1/2) |d2u/dp2| delta^2: ~1e-5 px for a marker
-#: 1 m away and a pose moved 3e-4 m, a thousandth of the finest detection's sigma, and poses move that far within
+#: are kept linear in it meanwhile, wrong by their second order, (1/2) |d2u/dp2| delta^2: ~3e-5 px for a marker
+#: 1 m away and a pose moved 5e-4 m, thousandths of the finest detection's sigma, and poses move that far within
 #: a window only where their own sigma is as large (far bodies, whose curvature is smaller still). What the
 #: threshold costs is the robust weights, held where a frame was last linearised: at 1e-3 the smoothed error
-#: rose 3 % on the generalization suite; at 3e-4 its figures and the experiment's tables print as at 1e-4,
-#: while an update relinearises 5.6 variables instead of 7.4 and re-eliminates 9.8 instead of 11.3.
-_RELINEARIZE_POSE = 3e-4
+#: rose 3 % on the generalization suite; at 3e-4 its figures and the experiment's tables printed as at 1e-4,
+#: while an update relinearised 5.6 variables instead of 7.4 and re-eliminated 9.8 instead of 11.3; at 5e-4
+#: they print as at 3e-4 (the position error summed over its 265 bodies +0.02 %, the quick experiment's
+#: mmtrack rows within 0.6 %), and a followed frame takes 20 us less.
+_RELINEARIZE_POSE = 5e-4
 #: ...a marker of the body (``smoother.markers: estimated``), shared by every frame of the window
 _RELINEARIZE_MARKER = 1e-4
 #: ...and velocities (rad/s, m/s). The motion prior is linear in them: only its Jacobians in the poses depend on a
