@@ -219,6 +219,10 @@ class Identifier:
             return self._by_distances(bodies, blobs_left, blobs_right, points, row_offset, free_left, free_right)
         ident = self.config.identification
         usable = free_left[points.left_index] & free_right[points.right_index] if len(points) else np.zeros(0, bool)
+        if np.count_nonzero(usable) < ident.min_markers:
+            # no assignment can reach min_markers markers (one point each): what the search and the decision
+            # would conclude, without their cost (a coasting body's frames, a handful of points each)
+            return Identification([], [], [])
         observed = np.linalg.norm(points.points[:, None] - points.points[None], axis=2)
         tolerances = distance_tolerance(points.points, ident.distance_tolerance, points.covariance,
                                         ident.distance_sigmas)

@@ -151,3 +151,21 @@ def test_a_seen_disc_body_is_never_refused_as_facing_away_and_its_back_is() -> N
         assert faces_away(RIG, body, markers, seen, covariance, back) == expected
         backs_refused += expected
     assert backs_refused > 100  # the check was put to the test
+
+
+def test_too_few_free_points_identify_nothing_and_enough_do() -> None:
+    """Below ``min_markers`` usable points no assignment can reach it, and identification stops there (a
+    coasting body's frames): with one detection too few claimed away it finds the body, with one more not."""
+    body = BodyModel("quad", 1, np.array([[0.0, 0.0, 0.0], [0.12, 0.0, 0.0], [0.05, 0.09, 0.0],
+                                          [0.02, 0.04, 0.06]]), 0.02, marker_type="sphere")
+    config = TrackerConfig()
+    identifier = Identifier(RIG, [body], config)
+    blobs_left, blobs_right, points = frame([body], [pose(0.2, [0.03, 0.01, 1.4])], np.random.default_rng(3))
+    assert len(points) == 4
+    free_right = np.ones(len(blobs_right), bool)
+    spare = 4 - config.identification.min_markers
+    free_right[points.right_index[:spare]] = False
+    assert identifier.identify(blobs_left, blobs_right, points, free_right=free_right).body("quad") is not None
+    free_right[points.right_index[spare]] = False
+    result = identifier.identify(blobs_left, blobs_right, points, free_right=free_right)
+    assert result.accepted == [] and result.hypotheses == [] and result.ambiguous == []
