@@ -145,29 +145,17 @@ def point_covariance(rig: StereoRig, points: np.ndarray, sigma_left: np.ndarray,
     first-order statement anyway.
     """
     rect = rig.rectification
-    f, b = rect.fx, rect.baseline
-    points_rect = points @ rect.R1.T
-    Z = points_rect[:, 2]
-    x, y = points_rect[:, 0] / Z, points_rect[:, 1] / Z
-    dZ = Z**2 / (f * b)  # |dZ/du_l| = |dZ/du_r|
-    n = len(points)
-    J = np.zeros((n, 3, 3))  # rows X, Y, Z; columns u_l, u_r, v
-    J[:, 2, 0], J[:, 2, 1] = -dZ, dZ
-    J[:, 0, 0] = Z / f - x * dZ
-    J[:, 0, 1] = x * dZ
-    J[:, 1, 0], J[:, 1, 1] = -y * dZ, y * dZ
-    J[:, 1, 2] = Z / f
-    sigma_v2 = 1.0 / (1.0 / sigma_left**2 + 1.0 / sigma_right**2)
-    measurement = np.zeros((n, 3, 3))
-    measurement[:, 0, 0], measurement[:, 1, 1], measurement[:, 2, 2] = sigma_left**2, sigma_right**2, sigma_v2
-    rect_cov = J @ measurement @ np.transpose(J, (0, 2, 1))
-    return rect.R1.T @ rect_cov @ rect.R1
+    return _covariance_terms(np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3),
+                             np.ascontiguousarray(sigma_left, dtype=np.float64),
+                             np.ascontiguousarray(sigma_right, dtype=np.float64),
+                             np.ascontiguousarray(rect.R1, dtype=np.float64), float(rect.fx), float(rect.baseline))
 
 
 @numba.njit(cache=True, nogil=True)
 def _covariance_terms(points: np.ndarray, sigma_left: np.ndarray, sigma_right: np.ndarray, R1: np.ndarray, f: float,
                       b: float) -> np.ndarray:
-    """:func:`point_covariance`'s numbers, point by point (the same first-order model, written out)."""
+    """:func:`point_covariance`, point by point: ``J diag(s_l^2, s_r^2, s_v^2) J^T`` in the rectified frame,
+    then ``R1^T (.) R1``. Compiled: as numpy's stacked 3x3 products it was a third of a frame's triangulation."""
     n = points.shape[0]
     out = np.empty((n, 3, 3))
     J = np.zeros((3, 3))
