@@ -91,17 +91,17 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
         lines.append(StageTiming(name, 1e3 * np.array(values)).line())
     from mmtrack.config import SmootherConfig
 
-    per_frame_ms = _end_to_end_ms(Tracker(rig, scenario.bodies, TrackerConfig(smoother=SmootherConfig(enabled=False))),
-                                  sim_frames)
+    per_frame_ms = _end_to_end_ms(_warmed(Tracker(rig, scenario.bodies,
+                                                  TrackerConfig(smoother=SmootherConfig(enabled=False)))), sim_frames)
     lines.append(StageTiming("end to end, per frame (smoother: none)", per_frame_ms).line())
     try:
         tag_detect, tag_images, tag_found = apriltag_baseline(frames, seed)
     except MmtrackError as exc:  # the baseline is an extra ([eval])
         tag_line = f"  AprilTag 3: not measured ({exc})"
-        ms, tag_ms = _end_to_end_ms(Tracker(rig, scenario.bodies, config), sim_frames), None
+        ms, tag_ms = _end_to_end_ms(_warmed(Tracker(rig, scenario.bodies, config)), sim_frames), None
     else:
-        ms, tag_ms = _interleaved_with_apriltag(Tracker(rig, scenario.bodies, config), sim_frames, tag_detect,
-                                                tag_images)
+        ms, tag_ms = _interleaved_with_apriltag(_warmed(Tracker(rig, scenario.bodies, config)), sim_frames,
+                                                tag_detect, tag_images)
         tag_line = (StageTiming("AprilTag 3 (tag36h11, quad_decimate 2, 1 thread)", tag_ms).line()
                     + f"   tag found in {100 * tag_found:.0f}% of frames")
     lines.append(StageTiming("end to end, followed by prediction + smoother", ms).line())
@@ -109,7 +109,8 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
                  f"p99 {np.percentile(ms, 99):.3f} ms  max {ms.max():.3f} ms")
     lines.append(f"  throughput {1e3 / np.mean(ms):.0f} stereo frames/s with the smoother")
     two = get_scenario("two-bodies")
-    two_ms = _end_to_end_ms(Tracker(rig, two.bodies, config), list(render_frames(two, rig, seed=seed, frames=frames)))
+    two_ms = _end_to_end_ms(_warmed(Tracker(rig, two.bodies, config)),
+                            list(render_frames(two, rig, seed=seed, frames=frames)))
     lines.append(StageTiming(f"end to end, two bodies ({two.name})", two_ms).line())
     lines.append(tag_line)
     if tag_ms is not None:
@@ -117,6 +118,15 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
                      f"{_ALTERNATION_BLOCK} frames: {np.mean(tag_ms) / np.mean(ms):.1f}x")
     lines += run_pipelined(rig, scenario.bodies, sim_frames, config)
     return lines
+
+
+def _warmed(tracker: Tracker) -> Tracker:
+    """The tracker as ``mmtrack track`` runs it: :meth:`Tracker.warm_up` first, which loads the compiled kernels
+    and takes the libraries' objects out of the garbage collector's full passes. Such a pass takes ~90 ms (timed
+    here during the AprilTag blocks); landing in the tracker's 140 timed frames instead, it would add 0.65 ms to
+    their mean, and whether it does was the luck of the run."""
+    tracker.warm_up()
+    return tracker
 
 
 def _end_to_end_ms(tracker: Tracker, frames: list, skip: int | None = None) -> np.ndarray:
@@ -238,7 +248,7 @@ def run_generalization_speed(scenes: int = 40, frames: int = 30, first_seed: int
     pooled: dict[str, list[np.ndarray]] = {}
     for scene in generate_scenes(scenes, frames, first_seed):
         sim_frames = list(render_frames(scene, scene.rig, seed=scene.seed))
-        ms = _end_to_end_ms(Tracker(scene.rig, scene.bodies, TrackerConfig()), sim_frames, skip=3)
+        ms = _end_to_end_ms(_warmed(Tracker(scene.rig, scene.bodies, TrackerConfig())), sim_frames, skip=3)
         width, height = scene.rig.image_size
         size = "640x480" if (width, height) == (640, 480) else "larger images"
         bodies = f"{len(scene.bodies)} bod{'y' if len(scene.bodies) == 1 else 'ies'}"

@@ -655,7 +655,8 @@ def _clamp(p: np.ndarray) -> None:
 @numba.njit(cache=True, nogil=True)
 def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int, x1: int, y1: int,
                    saturation: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Coordinates and grey levels of a window's usable pixels: not saturated, not of or next to another blob."""
+    """Coordinates and grey levels of a window's usable pixels: not saturated, not of or next to another blob
+    (``owner``: the window's :func:`window_owners`)."""
     h, w = y1 - y0 + 1, x1 - x0 + 1
     use = np.ones((h, w), np.bool_)
     # the window's corners are background far from a round blob: keep the inscribed ellipse (plus a pixel)
@@ -672,7 +673,7 @@ def _window_pixels(grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int
             if down + across[i] > 1.0:
                 use[j, i] = False
                 continue
-            o = owner[y0 + j, x0 + i]
+            o = owner[j, i]
             if o >= 0 and o != k:
                 for jj in range(max(j - 2, 0), min(j + 3, h)):
                     for ii in range(max(i - 2, 0), min(i + 3, w)):
@@ -888,7 +889,8 @@ _levenberg_marquardt_swept = _levenberg_marquardt_kernel(True)
 @numba.njit(cache=True, nogil=True)
 def _centroid(p: np.ndarray, grey: np.ndarray, owner: np.ndarray, k: int, x0: int, y0: int, x1: int, y1: int,
               xc: float, yc: float, var_bg: float, kappa: float, stats: np.ndarray) -> None:
-    """Centre of the light above the fitted background plane, over the blob's own (above-threshold) pixels.
+    """Centre of the light above the fitted background plane, over the blob's own (above-threshold) pixels
+    (``owner``: the window's :func:`window_owners`).
 
     Into p[0:2], and its covariance into stats[0:3]:
     ``var(u) = sum v_i (x_i - u)^2 / (sum (I_i - b_i))^2`` with each pixel's noise
@@ -899,7 +901,7 @@ def _centroid(p: np.ndarray, grey: np.ndarray, owner: np.ndarray, k: int, x0: in
     total = sx = sy = 0.0
     for y in range(y0, y1 + 1):
         for x in range(x0, x1 + 1):
-            if owner[y, x] != k:
+            if owner[y - y0, x - x0] != k:
                 continue
             light = grey[y, x] - (b0 + bx * (x - xc) + by * (y - yc))
             total += light
@@ -910,7 +912,7 @@ def _centroid(p: np.ndarray, grey: np.ndarray, owner: np.ndarray, k: int, x0: in
     vu = vv = cuv = 0.0
     for y in range(y0, y1 + 1):
         for x in range(x0, x1 + 1):
-            if owner[y, x] != k:
+            if owner[y - y0, x - x0] != k:
                 continue
             light = max(grey[y, x] - (b0 + bx * (x - xc) + by * (y - yc)), 0.0)
             variance = var_bg + kappa * light
@@ -931,13 +933,29 @@ def _has_saturated(grey: np.ndarray, x0: int, y0: int, x1: int, y1: int, saturat
 
 
 @numba.njit(cache=True, nogil=True)
+def window_owners(points: np.ndarray, labels: np.ndarray, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+    """The component of each pixel of the window ``x0..x1, y0..y1`` (-1: none), from the (n, 2) ``(x, y)``
+    foreground pixels in raster order and their labels: the window's rows are one run of that list.
+
+    Per window, not an image-sized map of owners: such a map (2.5 MB a camera at 640x480, in int64) was written
+    and read at scattered rows, a cache line from memory each, where these patches stay in the cache (the bench's
+    stream: its fastest laps ~1% faster, the same blobs bit for bit).
+    """
+    owner = np.full((y1 - y0 + 1, x1 - x0 + 1), -1, np.int64)
+    rows = points[:, 1]
+    for i in range(np.searchsorted(rows, y0), np.searchsorted(rows, y1, side="right")):
+        x = points[i, 0]
+        if x0 <= x <= x1:
+            owner[points[i, 1] - y0, x - x0] = labels[i]
+    return owner
+
+
+@numba.njit(cache=True, nogil=True)
 def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments: np.ndarray,
               chosen: np.ndarray, background: float, var_bg: float, kappa: float, s0: float,
-              margin: int, saturation: float, owner: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fit the image model around each chosen component.
-
-    ``owner`` is an image-sized int64 buffer holding -1 everywhere; it is used
-    to tell each window's pixels of other blobs and is left as it was found.
+              margin: int, saturation: float) -> tuple[np.ndarray, np.ndarray]:
+    """Fit the image model around each chosen component (``points`` in raster order, as
+    :func:`label_foreground` takes them).
 
     Returns ``(params, stats)``: params (K, 12) as in the module docstring;
     stats (K, 8): var_u, var_v, cov_uv (the centre's covariance, px^2), chi2,
@@ -950,14 +968,13 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
     stats = np.zeros((count, 8))
     H = np.zeros((N_PARAMS, N_PARAMS))
     g = np.zeros(N_PARAMS)
-    for i in range(points.shape[0]):
-        owner[points[i, 1], points[i, 0]] = labels[i]
     for n in range(count):
         k = chosen[n]
         x0 = int(max(moments[k, 8] - margin, 0))
         y0 = int(max(moments[k, 9] - margin, 0))
         x1 = int(min(moments[k, 10] + margin, width - 1))
         y1 = int(min(moments[k, 11] + margin, height - 1))
+        owner = window_owners(points, labels, x0, y0, x1, y1)
         xs, ys, values = _window_pixels(grey, owner, k, x0, y0, x1, y1, saturation)
         pixels = xs.shape[0]
         J = np.empty((N_PARAMS, pixels))
@@ -1036,8 +1053,6 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
         stats[n, 5] = converged
         stats[n, 6] = shot_num * pixels / max(pixels - N_PARAMS, 1.0)
         stats[n, 7] = shot_den
-    for i in range(points.shape[0]):
-        owner[points[i, 1], points[i, 0]] = -1
     return params, stats
 
 
@@ -1045,7 +1060,7 @@ def fit_blobs(grey: np.ndarray, points: np.ndarray, labels: np.ndarray, moments:
 def detect_blobs(grey: np.ndarray, stride: int, fixed_threshold: float, threshold_sigmas: float, min_contrast: float,
                  kappa: float, min_area: float, max_area: float, min_peak: float, max_elongation: float, max_blobs: int,
                  cluttered_blobs: int, centroids: bool, psf_sigma: float, margin: int, sigma_floor: float,
-                 saturated_floor: float, owner: np.ndarray):
+                 saturated_floor: float):
     """One frame's blobs: its background, noise and threshold (:func:`frame_level`; ``fixed_threshold`` NaN for
     ``auto``), the foreground above the threshold (as :func:`foreground_points`, above the integer grey level
     ``floor(min(threshold, 254))``, as ``cv2.threshold`` compares 8-bit pixels, so that saturation is
@@ -1087,7 +1102,7 @@ def detect_blobs(grey: np.ndarray, stride: int, fixed_threshold: float, threshol
             sigma[i] = np.sqrt(noise**2 * moments[k, 13] / score[i] ** 2 + floor[i] ** 2)
         return uv, radius, area, peak, score, sigma, cluttered, False, shot_sums, background, noise
     params, stats = fit_blobs(grey, points, labels, moments, chosen, background, noise**2, kappa, psf_sigma, margin,
-                              255.0, owner)
+                              255.0)
     for i in range(n):
         uv[i, 0], uv[i, 1] = params[i, 0], params[i, 1]
         sigma[i] = np.sqrt(0.5 * (stats[i, 0] + stats[i, 1]) + floor[i] ** 2)

@@ -207,8 +207,7 @@ _SettingsAfterKappa = tuple[float, float, float, float, int, int, bool, float, i
 class BlobDetector:
     """Configured once, then asked for the blobs of each frame of one camera.
 
-    Keeps what is worth keeping between frames: the pixel-owner map the fit
-    uses, and the estimate of the camera's shot noise
+    Keeps what is worth keeping between frames: the estimate of the camera's shot noise
     (``kappa``, grey levels of variance per grey level of light) learned from
     the fits' residuals.
     """
@@ -218,8 +217,6 @@ class BlobDetector:
 
     def __init__(self, config: DetectorConfig | None = None) -> None:
         self.config = config or DetectorConfig()
-        # sized by the first frame: the fit's pixel-owner map (-1 everywhere between calls)
-        self._owner: np.ndarray = np.empty((0, 0), np.int64)
         self._shot_sums = (0.0, 0.0)
         self.kappa = 0.0
         #: the config the kernel's settings were read from, and those before kappa and after it
@@ -227,8 +224,6 @@ class BlobDetector:
 
     def detect(self, image: np.ndarray) -> Blobs:
         grey = to_grey(image, self.config)
-        if self._owner.shape != grey.shape:
-            self._owner = np.full(grey.shape, -1, np.int64)
         if self.config.method == "paper":
             return _detect_paper(grey, self.config)
         return self._detect_components(grey)
@@ -253,7 +248,7 @@ class BlobDetector:
         (fixed_threshold, threshold_sigmas, min_contrast), after = self._kernel_settings()
         (uv, radius, area, peak, score, sigma, cluttered, fitted, shot_sums, background,
          noise) = blob_kernels.detect_blobs(np.ascontiguousarray(grey), _SAMPLE_STRIDE, fixed_threshold,
-                                            threshold_sigmas, min_contrast, self.kappa, *after, self._owner)
+                                            threshold_sigmas, min_contrast, self.kappa, *after)
         if fitted:
             self._learn_shot_noise(float(shot_sums[0]), float(shot_sums[1]))
         return Blobs.from_kernel(uv, radius, area, peak, score, sigma, background, noise, cluttered)

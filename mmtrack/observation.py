@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -30,6 +31,11 @@ from mmtrack.rig import StereoRig
 PredictedImage = tuple[np.ndarray, np.ndarray, np.ndarray]
 #: the matcher's learned residual rectified-row offset: (rectified left pixels (N, 2), disparity (N,)) -> (N,)
 RowOffsetModel = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.flags.writeable = False
+    return array
 
 
 @dataclass(frozen=True)
@@ -62,13 +68,15 @@ class BodyObservation:
     def __len__(self) -> int:
         return len(self.marker_index)
 
-    @property
+    # Kept once computed, read-only: a followed frame asks for them a dozen times (the claims, the factors, the
+    # gate), and each comparison was a numpy call (~1.5% of the frame on the bench's stream)
+    @cached_property
     def seen_left(self) -> np.ndarray:
-        return self.blob_left >= 0
+        return _read_only(self.blob_left >= 0)
 
-    @property
+    @cached_property
     def seen_right(self) -> np.ndarray:
-        return self.blob_right >= 0
+        return _read_only(self.blob_right >= 0)
 
     @property
     def stereo_count(self) -> int:

@@ -237,6 +237,27 @@ def test_connected_components_match_opencv() -> None:
         assert first == sorted(first)
 
 
+def test_a_windows_owners_are_the_components_of_its_pixels() -> None:
+    """Each fit's window learns which blob owns each of its pixels from the raster-ordered foreground alone: the
+    same labels as a map of the whole frame, windows at the image's edges and across other blobs included."""
+    import cv2
+
+    from mmtrack import blob_kernels
+
+    rng = np.random.default_rng(8)
+    for case in range(20):
+        binary = ((rng.random((50, 70)) < (0.02, 0.1, 0.4)[case % 3]) * 255).astype(np.uint8)
+        points = cv2.findNonZero(binary).reshape(-1, 2).astype(np.int64)
+        labels, _ = blob_kernels.label_foreground(points)
+        whole = np.full(binary.shape, -1, np.int64)
+        whole[points[:, 1], points[:, 0]] = labels
+        for _ in range(10):
+            x0, x1 = sorted(rng.integers(0, 70, 2))
+            y0, y1 = sorted(rng.integers(0, 50, 2))
+            window = blob_kernels.window_owners(points, labels, int(x0), int(y0), int(x1), int(y1))
+            np.testing.assert_array_equal(window, whole[y0:y1 + 1, x0:x1 + 1])
+
+
 def test_foreground_points_are_opencvs_threshold_then_find_non_zero() -> None:
     """The detector's one kernel against the two OpenCV calls it replaces: the same pixels in the same order, on
     dense, sparse and saturated frames and at fractional, negative and saturating levels."""
