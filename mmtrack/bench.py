@@ -122,9 +122,9 @@ def run_speed(scenario_name: str = "occlusion", frames: int = 120, seed: int = 0
 
 def _warmed(tracker: Tracker) -> Tracker:
     """The tracker as ``mmtrack track`` runs it: :meth:`Tracker.warm_up` first, which loads the compiled kernels
-    and takes the libraries' objects out of the garbage collector's full passes. Such a pass takes ~90 ms (timed
-    here during the AprilTag blocks); landing in the tracker's 140 timed frames instead, it would add 0.65 ms to
-    their mean, and whether it does was the luck of the run."""
+    and takes the libraries' objects out of the garbage collector's full passes. Such a pass took 90-130 ms in
+    rehearsals of the bench and fell where it happened to, in the tracker's frames or in AprilTag's: in either
+    program's 140 timed frames it moves the ratio by ~10%, by the luck of the run."""
     tracker.warm_up()
     return tracker
 
