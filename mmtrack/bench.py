@@ -210,6 +210,7 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int 
               for lap in range(repeat) for k, f in enumerate(frames, start=lap * len(frames))]
     results: dict[bool, list] = {}
     frames_timed, seconds = {False: 0, True: 0}, {False: 0.0, True: 0.0}
+    pulled = False
     # one thread, pipelined, pipelined, one thread: the host's drift over the four runs weighs on both modes alike
     for pipelined in (False, True, True, False):
         tracker = Tracker(rig, bodies, config)
@@ -220,6 +221,7 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int 
             end = time.perf_counter()
             if len(out) == 10:
                 start = end
+        pulled = pulled or bool(tracker.frames_pulled)
         if results.setdefault(pipelined, out) != out:
             results[pipelined] = []  # a mode that does not repeat itself cannot agree with the other
         frames_timed[pipelined] += len(out) - 10
@@ -228,8 +230,10 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int 
         os.sched_setaffinity(0, set(cores))
     rates = {mode: frames_timed[mode] / seconds[mode] for mode in (False, True)}
     same = bool(results[False]) and results[False] == results[True]
+    transfer = "pulled from this process's memory" if pulled else "copied into shared memory"
     return [f"  Tracker.track one thread: {rates[False]:.0f} frames/s; pipelined (detection in a second process, "
-            f"{available} cores): {rates[True]:.0f} frames/s; outputs {'identical bit for bit' if same else 'DIFFER'}"]
+            f"{available} cores, frames {transfer}): {rates[True]:.0f} frames/s; outputs "
+            f"{'identical bit for bit' if same else 'DIFFER'}"]
 
 
 def run_generalization_speed(scenes: int = 40, frames: int = 30, first_seed: int = 0) -> list[str]:

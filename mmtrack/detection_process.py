@@ -3,10 +3,19 @@
 Tracking cannot overlap detection in a thread: the Python between the
 compiled calls and GTSAM's binding hold the GIL, so two threads only take turns
 (measured slower than one). A process has its own interpreter. Frames go to it
-through shared memory — a ring of slots, each holding one stereo pair, written
-by the caller and read in place by the worker — and the blobs (a few hundred
-bytes) come back through a pipe. The worker runs the same detectors, in frame
-order, so the blobs are bit for bit those of :meth:`FramePipeline.detect`.
+one of two ways, and the blobs (a few hundred bytes) come back through a pipe.
+The worker runs the same detectors, in frame order, so the blobs are bit for
+bit those of :meth:`FramePipeline.detect`.
+
+* **Pulled** (Linux, where the kernel lets the worker read the caller's memory):
+  the worker copies each pair straight out of the caller's arrays with
+  ``process_vm_readv`` ("cross-memory attach", how MPI implementations move large
+  messages between processes of one host). The copy then costs the worker's core,
+  not the caller's, whose share bounds the rate. The caller does not ask its
+  source for another frame until the worker has read the ones sent (a counter in
+  shared memory), so a source that reuses its buffers is safe.
+* **Slots**, elsewhere: the caller copies each pair into a ring of slots in shared
+  memory, read in place by the worker.
 
 Messages on the pipes are pickles, each after its length (four bytes), read
 with exactly as many ``os.read`` bytes: nothing is buffered ahead, so the
@@ -14,11 +23,12 @@ worker can tell from ``select`` that a request is waiting, and it polls for a
 while after each answer before it blocks (:data:`_POLL_SECONDS`).
 
 Frames whose shape or type differs from the first frame's (which sized the
-slots) are sent through the pipe instead, pickled.
+slots) are sent through the pipe instead, pickled, where they cannot be pulled.
 """
 
 from __future__ import annotations
 
+import ctypes
 import os
 import pickle
 import select
@@ -40,6 +50,10 @@ from mmtrack.io.sources import StereoFrame
 
 #: a request whose slot is this carries its images in the message
 _INLINE = -1
+#: ...and this, the addresses of its images in the caller's memory, for the worker to read (cross-memory attach)
+_PULLED = -2
+#: bytes of the shared segment before its slots: the sequence number of the last frame the worker has pulled
+_HEADER_BYTES = 64
 #: how long the worker polls for the next request before it blocks on the pipe. Waking a blocked process
 #: costs the caller's write 20-40 us (measured on a 2-core VM: 32 us median, 12 polled), a few percent of a frame
 #: on the critical path; a source at full speed sends its next frame well within this. A camera at 30 fps
@@ -94,13 +108,114 @@ def packed(blobs: Blobs) -> PackedBlobs:
 
 
 def unpacked(message: PackedBlobs) -> Blobs:
-    """The inverse of :func:`packed`: the same numbers, each column a contiguous view of one writable buffer."""
+    """The inverse of :func:`packed`: the same numbers, each column a contiguous view of one writable buffer
+    (float64 and contiguous already, the layout ``Blobs`` converts to: built as the detector builds them)."""
     data, background, noise, cluttered = message
     columns = np.frombuffer(bytearray(data), dtype=np.float64)
     count = len(columns) // _NUMBERS_PER_BLOB
     uv = columns[: 2 * count].reshape(count, 2)
     radius, area, peak, score, sigma = columns[2 * count :].reshape(5, count)
-    return Blobs(uv, radius, area, peak, score, sigma, background, noise, cluttered)
+    return Blobs.from_kernel(uv, radius, area, peak, score, sigma, float(background), float(noise), int(cluttered))
+
+
+class _IoVec(ctypes.Structure):
+    """``struct iovec``: one span of memory, for ``process_vm_readv``."""
+
+    _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
+
+
+def _process_vm_readv():
+    """libc's ``process_vm_readv`` (Linux 3.2 on), typed; None where there is none. Called through ctypes: the
+    standard library has no binding, and numpy's own copies cannot reach another process."""
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        function = ctypes.CDLL(None, use_errno=True).process_vm_readv
+    except (OSError, AttributeError):
+        return None
+    function.restype = ctypes.c_ssize_t
+    function.argtypes = [ctypes.c_int, ctypes.POINTER(_IoVec), ctypes.c_ulong, ctypes.POINTER(_IoVec), ctypes.c_ulong,
+                         ctypes.c_ulong]
+    return function
+
+
+class CrossMemoryReader:
+    """Copies spans of another process's memory into local arrays (``process_vm_readv``, one call for them all)."""
+
+    def __init__(self, pid: int, spans: int = 2) -> None:
+        self.pid = pid
+        self._read = _process_vm_readv()
+        self._local = (_IoVec * spans)()
+        self._remote = (_IoVec * spans)()
+
+    def read(self, targets: list[np.ndarray], addresses: list[int]) -> None:
+        """Fill each C-contiguous target with as many bytes from its address in the other process; OSError if
+        the kernel refuses or reads short."""
+        if self._read is None:
+            raise OSError("process_vm_readv is not available here")
+        total = 0
+        for n, (target, address) in enumerate(zip(targets, addresses, strict=True)):
+            self._local[n].iov_base, self._local[n].iov_len = target.ctypes.data, target.nbytes
+            self._remote[n].iov_base, self._remote[n].iov_len = address, target.nbytes
+            total += target.nbytes
+        got = self._read(self.pid, self._local, len(targets), self._remote, len(targets), 0)
+        if got != total:
+            error = ctypes.get_errno() if got < 0 else 0
+            raise OSError(error, f"process_vm_readv read {got} of {total} bytes of process {self.pid}"
+                                 + (f": {os.strerror(error)}" if error else ""))
+
+    def can_read(self, address: int, expected: bytes) -> bool:
+        """Whether ``expected`` reads back from ``address`` (the kernel may refuse: Yama, seccomp, another OS)."""
+        target = np.empty(len(expected), np.uint8)
+        try:
+            self.read([target], [address])
+        except OSError:
+            return False
+        return target.tobytes() == expected
+
+
+#: Yama's ``prctl`` option naming the one process (besides ancestors) that may read this one's memory
+_PR_SET_PTRACER = 0x59616D61
+#: the worker (pid) this process has named so, if any: the option holds one process at a time
+_reads_granted_to: int | None = None
+
+
+def _yama_scope() -> int:
+    """``kernel.yama.ptrace_scope``: 0 (or no Yama) lets a same-user process read this one's memory, 1 (Ubuntu's
+    default) only ancestors and the process named by ``PR_SET_PTRACER``, 2 and 3 neither."""
+    try:
+        with open("/proc/sys/kernel/yama/ptrace_scope") as file:
+            return int(file.read())
+    except (OSError, ValueError):
+        return 0
+
+
+def _grant_reads(pid: int) -> bool:
+    """Let the worker ``pid`` read this process's memory where Yama would not (scope 1), if no other worker of
+    this process holds that grant already (it names one process: a second grant would revoke the first's)."""
+    global _reads_granted_to
+    scope = _yama_scope()
+    if scope == 0:
+        return True
+    if scope > 1 or _reads_granted_to is not None:
+        return False
+    try:
+        if ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PTRACER, ctypes.c_ulong(pid), 0, 0, 0) != 0:
+            return False
+    except (OSError, AttributeError):
+        return False
+    _reads_granted_to = pid
+    return True
+
+
+def _revoke_reads(pid: int) -> None:
+    global _reads_granted_to
+    if _reads_granted_to == pid:
+        try:
+            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PTRACER, ctypes.c_ulong(0), 0, 0, 0)
+        except (OSError, AttributeError):
+            pass
+        _reads_granted_to = None
 
 
 def serve(requests: int, results: int) -> None:
@@ -112,6 +227,8 @@ def serve(requests: int, results: int) -> None:
     Between the settings and the layout it loads its compiled kernels
     (:func:`mmtrack.detect.warm_up`), so that a worker launched before the
     cameras open (:meth:`DetectionProcess.launch`) keeps up from their first frame.
+    The layout carries a probe of the caller's memory; the worker answers whether it could read it, which
+    decides how frames are sent (pulled, or through the slots).
     """
     import cv2
 
@@ -124,7 +241,9 @@ def serve(requests: int, results: int) -> None:
         return
     if layout is None:  # launched, closed before any frame
         return
-    memory_name, slots, shape, dtype = layout
+    memory_name, slots, shape, dtype, probe = layout  # probe: (caller's pid, address, its bytes) or None
+    reader = CrossMemoryReader(probe[0] if probe is not None else os.getppid())
+    write_message(results, ("layout", probe is not None and reader.can_read(probe[1], probe[2])))
     memory = shared_memory.SharedMemory(name=memory_name)
     # The caller owns the segment. Python < 3.13 registers every attachment with a resource tracker that
     # would unlink it when this process ends (and warn of a leak): only the creator's tracker should.
@@ -134,8 +253,10 @@ def serve(requests: int, results: int) -> None:
         resource_tracker.unregister(memory._name, "shared_memory")  # type: ignore[attr-defined]  # noqa: SLF001 - no public handle before 3.13
     except (ImportError, AttributeError, KeyError):
         pass
-    ring = np.ndarray((slots, 2, *shape), dtype=np.dtype(dtype), buffer=memory.buf)
+    pulled_up_to = np.ndarray((1,), dtype=np.int64, buffer=memory.buf)
+    ring = np.ndarray((slots, 2, *shape), dtype=np.dtype(dtype), buffer=memory.buf, offset=_HEADER_BYTES)
     left = right = None
+    pulled: list[np.ndarray] = [np.empty(0, np.uint8), np.empty(0, np.uint8)]  # each camera's last pulled frame
     left_detector, right_detector = BlobDetector(config), BlobDetector(config)
     try:
         while True:
@@ -147,15 +268,26 @@ def serve(requests: int, results: int) -> None:
             if request is None:
                 break
             slot, images = request
-            left, right = (ring[slot, 0], ring[slot, 1]) if slot != _INLINE else images
             answer: tuple[PackedBlobs | None, PackedBlobs | None, str | None]
             try:
+                if slot == _PULLED:
+                    sequence, spans = images
+                    try:
+                        for side, (_, image_shape, image_dtype) in enumerate(spans):
+                            if pulled[side].shape != image_shape or pulled[side].dtype.str != image_dtype:
+                                pulled[side] = np.empty(image_shape, np.dtype(image_dtype))
+                        reader.read(pulled, [address for address, _, _ in spans])
+                    finally:  # read or not, the caller may go on: it waits for this before reading its source
+                        pulled_up_to[0] = sequence
+                    left, right = pulled
+                else:
+                    left, right = (ring[slot, 0], ring[slot, 1]) if slot != _INLINE else images
                 answer = (packed(left_detector.detect(left)), packed(right_detector.detect(right)), None)
             except Exception as exc:  # noqa: BLE001 - handed to the caller, who raises it
                 answer = (None, None, f"{type(exc).__name__}: {exc}")
             write_message(results, answer)
     finally:
-        del ring, left, right
+        del ring, pulled_up_to, left, right
         memory.close()
 
 
@@ -168,13 +300,20 @@ class DetectionProcess:
     the context ends, whatever happened.
     """
 
-    def __init__(self, config: DetectorConfig, depth: int = 2) -> None:
+    def __init__(self, config: DetectorConfig, depth: int = 2, pull: bool = True) -> None:
+        """``pull``: let the worker read frames from this process's memory where the kernel allows it (else,
+        or with False, they are copied into the slots)."""
         self.config = config
         self.depth = depth
         self.slots = depth + 1  # the slot the worker reads never collides with the one being written
+        self.pull = pull
+        #: whether frames are being pulled by the worker (known once the first frame's layout is answered)
+        self.pulling = False
         self._process: subprocess.Popen | None = None
         self._memory: shared_memory.SharedMemory | None = None
         self._ring: np.ndarray | None = None
+        self._pulled_up_to: np.ndarray | None = None  # in the segment's header, written by the worker
+        self._pulls_sent = 0
         self._abandoned: weakref.finalize | None = None
         self._warm_up_blobs: int | None = None  # reported by the worker once its kernels are loaded
 
@@ -207,11 +346,25 @@ class DetectionProcess:
         return self._warm_up_blobs
 
     def _start(self, frame: StereoFrame) -> None:
-        self.launch()
+        """The shared segment, sized by the first frame, and the layout message; waits for the worker's answer
+        to its probe: whether it can pull frames from this process's memory."""
+        self.wait_ready()
+        assert self._process is not None
         shape, dtype = frame.left.shape, frame.left.dtype
-        self._memory = shared_memory.SharedMemory(create=True, size=self.slots * 2 * frame.left.nbytes)
-        self._ring = np.ndarray((self.slots, 2, *shape), dtype=dtype, buffer=self._memory.buf)
-        self._put((self._memory.name, self.slots, shape, dtype.str))
+        self._memory = shared_memory.SharedMemory(create=True,
+                                                  size=_HEADER_BYTES + self.slots * 2 * frame.left.nbytes)
+        self._pulled_up_to = np.ndarray((1,), dtype=np.int64, buffer=self._memory.buf)
+        self._pulled_up_to[0] = 0
+        self._ring = np.ndarray((self.slots, 2, *shape), dtype=dtype, buffer=self._memory.buf, offset=_HEADER_BYTES)
+        probe = np.frombuffer(os.urandom(64), dtype=np.uint8).copy()  # alive until the answer below
+        asked = (os.getpid(), probe.ctypes.data, probe.tobytes()) if self.pull and _grant_reads(
+            self._process.pid) else None
+        self._put((self._memory.name, self.slots, shape, dtype.str, asked))
+        answer = self._read()
+        if not (isinstance(answer, tuple) and len(answer) == 2 and answer[0] == "layout"):
+            raise RuntimeError(f"the detection process answered {answer!r} where it should answer the layout")
+        self.pulling = asked is not None and answer[1] is True
+        del probe
 
     def _put(self, message) -> None:
         assert self._process is not None and self._process.stdin is not None
@@ -219,6 +372,11 @@ class DetectionProcess:
 
     def _send(self, slot: int, frame: StereoFrame) -> int:
         assert self._ring is not None
+        if self.pulling and frame.left.flags.c_contiguous and frame.right.flags.c_contiguous:
+            self._pulls_sent += 1
+            self._put((_PULLED, (self._pulls_sent, [(image.ctypes.data, image.shape, image.dtype.str)
+                                                    for image in (frame.left, frame.right)])))
+            return _PULLED
         fits = all(image.shape == self._ring.shape[2:] and image.dtype == self._ring.dtype
                    for image in (frame.left, frame.right))
         if not fits:
@@ -228,6 +386,17 @@ class DetectionProcess:
         self._ring[slot, 1] = frame.right
         self._put((slot, None))
         return slot
+
+    def _wait_pulled(self) -> None:
+        """Return once the worker has read every frame sent to be pulled: their buffers are the source's again.
+        (It reads each as soon as it takes the request, well before its blobs are due.)"""
+        if self._pulled_up_to is None:
+            return
+        while self._pulled_up_to[0] < self._pulls_sent:
+            assert self._process is not None
+            if self._process.poll() is not None:
+                raise RuntimeError(f"the detection process stopped (exit status {self._process.poll()})")
+            time.sleep(0)
 
     def _read(self):
         assert self._process is not None and self._process.stdout is not None
@@ -260,6 +429,7 @@ class DetectionProcess:
         iterator = iter(frames)
         caller = 0.0  # seconds the caller took over the last frame yielded
         while True:
+            self._wait_pulled()
             asked, asked_cpu = time.perf_counter(), time.thread_time()
             frame = next(iterator, None)
             if frame is None:
@@ -291,11 +461,12 @@ class DetectionProcess:
                 process.stdin.close()
             except OSError:  # it is gone already
                 process.kill()
+            _revoke_reads(process.pid)
             # An interpreter takes a few tenths of a second to exit: reap it in the background instead of
             # holding up the end of the caller's stream (unlinking the memory below is safe meanwhile).
             threading.Thread(target=_reap, args=(process,), daemon=True).start()
         if self._memory is not None:
-            self._ring = None
+            self._ring = self._pulled_up_to = None
             self._memory.close()
             self._memory.unlink()
             self._memory = None
@@ -303,6 +474,7 @@ class DetectionProcess:
 
 def _abandon(process: subprocess.Popen) -> None:
     """End a worker no one closed: at the end of its requests it stops by itself."""
+    _revoke_reads(process.pid)
     try:
         assert process.stdin is not None  # started with stdin=PIPE
         process.stdin.close()

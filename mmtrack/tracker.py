@@ -54,6 +54,9 @@ class Tracker:
         #: lag-delayed smoothed estimates that became final during the last call
         self.smoothed: list[PoseEstimate] = []
         self._launched: DetectionProcess | None = None  # the pipelined mode's worker, started by warm_up
+        #: in the last pipelined run, whether the worker read the frames from this process's memory itself (else
+        #: they were copied into shared memory: ``mmtrack/detection_process.py``); None before any
+        self.frames_pulled: bool | None = None
 
     @classmethod
     def from_files(cls, rig: str | Path, bodies: str | Path, config: str | Path | None = None) -> Tracker:
@@ -161,7 +164,9 @@ class Tracker:
         """
         launched, self._launched = self._launched, None
         with launched or DetectionProcess(self.config.detection, self.PIPELINE_DEPTH) as worker:
-            yield from worker.detected(frames)
+            for detected in worker.detected(frames):
+                self.frames_pulled = worker.pulling
+                yield detected
 
     def keep_smoothed(self) -> None:
         """Keep the lag-delayed smoothed estimates from now on (``smoother.smoothed: true``)."""

@@ -344,24 +344,97 @@ def test_messages_of_any_size_cross_a_pipe_whole() -> None:
     os.close(read_end)
 
 
-def test_the_detection_worker_takes_frames_of_another_size_through_the_pipe() -> None:
-    """Slots are sized by the first frame; a frame of another size goes inline, and is detected the same."""
+@pytest.mark.parametrize("pull", [True, False])
+def test_the_detection_worker_takes_frames_of_another_size_and_layout(pull: bool) -> None:
+    """Slots are sized by the first frame; a frame of another size goes inline (or is pulled, as any
+    contiguous frame is), a strided view of the slots' size goes through a slot, and each is detected the same."""
     from mmtrack.detect import BlobDetector
     from mmtrack.detection_process import DetectionProcess
     from mmtrack.io.sources import StereoFrame
 
-    frames = list(render_frames(get_scenario("demo"), RIG, seed=4, frames=4))
+    frames = list(render_frames(get_scenario("demo"), RIG, seed=4, frames=5))
     half = [StereoFrame(f.index, f.t, np.ascontiguousarray(f.left[::2, ::2]), np.ascontiguousarray(f.right[::2, ::2]))
-            for f in frames[2:]]
-    stream = frames[:2] + half
+            for f in frames[2:4]]
+    strided = [StereoFrame(f.index, f.t, f.left[:, ::-1], f.right[:, ::-1]) for f in frames[4:]]
+    stream = frames[:2] + half + strided
     config = TrackerConfig().detection
     left, right = BlobDetector(config), BlobDetector(config)
-    with DetectionProcess(config) as worker:
+    with DetectionProcess(config, pull=pull) as worker:
         for frame, (blobs_left, blobs_right) in worker.detected(stream):
             for blobs, detector, image in ((blobs_left, left, frame.left), (blobs_right, right, frame.right)):
                 expected = detector.detect(image)
                 assert len(expected) > 0
                 assert blobs.uv.tobytes() == expected.uv.tobytes() and blobs.sigma.tobytes() == expected.sigma.tobytes()
+
+
+def _child_can_read_this_process() -> bool:
+    """Whether a child process may read this one's memory here (the kernel's say, asked independently of the
+    worker: a script that reads a known buffer of ours with process_vm_readv)."""
+    import os
+    import subprocess
+    import sys
+
+    from mmtrack.detection_process import _grant_reads, _reads_granted_to
+
+    probe = np.frombuffer(os.urandom(32), dtype=np.uint8).copy()
+    # the child reads once its stdin closes: after this process has granted it the reads, where that is needed
+    script = ("import sys; from mmtrack.detection_process import CrossMemoryReader; sys.stdin.read(); "
+              f"print(CrossMemoryReader({os.getpid()}).can_read({probe.ctypes.data}, "
+              f"bytes.fromhex('{probe.tobytes().hex()}')))")
+    child = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, stdin=subprocess.PIPE, text=True)
+    held = _reads_granted_to
+    granted = _grant_reads(child.pid) if held is None else False
+    child.stdin.close()
+    answer = child.stdout.read().strip()
+    child.wait(timeout=60)
+    if held is None and granted:
+        from mmtrack.detection_process import _revoke_reads
+
+        _revoke_reads(child.pid)
+    return granted and answer == "True"
+
+
+def test_a_pulling_worker_is_safe_with_a_source_that_reuses_its_buffers() -> None:
+    """Where the kernel lets the worker read this process's memory it pulls each frame itself; a source that
+    writes every frame into the same two arrays (as a camera driver may) still gets each frame's own blobs,
+    because it is not asked for the next frame before the worker has read the last. Without that wait, the
+    source's next write races the worker's read of the frame before it."""
+    from mmtrack.detect import BlobDetector
+    from mmtrack.detection_process import DetectionProcess
+    from mmtrack.io.sources import StereoFrame
+
+    frames = list(render_frames(get_scenario("two-bodies"), RIG, seed=6, frames=24))
+    config = TrackerConfig().detection
+    left_detector, right_detector = BlobDetector(config), BlobDetector(config)
+    expected = [(left_detector.detect(f.left).uv.tobytes(), right_detector.detect(f.right).uv.tobytes())
+                for f in frames]
+    assert len({uv for uv, _ in expected}) == len(frames)  # every frame's blobs differ: a stale read would show
+    left, right = np.empty_like(frames[0].left), np.empty_like(frames[0].right)
+
+    def reusing():
+        for f in frames:
+            np.copyto(left, f.left)
+            np.copyto(right, f.right)
+            yield StereoFrame(f.index, f.t, left, right)
+
+    with DetectionProcess(config) as worker:
+        got = [(blobs_left.uv.tobytes(), blobs_right.uv.tobytes()) for _, (blobs_left, blobs_right)
+               in worker.detected(reusing())]
+        pulling = worker.pulling
+    assert got == expected
+    assert pulling == _child_can_read_this_process()
+
+
+def test_a_refused_cross_memory_read_is_an_error_not_a_frame() -> None:
+    """A span the kernel will not read (here: an address no process maps) raises OSError, and the probe says no."""
+    import os
+
+    from mmtrack.detection_process import CrossMemoryReader
+
+    reader = CrossMemoryReader(os.getpid())
+    with pytest.raises(OSError, match="process_vm_readv"):
+        reader.read([np.empty(16, np.uint8)], [8])
+    assert not reader.can_read(8, bytes(16))
 
 
 def test_a_launched_detection_worker_ends_however_it_is_left() -> None:
