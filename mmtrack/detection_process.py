@@ -40,7 +40,7 @@ import time
 import weakref
 from collections import deque
 from collections.abc import Iterable, Iterator
-from multiprocessing import shared_memory
+from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
@@ -244,15 +244,7 @@ def serve(requests: int, results: int) -> None:
     memory_name, slots, shape, dtype, probe = layout  # probe: (caller's pid, address, its bytes) or None
     reader = CrossMemoryReader(probe[0] if probe is not None else os.getppid())
     write_message(results, ("layout", probe is not None and reader.can_read(probe[1], probe[2])))
-    memory = shared_memory.SharedMemory(name=memory_name)
-    # The caller owns the segment. Python < 3.13 registers every attachment with a resource tracker that
-    # would unlink it when this process ends (and warn of a leak): only the creator's tracker should.
-    try:
-        from multiprocessing import resource_tracker
-
-        resource_tracker.unregister(memory._name, "shared_memory")  # type: ignore[attr-defined]  # noqa: SLF001 - no public handle before 3.13
-    except (ImportError, AttributeError, KeyError):
-        pass
+    memory = _attach(memory_name)
     pulled_up_to = np.ndarray((1,), dtype=np.int64, buffer=memory.buf)
     ring = np.ndarray((slots, 2, *shape), dtype=np.dtype(dtype), buffer=memory.buf, offset=_HEADER_BYTES)
     left = right = None
@@ -289,6 +281,24 @@ def serve(requests: int, results: int) -> None:
     finally:
         del ring, pulled_up_to, left, right
         memory.close()
+
+
+def _attach(name: str) -> shared_memory.SharedMemory:
+    """The caller's segment, untracked here: the caller owns it.
+
+    Python < 3.13 registers every attachment with a resource tracker of the attaching process, which would
+    unlink the segment when this process ends (and warn of a leak), and which is a third interpreter started
+    at the first frame (~40 ms of CPU, on two cores, in the first frames' time). 3.13 has ``track=False``;
+    before it, registration is skipped while attaching (the module looks ``register`` up at each call).
+    """
+    if sys.version_info >= (3, 13):
+        return shared_memory.SharedMemory(name=name, track=False)  # type: ignore[call-arg]  # 3.13's
+    register = resource_tracker.register
+    resource_tracker.register = lambda name, rtype: None
+    try:
+        return shared_memory.SharedMemory(name=name)
+    finally:
+        resource_tracker.register = register
 
 
 class DetectionProcess:
@@ -333,6 +343,10 @@ class DetectionProcess:
             # a worker launched and then dropped without close() (a tracker warmed up, never run) ends with it
             self._abandoned = weakref.finalize(self, _abandon, self._process)
             self._put(self.config)
+            # The shared segment, made at the first frame, needs multiprocessing's resource tracker: a third
+            # interpreter, whose start (~40 ms of CPU) fell in the first frames, beside the worker and this one,
+            # on two cores. Started now, it starts while the worker loads its kernels.
+            resource_tracker.ensure_running()
 
     def wait_ready(self) -> int:
         """Launch the worker if need be and wait until its kernels are loaded; returns the blobs its warm-up
