@@ -425,6 +425,30 @@ def test_a_pulling_worker_is_safe_with_a_source_that_reuses_its_buffers() -> Non
     assert pulling == _child_can_read_this_process()
 
 
+def test_the_worker_attaches_to_the_callers_segment_without_a_resource_tracker_of_its_own() -> None:
+    """An attachment must neither start a tracker in the attaching process (a third interpreter in the first
+    frames' time) nor leave the segment to be unlinked when it ends: the caller owns it."""
+    import subprocess
+    import sys
+    from multiprocessing import shared_memory
+
+    segment = shared_memory.SharedMemory(create=True, size=64)
+    try:
+        segment.buf[:5] = b"hello"
+        script = ("from multiprocessing import resource_tracker; from mmtrack.detection_process import _attach; "
+                  f"m = _attach({segment.name!r}); print(bytes(m.buf[:5]).decode(), "
+                  "resource_tracker._resource_tracker._pid is None); m.close()")
+        answer = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
+        assert answer.stdout.split() == ["hello", "True"], answer.stderr
+        assert "leaked" not in answer.stderr
+        again = shared_memory.SharedMemory(name=segment.name)  # still there once the child has ended
+        assert bytes(again.buf[:5]) == b"hello"
+        again.close()
+    finally:
+        segment.close()
+        segment.unlink()
+
+
 def test_a_refused_cross_memory_read_is_an_error_not_a_frame() -> None:
     """A span the kernel will not read (here: an address no process maps) raises OSError, and the probe says no."""
     import os
