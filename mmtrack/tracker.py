@@ -135,10 +135,20 @@ class Tracker:
         if self.config.tracking.pipelined and self._launched is None:
             self._launched = DetectionProcess(self.config.detection, self.PIPELINE_DEPTH)
             self._launched.launch()
-        twin = Tracker(self.rig, self.bodies, self.config)
         valid = 0
-        for k, (left, right) in enumerate(_warm_up_frames(self.rig, self.bodies, self.WARM_UP_FRAMES)):
-            valid += sum(e.valid for e in twin.process(left, right, k / 30.0))
+        followed = {body.name: False for body in self.bodies}
+        for depth_scale, turn in _WARM_UP_PLACEMENTS:
+            twin = Tracker(self.rig, self.bodies, self.config)
+            counts = dict.fromkeys(followed, 0)
+            for k, (left, right) in enumerate(_warm_up_frames(self.rig, self.bodies, self.WARM_UP_FRAMES,
+                                                              depth_scale, turn)):
+                for estimate in twin.process(left, right, k / 30.0):
+                    counts[estimate.body] += estimate.valid
+            valid += sum(counts.values())
+            followed = {name: done or counts[name] >= self.WARM_UP_FRAMES - 1 for name, done in followed.items()}
+            if all(followed.values()):
+                break
+        _load_rare_kernels(self.rig, self.bodies)
         if self._launched is not None:
             self._launched.wait_ready()  # a new interpreter and its imports: it may take longer than this did
         del twin
@@ -212,10 +222,33 @@ class Tracker:
             yield index, self.finish()
 
 
-def _warm_up_frames(rig: StereoRig, bodies: Sequence[BodyModel], count: int) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+def _load_rare_kernels(rig: StereoRig, bodies: Sequence[BodyModel]) -> None:
+    """Call, once, the compiled kernels that the warm-up's frames cannot reach but a user's stream may, with the
+    argument types of their callers, so that their first real call does not load them (15-20 ms each, on
+    generated scenes): taking the matcher's learned row offset off a detection (it learns one only from a
+    rig's real rectification error, over many frames), and a flat body's mirror pose (fitted only where the
+    body is far enough for the two poses to look alike)."""
+    from mmtrack.pose import mirrored_start
+
+    width, height = rig.image_size
+    rig.shift_rectified_rows(np.array([[width / 2, height / 2]]), np.zeros(1), "right")
+    for body in bodies:
+        mirrored_start(np.asarray(body.markers, dtype=np.float64), np.eye(3), np.array([0.0, 0.0, 1.0]))
+
+
+#: where :meth:`Tracker.warm_up` puts the bodies, (depth as a multiple of the nearest, turn about the line of sight in
+#: radians), tried in turn until each body has been followed through the frames: a body of the user's may not be
+#: found at the first (two of sixteen generated scenes: markers hidden or merged, facing the cameras up close),
+#: and then the whole tracking path stayed cold, its kernels loaded by the first real frames (~170 ms)
+_WARM_UP_PLACEMENTS = ((1.0, 0.0), (2.0, 0.7), (3.0, 1.6), (1.5, 2.5))
+
+
+def _warm_up_frames(rig: StereoRig, bodies: Sequence[BodyModel], count: int, depth_scale: float = 1.0,
+                    turn: float = 0.0) -> Iterator[tuple[np.ndarray, np.ndarray]]:
     """Stereo frames of the bodies one above the other (rows apart, so that stereo matching cannot confuse
-    them), facing the cameras, drifting slowly: bright soft-edged discs on a dark background, as a minimal
-    exposure sees retroreflectors."""
+    them), facing the cameras and turned by ``turn`` about the line of sight, drifting slowly: bright
+    soft-edged discs on a dark background, as a minimal exposure sees retroreflectors. ``depth_scale``
+    times the depth at which a body spans a quarter of the image's width."""
     from mmtrack.geometry import so3_exp
 
     width, height = rig.image_size
@@ -226,7 +259,7 @@ def _warm_up_frames(rig: StereoRig, bodies: Sequence[BodyModel], count: int) -> 
         centred = body.markers - body.markers.mean(axis=0)
         extent = max(float(np.ptp(centred, axis=0).max()), body.marker_diameter)
         band = min(0.25 * width, 0.6 * height / len(bodies))  # pixels the body may span
-        depth = max(focal * extent / band, 0.3)
+        depth = max(focal * extent / band, 0.3) * depth_scale
         normal = np.asarray(body.normal, dtype=np.float64)
         axis = np.cross(normal, toward_cameras)  # turn the body's normal towards the cameras
         angle = float(np.arctan2(np.linalg.norm(axis), normal @ toward_cameras))
@@ -234,6 +267,7 @@ def _warm_up_frames(rig: StereoRig, bodies: Sequence[BodyModel], count: int) -> 
             R = so3_exp(axis / np.linalg.norm(axis) * angle)
         else:
             R = np.eye(3) if angle < np.pi / 2 else so3_exp(np.array([np.pi, 0.0, 0.0]))
+        R = so3_exp(np.array([0.0, 0.0, turn])) @ R
         down = ((i + 0.5) / len(bodies) - 0.5) * height * depth / focal
         centre = np.array([0.0, down, depth]) - R @ body.markers.mean(axis=0)
         placed.append((body, R, centre, depth))

@@ -264,7 +264,11 @@ def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection
                             if matches.epipolar_offset is not None else np.zeros(len(kept)))
     if shift and offset is not None:
         uv_right = remove_epipolar_offset(rig, uv_right, offset)
-    points, error = triangulate_pixels(rig, matches.uv_left, uv_right)
+    # No pairs (every marker hidden): the same empty arrays, without calling the compiled kernels from here. Frames
+    # with pairs call them inside the one above, and this entry of theirs is loaded only when first called: ~20 ms
+    # on the first occlusion of a tracker's run, a frame's latency.
+    points, error = triangulate_pixels(rig, matches.uv_left, uv_right) if len(uv_right) else (np.zeros((0, 3)),
+                                                                                               np.zeros(0))
     if len(points):
         depth_right = rig.to_right_frame(points)[:, 2]
         keep = (error <= max_reprojection_px) & (points[:, 2] > 0) & (depth_right > 0)
@@ -272,7 +276,8 @@ def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection
         keep = np.zeros(0, dtype=bool)
     covariance = None
     if sigma_left is not None and sigma_right is not None:
-        covariance = point_covariance(rig, points[keep], sigma_left[keep], sigma_right[keep])
+        covariance = (point_covariance(rig, points[keep], sigma_left[keep], sigma_right[keep]) if keep.any()
+                      else np.zeros((0, 3, 3)))
     return MarkerPoints(
         covariance=covariance,
         points=points[keep],

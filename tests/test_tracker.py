@@ -81,6 +81,50 @@ class _Cycle:
     me: _Cycle
 
 
+#: run in a fresh interpreter (this one has loaded every kernel already): per generated scene, a tracker warmed up,
+#: then its stream tracked; prints the compiled kernels that stream loaded for the first time
+_COLD_KERNELS_SCRIPT = """
+import sys, numba
+from mmtrack.config import TrackerConfig
+from mmtrack.sim.generalization import generate_scenes
+from mmtrack.sim.record import render_frames
+from mmtrack.tracker import Tracker
+from mmtrack.sim.testbed import get_scenario, paper_rig
+wanted = sys.argv[1].split(",")
+generated = list(generate_scenes(max(int(k) for k in wanted if k.isdigit()) + 1, 30, 0))
+def signatures():
+    return {(m.__name__, name): set(map(str, obj.signatures)) for m in list(sys.modules.values())
+            if getattr(m, "__name__", "").startswith("mmtrack") for name, obj in vars(m).items()
+            if isinstance(obj, numba.core.registry.CPUDispatcher)}
+for k in wanted:
+    scene, rig, seed = (generated[int(k)], generated[int(k)].rig, generated[int(k)].seed) if k.isdigit() else (
+        get_scenario(k), paper_rig(), 0)
+    tracker = Tracker(rig, scene.bodies, TrackerConfig())
+    tracker.warm_up()
+    before = signatures()
+    for frame in render_frames(scene, rig, seed=seed, frames=120):
+        tracker.process(frame.left, frame.right, frame.t)
+    print(k, sorted(module + "." + name for (module, name), sigs in signatures().items()
+                    if sigs - before.get((module, name), set())))
+"""
+
+
+def test_after_a_warm_up_a_users_stream_loads_no_compiled_kernel() -> None:
+    """numba loads a kernel on its first call with each argument layout: 15-20 ms each, ~170 ms a frame where the
+    warm-up had not reached the tracking path. Generated scene 7 is a body the warm-up's first placement does not
+    find (six disc markers, up close), scene 9 a flat one that comes to need its mirror pose, and the bench's
+    occlusion hides every marker (a frame with no stereo pairs): after the warm-up, their streams must load
+    nothing. Each is checked after the ones before it in one fresh interpreter (what an earlier one loaded is not
+    counted against a later one)."""
+    import subprocess
+    import sys
+
+    result = subprocess.run([sys.executable, "-c", _COLD_KERNELS_SCRIPT, "occlusion,7,9"], capture_output=True,
+                            text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert result.stdout.split("\n")[:3] == ["occlusion []", "7 []", "9 []"], result.stdout
+
+
 def test_a_warm_up_tracks_its_own_bodies_and_leaves_the_tracker_as_it_was(recording: Path) -> None:
     """The warm-up (run before live cameras start) must reach the smoother, on rigs and bodies it was not made
     for, and must not touch the tracker it warms: the same frames give the same estimates, bit for bit."""
