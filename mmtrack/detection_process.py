@@ -176,6 +176,8 @@ class CrossMemoryReader:
 
 #: Yama's ``prctl`` option naming the one process (besides ancestors) that may read this one's memory
 _PR_SET_PTRACER = 0x59616D61
+#: prctl's remaining arguments, unsigned longs (passed as such: it is variadic)
+_UNUSED_PRCTL_ARGUMENTS = (ctypes.c_ulong(0), ctypes.c_ulong(0), ctypes.c_ulong(0))
 #: the worker (pid) this process has named so, if any: the option holds one process at a time
 _reads_granted_to: int | None = None
 
@@ -190,6 +192,15 @@ def _yama_scope() -> int:
         return 0
 
 
+def _set_ptracer(pid: int) -> bool:
+    """``prctl(PR_SET_PTRACER, pid)``: name the process that may read this one's memory (0: none)."""
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PTRACER, ctypes.c_ulong(pid),
+                                                       *_UNUSED_PRCTL_ARGUMENTS) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 def _grant_reads(pid: int) -> bool:
     """Let the worker ``pid`` read this process's memory where Yama would not (scope 1), if no other worker of
     this process holds that grant already (it names one process: a second grant would revoke the first's)."""
@@ -197,12 +208,7 @@ def _grant_reads(pid: int) -> bool:
     scope = _yama_scope()
     if scope == 0:
         return True
-    if scope > 1 or _reads_granted_to is not None:
-        return False
-    try:
-        if ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PTRACER, ctypes.c_ulong(pid), 0, 0, 0) != 0:
-            return False
-    except (OSError, AttributeError):
+    if scope > 1 or _reads_granted_to is not None or not _set_ptracer(pid):
         return False
     _reads_granted_to = pid
     return True
@@ -211,10 +217,7 @@ def _grant_reads(pid: int) -> bool:
 def _revoke_reads(pid: int) -> None:
     global _reads_granted_to
     if _reads_granted_to == pid:
-        try:
-            ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PTRACER, ctypes.c_ulong(0), 0, 0, 0)
-        except (OSError, AttributeError):
-            pass
+        _set_ptracer(0)
         _reads_granted_to = None
 
 

@@ -449,6 +449,29 @@ def test_the_worker_attaches_to_the_callers_segment_without_a_resource_tracker_o
         segment.unlink()
 
 
+def test_reads_of_the_callers_memory_are_granted_as_yama_allows(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Scope 0 needs no grant; scope 1 names one worker at a time (a second would revoke the first's reads, so it
+    is refused and uses the slots), and the grant is free again once that worker is closed; scopes 2-3 never."""
+    from mmtrack import detection_process
+
+    named: list[int] = []
+    monkeypatch.setattr(detection_process, "_set_ptracer", lambda pid: named.append(pid) or True)
+    monkeypatch.setattr(detection_process, "_reads_granted_to", None)
+    monkeypatch.setattr(detection_process, "_yama_scope", lambda: 0)
+    assert detection_process._grant_reads(101) and named == []
+    monkeypatch.setattr(detection_process, "_yama_scope", lambda: 1)
+    assert detection_process._grant_reads(101) and named == [101]
+    assert not detection_process._grant_reads(102) and named == [101]
+    detection_process._revoke_reads(102)  # not the holder: nothing changes
+    assert named == [101]
+    detection_process._revoke_reads(101)
+    assert named == [101, 0]
+    assert detection_process._grant_reads(102) and named == [101, 0, 102]
+    detection_process._revoke_reads(102)
+    monkeypatch.setattr(detection_process, "_yama_scope", lambda: 2)
+    assert not detection_process._grant_reads(103) and named == [101, 0, 102, 0]
+
+
 def test_a_refused_cross_memory_read_is_an_error_not_a_frame() -> None:
     """A span the kernel will not read (here: an address no process maps) raises OSError, and the probe says no."""
     import os
