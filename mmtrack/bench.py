@@ -221,7 +221,8 @@ def run_pipelined(rig, bodies, frames: list, config: TrackerConfig, repeat: int 
             end = time.perf_counter()
             if len(out) == 10:
                 start = end
-        pulled = pulled or bool(tracker.frames_pulled)
+        if pipelined:
+            pulled = pulled or (tracker.frames_pulled or 0) >= len(stream) // 2
         if results.setdefault(pipelined, out) != out:
             results[pipelined] = []  # a mode that does not repeat itself cannot agree with the other
         frames_timed[pipelined] += len(out) - 10

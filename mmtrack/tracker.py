@@ -54,9 +54,9 @@ class Tracker:
         #: lag-delayed smoothed estimates that became final during the last call
         self.smoothed: list[PoseEstimate] = []
         self._launched: DetectionProcess | None = None  # the pipelined mode's worker, started by warm_up
-        #: in the last pipelined run, whether the worker read the frames from this process's memory itself (else
-        #: they were copied into shared memory: ``mmtrack/detection_process.py``); None before any
-        self.frames_pulled: bool | None = None
+        #: in the last pipelined run, how many frames the worker read from this process's memory itself (the others
+        #: were copied into shared memory: ``mmtrack/detection_process.py``); None before any
+        self.frames_pulled: int | None = None
 
     @classmethod
     def from_files(cls, rig: str | Path, bodies: str | Path, config: str | Path | None = None) -> Tracker:
@@ -175,7 +175,7 @@ class Tracker:
         launched, self._launched = self._launched, None
         with launched or DetectionProcess(self.config.detection, self.PIPELINE_DEPTH) as worker:
             for detected in worker.detected(frames):
-                self.frames_pulled = worker.pulling
+                self.frames_pulled = worker.frames_pulled
                 yield detected
 
     def keep_smoothed(self) -> None:

@@ -425,6 +425,41 @@ def test_a_pulling_worker_is_safe_with_a_source_that_reuses_its_buffers() -> Non
     assert pulling == _child_can_read_this_process()
 
 
+def test_a_worker_pulls_the_frames_of_a_busy_caller_and_is_handed_those_of_an_idle_one() -> None:
+    """A caller with work in hand between frames (a recording) leaves the copy to the worker; one that waits on
+    its source longer than it works (a camera at its frame rate) waits for each frame's blobs at once, and
+    copies the frame into a slot itself. Both get each frame's own blobs."""
+    import time
+
+    from mmtrack.detect import BlobDetector
+    from mmtrack.detection_process import DetectionProcess
+
+    frames = list(render_frames(get_scenario("demo"), RIG, seed=8, frames=8))
+    config = TrackerConfig().detection
+    detector = BlobDetector(config)
+    expected = [detector.detect(f.left).uv.tobytes() for f in frames]
+
+    def slow():
+        for frame in frames:
+            time.sleep(0.05)
+            yield frame
+
+    for source, busy in ((frames, True), (slow(), False)):
+        with DetectionProcess(config) as worker:
+            got = []
+            for _, (blobs_left, _) in worker.detected(source):
+                got.append(blobs_left.uv.tobytes())
+                if busy:  # the caller's work on each frame
+                    end = time.thread_time() + 0.01
+                    while time.thread_time() < end:
+                        pass
+            pulled = worker.frames_pulled
+            pulling = worker.pulling
+        assert got == expected
+        if pulling:
+            assert (pulled >= len(frames) - 2) if busy else pulled == 0, (busy, pulled)
+
+
 def test_the_worker_attaches_to_the_callers_segment_without_a_resource_tracker_of_its_own() -> None:
     """An attachment must neither start a tracker in the attaching process (a third interpreter in the first
     frames' time) nor leave the segment to be unlinked when it ends: the caller owns it."""
