@@ -247,8 +247,8 @@ def serve(requests: int, results: int) -> None:
     if layout is None:  # launched, closed before any frame
         return
     memory_name, slots, shape, dtype, probe = layout  # probe: (caller's pid, address, its bytes) or None
-    reader = CrossMemoryReader(probe[0] if probe is not None else os.getppid())
-    write_message(results, ("layout", probe is not None and reader.can_read(probe[1], probe[2])))
+    reader = CrossMemoryReader(probe[0]) if probe is not None else None
+    write_message(results, ("layout", reader is not None and reader.can_read(probe[1], probe[2])))
     memory = _attach(memory_name)
     pulled_up_to = np.ndarray((1,), dtype=np.int64, buffer=memory.buf)
     ring = np.ndarray((slots, 2, *shape), dtype=np.dtype(dtype), buffer=memory.buf, offset=_HEADER_BYTES)
@@ -268,6 +268,7 @@ def serve(requests: int, results: int) -> None:
             answer: tuple[PackedBlobs | None, PackedBlobs | None, str | None]
             try:
                 if slot == _PULLED:
+                    assert reader is not None  # only a worker that answered it can pull is sent these
                     sequence, spans = images
                     try:
                         for side, (_, image_shape, image_dtype) in enumerate(spans):
@@ -384,7 +385,6 @@ class DetectionProcess:
         if not (isinstance(answer, tuple) and len(answer) == 2 and answer[0] == "layout"):
             raise RuntimeError(f"the detection process answered {answer!r} where it should answer the layout")
         self.pulling = asked is not None and answer[1] is True
-        del probe
 
     def _put(self, message) -> None:
         assert self._process is not None and self._process.stdin is not None

@@ -174,9 +174,10 @@ class Tracker:
         """
         launched, self._launched = self._launched, None
         with launched or DetectionProcess(self.config.detection, self.PIPELINE_DEPTH) as worker:
-            for detected in worker.detected(frames):
+            try:
+                yield from worker.detected(frames)
+            finally:
                 self.frames_pulled = worker.frames_pulled
-                yield detected
 
     def keep_smoothed(self) -> None:
         """Keep the lag-delayed smoothed estimates from now on (``smoother.smoothed: true``)."""

@@ -38,6 +38,10 @@ def iterative_ls(
     """
     xy_left = np.ascontiguousarray(np.asarray(xy_left, dtype=np.float64).reshape(-1, 2))
     xy_right = np.ascontiguousarray(np.asarray(xy_right, dtype=np.float64).reshape(-1, 2))
+    if len(xy_left) == 0:
+        # no call into the kernel: frames with pairs reach it compiled inside :func:`triangulate_matches`' own,
+        # and this entry of it is loaded when first called, ~20 ms at the first frame with every marker hidden
+        return np.zeros((0, 3))
     return _iterative_ls(np.ascontiguousarray(P_left, dtype=np.float64),
                          np.ascontiguousarray(P_right, dtype=np.float64), xy_left, xy_right, MAX_ITERATIONS)
 
@@ -144,6 +148,8 @@ def point_covariance(rig: StereoRig, points: np.ndarray, sigma_left: np.ndarray,
     Rectified and raw pixels are taken to have the same scale, which is a
     first-order statement anyway.
     """
+    if len(points) == 0:  # no call into the kernel (as :func:`iterative_ls`)
+        return np.zeros((0, 3, 3))
     rect = rig.rectification
     return _covariance_terms(np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3),
                              np.ascontiguousarray(sigma_left, dtype=np.float64),
@@ -264,11 +270,7 @@ def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection
                             if matches.epipolar_offset is not None else np.zeros(len(kept)))
     if shift and offset is not None:
         uv_right = remove_epipolar_offset(rig, uv_right, offset)
-    # No pairs (every marker hidden): the same empty arrays, without calling the compiled kernels from here. Frames
-    # with pairs call them inside the one above, and this entry of theirs is loaded only when first called: ~20 ms
-    # on the first occlusion of a tracker's run, a frame's latency.
-    points, error = triangulate_pixels(rig, matches.uv_left, uv_right) if len(uv_right) else (np.zeros((0, 3)),
-                                                                                               np.zeros(0))
+    points, error = triangulate_pixels(rig, matches.uv_left, uv_right)
     if len(points):
         depth_right = rig.to_right_frame(points)[:, 2]
         keep = (error <= max_reprojection_px) & (points[:, 2] > 0) & (depth_right > 0)
@@ -276,8 +278,7 @@ def triangulate_matches(rig: StereoRig, matches: StereoMatches, max_reprojection
         keep = np.zeros(0, dtype=bool)
     covariance = None
     if sigma_left is not None and sigma_right is not None:
-        covariance = (point_covariance(rig, points[keep], sigma_left[keep], sigma_right[keep]) if keep.any()
-                      else np.zeros((0, 3, 3)))
+        covariance = point_covariance(rig, points[keep], sigma_left[keep], sigma_right[keep])
     return MarkerPoints(
         covariance=covariance,
         points=points[keep],
