@@ -256,40 +256,46 @@ def cmd_track(args: argparse.Namespace) -> int:
         return dataclasses.replace(config, smoother=dataclasses.replace(config.smoother, estimate=args.estimate))
 
     tracker: Tracker | None = None
-
-    def warm_up(config, rig, bodies) -> None:
-        # live cameras would drop their first frames while the compiled kernels load on their first calls
-        nonlocal tracker
-        tracker = Tracker(rig, bodies, with_estimate(config))
-        tracker.warm_up()
-
-    config, rig, bodies, source = _load_tracking_inputs(args, with_bodies=True, before_cameras=warm_up)
-    config = with_estimate(config)
-    if tracker is None:  # a recording: nothing to warm up before
-        tracker = Tracker(rig, bodies, config)
-    frames = tracked = 0
-    progress = _Progress(source.count)
-    start = time.perf_counter()
-    names = [b.name for b in bodies]
+    publish_kinds = list(dict.fromkeys(args.publish or []))  # each once, in the order given
     with contextlib.ExitStack() as outputs:
         sinks: list[PoseWriter] = []
-        if args.out is not None:
-            writer = open_pose_writer(args.out, names, args.format, config.publish)
-            outputs.callback(writer.close)
-            sinks.append(writer)
-        publish_kinds = list(dict.fromkeys(args.publish or []))  # each once, in the order given
-        if publish_kinds:
-            from mmtrack.io.publish import open_publisher
-        for kind in publish_kinds:
-            publisher = open_publisher(kind, names, config.publish)
-            outputs.callback(publisher.close)
-            sinks.append(publisher)
         viewer = None
-        if args.view is not None:
-            from mmtrack.viewer import RerunViewer
 
-            viewer = RerunViewer(bodies, config.detection, save=args.view or None)
-            outputs.callback(viewer.close)
+        def open_slow_outputs(config, bodies) -> None:
+            # before live cameras: DDS takes ~0.3 s to start, and the cameras' first frames would wait for it
+            nonlocal viewer
+            names = [b.name for b in bodies]
+            if publish_kinds:
+                from mmtrack.io.publish import open_publisher
+            for kind in publish_kinds:
+                publisher = open_publisher(kind, names, config.publish)
+                outputs.callback(publisher.close)
+                sinks.append(publisher)
+            if args.view is not None:
+                from mmtrack.viewer import RerunViewer
+
+                viewer = RerunViewer(bodies, config.detection, save=args.view or None)
+                outputs.callback(viewer.close)
+
+        def before_cameras(config, rig, bodies) -> None:
+            # live cameras would drop their first frames while the compiled kernels load on their first calls
+            nonlocal tracker
+            tracker = Tracker(rig, bodies, with_estimate(config))
+            tracker.warm_up()
+            open_slow_outputs(config, bodies)
+
+        config, rig, bodies, source = _load_tracking_inputs(args, with_bodies=True, before_cameras=before_cameras)
+        config = with_estimate(config)
+        if tracker is None:  # a recording: nothing to warm up before, nor to start outputs ahead of
+            tracker = Tracker(rig, bodies, config)
+            open_slow_outputs(config, bodies)
+        if args.out is not None:  # opened once the cameras are: a camera that fails leaves no empty pose file
+            writer = open_pose_writer(args.out, [b.name for b in bodies], args.format, config.publish)
+            outputs.callback(writer.close)
+            sinks.insert(0, writer)
+        frames = tracked = 0
+        progress = _Progress(source.count)
+        start = time.perf_counter()
         warned_clutter = False
         frame_stream = outputs.enter_context(_frames_of(source, args, rig))
         current = {}

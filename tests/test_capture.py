@@ -203,6 +203,46 @@ def test_cli_live_from_a_played_recording_records_what_it_tracked(recording: Pat
     assert (record / "rig.yaml").exists()
 
 
+def test_cli_live_starts_its_publisher_before_the_cameras(recording: Path, tmp_path: Path, monkeypatch) -> None:
+    """A publisher takes time to start (DDS: ~0.3 s), and cameras opened before it would queue their first frames
+    meanwhile, to be tracked stale or dropped: `mmtrack track` opens it first, then the cameras."""
+    import mmtrack.io.capture as capture
+    import mmtrack.io.publish as publish
+
+    events: list[str] = []
+
+    class Publisher:
+        paths: list[str] = []
+
+        def __init__(self, kind: str) -> None:
+            events.append(f"publisher {kind} opened")
+
+        def write(self, estimates) -> None:
+            if events[-1] != "written":
+                events.append("written")
+
+        def close(self) -> None:
+            events.append("publisher closed")
+
+    opening_cameras = capture.open_live
+
+    def open_live(*args, **kwargs):
+        events.append("cameras opened")
+        return opening_cameras(*args, **kwargs)
+
+    monkeypatch.setattr(publish, "open_publisher", lambda kind, bodies, config: Publisher(kind))
+    monkeypatch.setattr(capture, "open_live", open_live)
+    base = ["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml")]
+    assert main([*base, "--left", f"play:{recording / 'left'}", "--right", f"play:{recording / 'right'}",
+                 "--publish", "ros2", "--out", str(tmp_path / "live.csv")]) == 0
+    assert events == ["publisher ros2 opened", "cameras opened", "written", "publisher closed"]
+    events.clear()
+    assert main([*base, "--left", "/dev/video97", "--right", "/dev/video98", "--publish", "ros2", "--out",
+                 str(tmp_path / "failed.csv")]) == 2
+    assert events == ["publisher ros2 opened", "cameras opened", "publisher closed"]  # closed on the way out
+    assert not (tmp_path / "failed.csv").exists()  # the pose file opens once the cameras have
+
+
 def test_cli_live_errors(recording: Path, tmp_path: Path, capsys) -> None:
     base = ["track", "--rig", str(recording / "rig.yaml"), "--bodies", str(recording / "bodies.yaml"),
             "--out", str(tmp_path / "p.csv")]
