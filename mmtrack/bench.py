@@ -644,21 +644,18 @@ def run_live(seconds: float = 20.0, seed: int = 0, publish: bool = True) -> list
     # a run shorter than the motion's period needs only its own frames (a partial period would not loop)
     period = list(render_frames(scenario, rig, seed=seed, frames=min(scenario.frames,
                                                                      int(np.ceil(seconds * scenario.fps)))))
-    tracker = Tracker(rig, scenario.bodies, TrackerConfig())
-    for frame in period[:10]:  # the compiled kernels load on their first call
-        tracker.process(frame.left, frame.right, frame.t)
-    tracker = Tracker(rig, scenario.bodies, TrackerConfig())
+    tracker = _warmed(Tracker(rig, scenario.bodies, TrackerConfig()))  # as `mmtrack track` starts a live run
+    publisher = None
+    if publish:  # before the cameras start, as `mmtrack track` opens it: DDS takes ~0.3 s to start
+        from mmtrack.io.publish import Ros2Publisher
+
+        publisher = Ros2Publisher([b.name for b in scenario.bodies], PublishConfig(wait_for_subscribers=0.0))
     laps = int(np.ceil(seconds * scenario.fps / len(period))) if len(period) == scenario.frames else 1
     stamps = np.arange(laps * len(period)) / scenario.fps
     start = time.monotonic() + 0.1
     left = RecordingCamera([f.left for f in period] * laps, stamps, name="left", start=start)
     right = RecordingCamera([f.right for f in period] * laps, stamps, name="right", start=start)
     source = LiveStereoSource(left, right, CameraConfig(fps=scenario.fps), rig.image_size)
-    publisher = None
-    if publish:
-        from mmtrack.io.publish import Ros2Publisher
-
-        publisher = Ros2Publisher([b.name for b in scenario.bodies], PublishConfig(wait_for_subscribers=0.0))
     latency, valid = [], 0
     try:
         for _, estimates in tracker.track(source):
