@@ -31,6 +31,7 @@ slots) are sent through the pipe instead, pickled, where they cannot be pulled.
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import pickle
 import select
@@ -126,14 +127,25 @@ class _IoVec(ctypes.Structure):
     _fields_ = [("iov_base", ctypes.c_void_p), ("iov_len", ctypes.c_size_t)]
 
 
+@functools.cache
+def _libc() -> ctypes.CDLL | None:
+    """This process's C library, errno kept (None where ctypes cannot load it): the standard library binds
+    neither ``process_vm_readv`` nor ``prctl``."""
+    try:
+        return ctypes.CDLL(None, use_errno=True)
+    except OSError:
+        return None
+
+
 def _process_vm_readv():
     """libc's ``process_vm_readv`` (Linux 3.2 on), typed; None where there is none. Called through ctypes: the
     standard library has no binding, and numpy's own copies cannot reach another process."""
-    if not sys.platform.startswith("linux"):
+    libc = _libc()
+    if not sys.platform.startswith("linux") or libc is None:
         return None
     try:
-        function = ctypes.CDLL(None, use_errno=True).process_vm_readv
-    except (OSError, AttributeError):
+        function = libc.process_vm_readv
+    except AttributeError:
         return None
     function.restype = ctypes.c_ssize_t
     function.argtypes = [ctypes.c_int, ctypes.POINTER(_IoVec), ctypes.c_ulong, ctypes.POINTER(_IoVec), ctypes.c_ulong,
@@ -196,10 +208,10 @@ def _yama_scope() -> int:
 
 def _set_ptracer(pid: int) -> bool:
     """``prctl(PR_SET_PTRACER, pid)``: name the process that may read this one's memory (0: none)."""
+    libc = _libc()
     try:
-        return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PTRACER, ctypes.c_ulong(pid),
-                                                       *_UNUSED_PRCTL_ARGUMENTS) == 0
-    except (OSError, AttributeError):
+        return libc is not None and libc.prctl(_PR_SET_PTRACER, ctypes.c_ulong(pid), *_UNUSED_PRCTL_ARGUMENTS) == 0
+    except AttributeError:
         return False
 
 
