@@ -362,15 +362,56 @@ def distance_tolerance(points: np.ndarray, tolerance: float, covariance: np.ndar
     markers triangulate with depth errors of centimetres, near ones with
     fractions of a millimetre, and one fixed tolerance cannot serve both.
     """
-    n = len(points)
-    out = np.full((n, n), float(tolerance))
-    if covariance is None or n < 2:
-        return out
-    diff = points[:, None] - points[None]
-    unit = diff / np.maximum(np.linalg.norm(diff, axis=2, keepdims=True), 1e-12)
-    summed = covariance[:, None] + covariance[None]
-    variance = np.einsum("abi,abij,abj->ab", unit, summed, unit)
-    return np.maximum(out, sigmas * np.sqrt(np.maximum(variance, 0.0)))
+    return pairwise_distances(points, tolerance, covariance, sigmas)[1]
+
+
+def pairwise_distances(points: np.ndarray, tolerance: float, covariance: np.ndarray | None = None,
+                       sigmas: float = 4.0) -> tuple[np.ndarray, np.ndarray]:
+    """(N, N) distances between the points, and the tolerance of each (:func:`distance_tolerance`)."""
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    if covariance is None:
+        n = len(points)
+        return _distances(points), np.full((n, n), float(tolerance))
+    return _distances_and_tolerances(points, np.ascontiguousarray(covariance, dtype=np.float64), float(tolerance),
+                                     float(sigmas))
+
+
+@numba.njit(cache=True, nogil=True)
+def _distances(points: np.ndarray) -> np.ndarray:
+    n = points.shape[0]
+    out = np.zeros((n, n))
+    for a in range(n):
+        for b in range(n):
+            d0, d1, d2 = points[a, 0] - points[b, 0], points[a, 1] - points[b, 1], points[a, 2] - points[b, 2]
+            out[a, b] = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _distances_and_tolerances(points: np.ndarray, covariance: np.ndarray, tolerance: float,
+                              sigmas: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`pairwise_distances` with covariances, compiled: numpy's broadcasts and einsum over a few points
+    cost ~60 us of each identification. The arithmetic is numpy's, in its order (the same bits, NaN included)."""
+    n = points.shape[0]
+    distances = _distances(points)
+    tolerances = np.full((n, n), tolerance)
+    if n < 2:
+        return distances, tolerances
+    unit = np.empty(3)
+    for a in range(n):
+        for b in range(n):
+            norm = distances[a, b]
+            scale = norm if not norm < 1e-12 else 1e-12
+            for i in range(3):
+                unit[i] = (points[a, i] - points[b, i]) / scale
+            variance = 0.0
+            for i in range(3):
+                for j in range(3):
+                    variance += unit[i] * (covariance[a, i, j] + covariance[b, i, j]) * unit[j]
+            value = sigmas * np.sqrt(variance if not variance < 0.0 else 0.0)
+            if not value <= tolerances[a, b]:
+                tolerances[a, b] = value
+    return distances, tolerances
 
 
 def identify_bodies(bodies: Sequence[BodyModel], points: np.ndarray, tolerance: float = DEFAULT_DISTANCE_TOLERANCE,
@@ -387,8 +428,7 @@ def identify_bodies(bodies: Sequence[BodyModel], points: np.ndarray, tolerance: 
     grows with its uncertainty (:func:`distance_tolerance`).
     """
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    observed = np.linalg.norm(points[:, None] - points[None], axis=2)
-    tolerances = distance_tolerance(points, tolerance, covariance, sigmas)
+    observed, tolerances = pairwise_distances(points, tolerance, covariance, sigmas)
     free = np.ones(len(points), dtype=bool)
     remaining = list(bodies)
     found: list[BodyMatch] = []

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from mmtrack.associate import Association, associate_and_observe
-from mmtrack.bodies import BodyModel, candidate_assignments, distance_tolerance, identify_bodies
+from mmtrack.bodies import BodyModel, candidate_assignments, identify_bodies, pairwise_distances
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
 from mmtrack.geometry import rotation_angle, so3_log
@@ -223,9 +223,8 @@ class Identifier:
             # no assignment can reach min_markers markers (one point each): what the search and the decision
             # would conclude, without their cost (a coasting body's frames, a handful of points each)
             return Identification([], [], [])
-        observed = np.linalg.norm(points.points[:, None] - points.points[None], axis=2)
-        tolerances = distance_tolerance(points.points, ident.distance_tolerance, points.covariance,
-                                        ident.distance_sigmas)
+        observed, tolerances = pairwise_distances(points.points, ident.distance_tolerance, points.covariance,
+                                                  ident.distance_sigmas)
         hypotheses: list[Hypothesis] = []
         for body in bodies:
             for markers, chosen, _ in candidate_assignments(body.distances, observed, usable, tolerances,

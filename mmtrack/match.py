@@ -6,11 +6,15 @@ import dataclasses
 from dataclasses import dataclass
 from functools import cached_property
 
+import numba
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from mmtrack.detect import Blobs
 from mmtrack.rig import StereoRig
+
+#: the assignment's cost of a pair outside the gates (never chosen while a gated pair is free)
+NOT_A_PAIR = 1e6
 
 
 @dataclass(frozen=True)
@@ -117,6 +121,35 @@ class LinearRowOffset:
         return c[0] + c[1] * (u / self.width - 0.5) + c[2] * (v / self.height - 0.5) + c[3] * (disparity / self.width)
 
 
+@numba.njit(cache=True, nogil=True)
+def _gated_costs(rect_left: np.ndarray, rect_right: np.ndarray, c: np.ndarray, width: float, height: float,
+                 gate: float, min_disparity: float, max_disparity: float, radius_left: np.ndarray,
+                 radius_right: np.ndarray, radius_weight: float) -> tuple[np.ndarray, np.ndarray, bool]:
+    """Every (left, right) pair's matching cost, ``NOT_A_PAIR`` outside the gates, and which are inside.
+
+    A pair is inside when its rectified rows differ from the learned offset
+    (:class:`LinearRowOffset`, the same arithmetic) by at most ``gate`` and its
+    disparity is within the working range; its cost is that row error plus
+    ``radius_weight`` times the radii's difference. Compiled: as numpy, a
+    dozen broadcast calls on a few blobs cost more than the assignment itself.
+    """
+    n_left, n_right = rect_left.shape[0], rect_right.shape[0]
+    cost = np.full((n_left, n_right), NOT_A_PAIR)
+    gated = np.zeros((n_left, n_right), dtype=np.bool_)
+    any_gated = False
+    for i in range(n_left):
+        u, v = rect_left[i, 0], rect_left[i, 1]
+        for j in range(n_right):
+            disparity = u - rect_right[j, 0]
+            offset = c[0] + c[1] * (u / width - 0.5) + c[2] * (v / height - 0.5) + c[3] * (disparity / width)
+            row_error = abs(v - rect_right[j, 1] - offset)
+            if row_error <= gate and disparity >= min_disparity and disparity <= max_disparity:
+                gated[i, j] = True
+                any_gated = True
+                cost[i, j] = row_error + radius_weight * abs(radius_left[i] - radius_right[j])
+    return cost, gated, any_gated
+
+
 def sampson_distance(F: np.ndarray, uv_left: np.ndarray, uv_right: np.ndarray) -> np.ndarray:
     """(N_l, N_r) Sampson distances, in pixels, of every left/right pair under ``u_r^T F u_l = 0``.
 
@@ -199,25 +232,23 @@ class EpipolarMatcher:
             return _empty(n_left, n_right)
         rect_left = self.rig.rectify_points(blobs_left.uv, "left")
         rect_right = self.rig.rectify_points(blobs_right.uv, "right")
-        disparity = rect_left[:, :1] - rect_right[None, :, 0]
-        offset = self.row_offset.at(rect_left[:, :1], rect_left[:, 1:2], disparity)  # (N_l, N_r)
-        row_error = rect_left[:, 1:2] - rect_right[None, :, 1] - offset
-        gated = (np.abs(row_error) <= self.gate) & (disparity >= self.min_disparity) & (disparity <= self.max_disparity)
-        if not gated.any():
+        width, height = self.rig.image_size
+        cost, gated, any_gated = _gated_costs(rect_left, rect_right, self.coefficients, float(width), float(height),
+                                              self.gate, self.min_disparity, self.max_disparity,
+                                              blobs_left.radius, blobs_right.radius, config.radius_weight)
+        if not any_gated:
             return _empty(n_left, n_right)
-        cost = np.abs(row_error) + config.radius_weight * np.abs(blobs_left.radius[:, None] - blobs_right.radius[None])
-        rows, cols = linear_sum_assignment(np.where(gated, cost, 1e6))
+        rows, cols = linear_sum_assignment(cost)
         keep = gated[rows, cols]
         rows, cols = rows[keep], cols[keep]
+        u, v = rect_left[rows, 0], rect_left[rows, 1]
+        disparity, row_difference = u - rect_right[cols, 0], v - rect_right[cols, 1]
         if config.learn_rectification and len(rows):
-            self._learn(np.column_stack([rect_left[rows, 0], rect_left[rows, 1], disparity[rows, cols],
-                                         rect_left[rows, 1] - rect_right[cols, 1]]))
+            self._learn(np.column_stack([u, v, disparity, row_difference]))
             if min(self._written, len(self._ring)) < self.MIN_SAMPLES or self._new_samples >= 30:
                 self._refit()
-                offset = self.row_offset.at(rect_left[:, :1], rect_left[:, 1:2], disparity)
-                row_error = rect_left[:, 1:2] - rect_right[None, :, 1] - offset
-        return _matches(blobs_left, blobs_right, rows, cols, np.abs(row_error[rows, cols]),
-                        offsets=offset[rows, cols])
+        offset = self.row_offset.at(u, v, disparity)  # with what this frame taught, as the pairs' triangulation
+        return _matches(blobs_left, blobs_right, rows, cols, np.abs(row_difference - offset), offsets=offset)
 
     def _learn(self, samples: np.ndarray) -> None:
         """Keep (K, 4) new samples, the oldest dropped past ``learning_window``."""
@@ -245,7 +276,7 @@ class EpipolarMatcher:
         samples = self._samples()
         dy = samples[:, 3]
         if len(samples) < self.MIN_SAMPLES:
-            self.coefficients = np.array([float(np.median(dy)), 0.0, 0.0, 0.0])
+            self.coefficients = np.array([_median(dy), 0.0, 0.0, 0.0])
             return
         A = self._design(samples[:, 0], samples[:, 1], samples[:, 2])
         inliers = np.ones(len(dy), dtype=bool)
@@ -256,13 +287,24 @@ class EpipolarMatcher:
             Ai = A[inliers]
             coefficients = np.linalg.solve(Ai.T @ Ai + ridge, Ai.T @ dy[inliers])
             residual = dy - A @ coefficients
-            scale = max(1.4826 * float(np.median(np.abs(residual[inliers]))), 0.05)
+            scale = max(1.4826 * _median(np.abs(residual[inliers])), 0.05)
             inliers = np.abs(residual) <= 3.0 * scale
             if inliers.sum() < self.MIN_SAMPLES // 2:
                 return
         if abs(coefficients[0]) > self.config.rectification_tolerance_px:
             return
         self.coefficients, self.scale = coefficients, scale
+
+
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a 1-d array, to the bit: the middle of the sorted values, or the mean of the two middle
+    ones. Until the matcher has its first 30 samples it refits every frame it matches, and ``np.median``'s
+    layers of checks cost ~10x a sort of a few dozen values."""
+    ordered = np.sort(values)
+    middle = len(ordered) // 2
+    if len(ordered) % 2:
+        return float(ordered[middle])
+    return float((ordered[middle - 1] + ordered[middle]) / 2)
 
 
 def match_epipolar(rig: StereoRig, blobs_left: Blobs, blobs_right: Blobs,

@@ -44,6 +44,7 @@ map converts the covariance.
 
 from __future__ import annotations
 
+import functools
 from collections import deque
 from collections.abc import Callable
 
@@ -110,6 +111,24 @@ def _pose_insertion() -> Callable[[gtsam.Values, int, gtsam.Pose3], None]:
 
 
 _insert_pose = _pose_insertion()
+
+
+@functools.cache
+def _isam2_params() -> gtsam.ISAM2Params:
+    """Every window's iSAM2 settings, built once: ``ISAM2`` copies them, and building them (the threshold map
+    from numpy) cost 25-90 us of each track's start, on the frames that re-acquire a body."""
+    params = gtsam.ISAM2Params()
+    thresholds = gtsam.ISAM2ThresholdMap()
+    for symbol, threshold, dimension in (("x", _RELINEARIZE_POSE, 6), ("v", _RELINEARIZE_VELOCITY, 6),
+                                         ("l", _RELINEARIZE_MARKER, 3)):
+        thresholds.insert((symbol, np.full(dimension, threshold)))
+    params.setRelinearizeThreshold(thresholds)
+    params.relinearizeSkip = 1
+    # Marginalisation removes old factors but iSAM2, by default, never reuses their slots: the graph and every
+    # update's cost grow with the stream (1.5 -> 6.5 ms an update over 40k frames). Reusing them keeps both
+    # flat for hours.
+    params.findUnusedFactorSlots = True
+    return params
 
 
 def _tangent_map(t: np.ndarray) -> np.ndarray:
@@ -254,18 +273,7 @@ class BodyWindow:
         self.factors = factors
         self.settings = settings
         self.q = np.array([settings.angular_acceleration_noise**2] * 3 + [settings.acceleration_noise**2] * 3)
-        params = gtsam.ISAM2Params()
-        thresholds = gtsam.ISAM2ThresholdMap()
-        for symbol, threshold, dimension in (("x", _RELINEARIZE_POSE, 6), ("v", _RELINEARIZE_VELOCITY, 6),
-                                             ("l", _RELINEARIZE_MARKER, 3)):
-            thresholds.insert((symbol, np.full(dimension, threshold)))
-        params.setRelinearizeThreshold(thresholds)
-        params.relinearizeSkip = 1
-        # Marginalisation removes old factors but iSAM2, by default, never reuses their slots: the graph and every
-        # update's cost grow with the stream (1.5 -> 6.5 ms an update over 40k frames). Reusing them keeps both
-        # flat for hours.
-        params.findUnusedFactorSlots = True
-        self.smoother = gtsam.ISAM2(params)
+        self.smoother = gtsam.ISAM2(_isam2_params())
         #: frames past the lag, still in the graph until the next marginalisation
         self._past_lag: deque[int] = deque()
         self.k, self.t, self.t_seen = 0, t, t

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import yaml
 
-from mmtrack.bodies import BodyModel, identify_bodies, load_bodies
+from mmtrack.bodies import BodyModel, distance_tolerance, identify_bodies, load_bodies, pairwise_distances
 from mmtrack.errors import InputFileError
 from mmtrack.pipeline import FramePipeline
 from mmtrack.sim.record import render_frames
@@ -193,3 +193,27 @@ def test_markers_in_millimetres_and_unknown_keys_get_hints(tmp_path, caplog) -> 
     messages = [r.getMessage() for r in caplog.records]
     assert len(messages) == 2
     assert "unknown top-level key 'bodys'" in messages[0] and "in millimetres" in messages[1]
+
+
+def test_distance_tolerance_is_each_distance_s_first_order_sigma() -> None:
+    """The tolerance is ``max(floor, sigmas * sigma_d)``, and sigma_d is what sampling the two points gives."""
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        n = int(rng.integers(2, 7))
+        points = rng.normal(size=(n, 3)) * rng.uniform(0.05, 0.5) + [0, 0, rng.uniform(0.5, 4.0)]
+        factor = rng.normal(size=(n, 3, 3)) * rng.uniform(1e-4, 3e-3)
+        covariance = factor @ factor.transpose(0, 2, 1)
+        floor, sigmas = float(rng.uniform(1e-4, 5e-3)), 4.0
+        distances, tolerances = pairwise_distances(points, floor, covariance, sigmas)
+        assert np.allclose(distances, np.linalg.norm(points[:, None] - points[None], axis=2), rtol=1e-15, atol=0)
+        assert np.array_equal(distance_tolerance(points, floor, covariance, sigmas), tolerances)
+        a, b = rng.choice(n, 2, replace=False)
+        samples = 20000
+        drawn_a = rng.multivariate_normal(points[a], covariance[a], samples)
+        drawn_b = rng.multivariate_normal(points[b], covariance[b], samples)
+        sigma_d = np.std(np.linalg.norm(drawn_a - drawn_b, axis=1))
+        # first order holds while sigma << distance; the sampled std's own error is sigma / sqrt(2 N), here 0.5 %
+        expected = max(floor, sigmas * sigma_d)
+        assert abs(tolerances[a, b] - expected) <= 0.03 * expected + 1e-12
+        assert np.all(tolerances >= floor) and np.array_equal(tolerances, tolerances.T)
+    assert np.array_equal(pairwise_distances(points, floor)[1], np.full((n, n), floor))

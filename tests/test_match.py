@@ -4,7 +4,17 @@ import cv2
 import numpy as np
 
 from mmtrack.detect import Blobs, detect
-from mmtrack.match import EpipolarMatcher, MatcherConfig, match_epipolar, match_paper, relative_geometry
+from mmtrack.match import (
+    NOT_A_PAIR,
+    EpipolarMatcher,
+    LinearRowOffset,
+    MatcherConfig,
+    _gated_costs,
+    _median,
+    match_epipolar,
+    match_paper,
+    relative_geometry,
+)
 from mmtrack.rig import StereoRig
 from mmtrack.sim.record import render_frames
 from mmtrack.sim.testbed import get_scenario, paper_rig
@@ -115,3 +125,35 @@ def test_matcher_keeps_its_last_learning_window_of_pairs_oldest_first() -> None:
         np.testing.assert_array_equal(matcher._samples(), arrived[:matcher._written][-kept:])
     matcher._learn(arrived)  # more at once than the window holds
     np.testing.assert_array_equal(matcher._samples(), arrived[-7:])
+
+
+def test_gated_costs_are_the_row_error_and_radius_terms_inside_the_gates() -> None:
+    """Each pair's cost is |rectified row difference - learned offset| + w |radius difference| where the row
+    error and the disparity are within their gates, and NOT_A_PAIR elsewhere (written out in numpy here)."""
+    rng = np.random.default_rng(4)
+    width, height = 640.0, 480.0
+    for _ in range(200):
+        n_left, n_right = int(rng.integers(1, 8)), int(rng.integers(1, 8))
+        rect_left = rng.uniform([0, 0], [width, height], (n_left, 2))
+        rect_right = rect_left[rng.integers(0, n_left, n_right)] - [rng.uniform(-20, 120), 0.0]
+        rect_right[:, 1] += rng.normal(0, 3, n_right)
+        coefficients = rng.normal(0, [1.0, 2.0, 2.0, 3.0])
+        radius_left, radius_right = rng.uniform(1, 6, n_left), rng.uniform(1, 6, n_right)
+        gate, low, high = float(rng.uniform(0.5, 6)), float(rng.uniform(0, 20)), float(rng.uniform(60, 150))
+        weight = 0.2
+        cost, gated, any_gated = _gated_costs(rect_left, rect_right, coefficients, width, height, gate, low, high,
+                                              radius_left, radius_right, weight)
+        disparity = rect_left[:, :1] - rect_right[None, :, 0]
+        offset = LinearRowOffset(coefficients, width, height).at(rect_left[:, :1], rect_left[:, 1:2], disparity)
+        row_error = np.abs(rect_left[:, 1:2] - rect_right[None, :, 1] - offset)
+        inside = (row_error <= gate) & (disparity >= low) & (disparity <= high)
+        expected = np.where(inside, row_error + weight * np.abs(radius_left[:, None] - radius_right[None]), NOT_A_PAIR)
+        assert np.array_equal(gated, inside) and any_gated == inside.any()
+        assert np.allclose(cost, expected, rtol=1e-15, atol=0)
+
+
+def test_median_is_numpys() -> None:
+    rng = np.random.default_rng(5)
+    for n in range(1, 70):
+        values = rng.normal(size=n) * 10.0 ** rng.uniform(-3, 3)
+        assert _median(values) == float(np.median(values))
