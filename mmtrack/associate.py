@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
 import numba
 import numpy as np
@@ -73,9 +74,9 @@ class Association:
     in_view_right: np.ndarray
     corrections: MarkerCorrections
 
-    @property
+    @cached_property
     def count(self) -> int:
-        """Detections claimed, both cameras."""
+        """Detections claimed, both cameras (kept: the gate, the test and the score each ask)."""
         return int(np.count_nonzero(self.blob_left >= 0) + np.count_nonzero(self.blob_right >= 0))
 
     def truncated_chi2(self, gate: float) -> float:

@@ -50,11 +50,13 @@ class BodyModel:
     normal: tuple[float, float, float] = (0.0, 0.0, -1.0)
     marker_sigma: np.ndarray | None = None
 
-    @property
+    @cached_property
     def distances(self) -> np.ndarray:
-        """(M, M) pairwise marker distances."""
+        """(M, M) pairwise marker distances (read-only: kept, since every identification asks for them)."""
         diff = self.markers[:, None, :] - self.markers[None, :, :]
-        return np.linalg.norm(diff, axis=2)
+        distances = np.linalg.norm(diff, axis=2)
+        distances.flags.writeable = False
+        return distances
 
     def __len__(self) -> int:
         return len(self.markers)

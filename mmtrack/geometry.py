@@ -66,8 +66,30 @@ def so3_log(R: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
-    """The angle (radians) of the rotation between ``R_a`` and ``R_b``: ``|log(R_a R_b^T)|``."""
-    return float(np.linalg.norm(so3_log(np.asarray(R_a, dtype=np.float64) @ np.asarray(R_b, dtype=np.float64).T)))
+    """The angle (radians) of the rotation between ``R_a`` and ``R_b``: ``|log(R_a R_b^T)|``.
+
+    As ``cv2.Rodrigues`` (:func:`so3_log`) gives it: ``acos((tr M - 1) / 2)`` for ``M = R_a R_b^T``, and
+    exactly 0 where M's skew part is below 1e-5 with ``tr M > 1`` (OpenCV's small-angle branch, which the
+    callers' thresholds were set against). Compiled, without OpenCV's re-orthonormalisation of M (an SVD
+    that moves the angle by ~1e-16 / sin(angle)): the call cost ~12 us, twice in each pose hypothesis.
+    """
+    return float(_rotation_angle(np.ascontiguousarray(R_a, dtype=np.float64),
+                                 np.ascontiguousarray(R_b, dtype=np.float64)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> float:
+    M = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = R_a[i, 0] * R_b[j, 0] + R_a[i, 1] * R_b[j, 1] + R_a[i, 2] * R_b[j, 2]
+    rx, ry, rz = M[2, 1] - M[1, 2], M[0, 2] - M[2, 0], M[1, 0] - M[0, 1]
+    s = np.sqrt((rx * rx + ry * ry + rz * rz) * 0.25)
+    c = (M[0, 0] + M[1, 1] + M[2, 2] - 1) * 0.5
+    c = 1.0 if c > 1.0 else (-1.0 if c < -1.0 else c)
+    if s < 1e-5 and c > 0:
+        return 0.0
+    return np.arccos(c)
 
 
 def rotation_angles(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:

@@ -77,12 +77,15 @@ class Hypothesis:
         assert self.observation.fit is not None
         return self.observation.fit
 
-    def claims(self) -> set[tuple[str, int, int]]:
-        """(camera, marker, detection) of every claim."""
-        out = set()
-        for side, blobs in (("left", self.association.blob_left), ("right", self.association.blob_right)):
-            out |= {(side, int(m), int(j)) for m, j in enumerate(blobs) if j >= 0}
-        return out
+    def claims(self) -> frozenset[tuple[str, int, int]]:
+        """(camera, marker, detection) of every claim (kept: the decision asks for them per rival)."""
+        kept = self.__dict__.get("_claims")
+        if kept is None:
+            kept = frozenset((side, m, j) for side, blobs in (("left", self.association.blob_left.tolist()),
+                                                             ("right", self.association.blob_right.tolist()))
+                             for m, j in enumerate(blobs) if j >= 0)
+            object.__setattr__(self, "_claims", kept)  # a cache, not state: the dataclass stays frozen
+        return kept
 
     def conflicts(self, other: Hypothesis) -> bool:
         """Whether the two make some detection a different marker, some marker a different detection,
@@ -99,8 +102,8 @@ class Hypothesis:
                 return True
         return False
 
-    def detections(self) -> set[tuple[str, int]]:
-        return {(side, j) for side, _, j in self.claims()}
+    def detections(self) -> frozenset[tuple[str, int]]:
+        return frozenset((side, j) for side, _, j in self.claims())
 
 
 def distinct_rotations(R_a: np.ndarray, R_b: np.ndarray) -> bool:

@@ -283,8 +283,8 @@ class BodyWindow:
         self._process_noise = np.diag(self.q)
         self.window: deque[tuple[int, float, np.ndarray, np.ndarray]] = deque()  # (k, t, markers, consider)
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        pose, _ = contract_to_gtsam(se3(observation.fit.R, observation.fit.t), observation.fit.covariance)
-        values.insert(X(0), pose)
+        pose = gtsam.Pose3(se3(observation.fit.R, observation.fit.t)).inverse()  # X = T_body_left
+        _insert_pose(values, X(0), pose)
         values.insert(V(0), np.zeros(6))
         graph.add(gtsam.PriorFactorVector(V(0), np.zeros(6), gtsam.noiseModel.Diagonal.Sigmas(_FIRST_VELOCITY_SIGMA)))
         self.marker_sigma = marker_sigmas(body, settings)

@@ -80,3 +80,21 @@ def test_the_compiled_quaternion_is_gtsams_bit_for_bit_at_every_angle() -> None:
         expected = np.array([reference.x(), reference.y(), reference.z(), reference.w()])
         expected = -expected if expected[3] < 0 else expected
         np.testing.assert_array_equal(quaternion_xyzw(rotation.matrix()), expected)
+
+
+def test_rotation_angle_is_opencvs_rodrigues_angle() -> None:
+    """From 1e-8 rad to pi: the norm of cv2.Rodrigues' vector to 1e-9 rad, and 0 where OpenCV rounds to 0."""
+    import cv2
+
+    rng = np.random.default_rng(6)
+    for _ in range(3000):
+        R_b = Rotation.random(random_state=int(rng.integers(1 << 31))).as_matrix()
+        axis = rng.normal(size=3)
+        angle = 10.0 ** rng.uniform(-8, np.log10(np.pi))
+        R_a = Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle).as_matrix() @ R_b
+        expected = float(np.linalg.norm(cv2.Rodrigues(R_a @ R_b.T)[0]))
+        found = rotation_angle(R_a, R_b)
+        assert abs(found - expected) <= 1e-9
+        assert (found == 0.0) == (expected == 0.0)
+        if angle > 1e-4:
+            assert abs(found - angle) <= 1e-9
