@@ -46,7 +46,7 @@ from mmtrack.observation import (
     model_sigma_px,
     observe,
 )
-from mmtrack.pose import StereoObservations, project_body, residuals_and_jacobian
+from mmtrack.pose import MAX_ITERATIONS, PoseFit, StereoObservations, project_body, residuals_and_jacobian
 from mmtrack.rig import StereoRig
 from mmtrack.small_linalg import sandwich, spd_solve
 
@@ -324,6 +324,121 @@ def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarra
 
 
 _NO_MODEL_SIGMA = np.zeros(0)
+
+
+@dataclass(frozen=True)
+class Refitted:
+    """What :func:`associate_and_refit` ends with: the association, its observation and the pose fitted to it;
+    all None where too little was associated to test a pose with."""
+
+    association: Association | None
+    observation: BodyObservation | None
+    fit: PoseFit | None
+
+
+def associate_and_refit(rig: StereoRig, body: BodyModel, start: PoseFit, blobs_left: Blobs, blobs_right: Blobs,
+                        free_left: np.ndarray, free_right: np.ndarray, settings: SmootherConfig, gate: float,
+                        row_offset: RowOffsetModel | None, min_markers: int, refine: bool) -> Refitted | None:
+    """Identification's refinement of one pose hypothesis in one compiled call: associate every marker at
+    ``start`` (its covariance gating), fit the pose to what is found (Gauss-Newton from there, staying in that
+    minimum; Arun's start only without ``refine``), associate again at the fit, and refit once more if that
+    found other detections.
+
+    The same numbers bit for bit as :func:`associate_and_observe` and :func:`mmtrack.pose.gauss_newton` in
+    that loop, whose Python between the calls was half a hypothesis's cost. None where it does not apply (a
+    lens or row-offset model the kernels lack, marker sigmas in the body file, or a gate that leaves some
+    marker a choice of detections): the caller runs that loop itself.
+    """
+    kernel_rig = rig.kernel_stereo
+    if kernel_rig is None or body.marker_sigma is not None or not (
+            row_offset is None or isinstance(row_offset, LinearRowOffset)):
+        return None
+    width, height = rig.image_size
+    coefficients = NO_ROW_OFFSET if row_offset is None else np.asarray(row_offset.coefficients, dtype=np.float64)
+    status, frame, R, t, covariance, chi2, rows, rms = _associate_and_refit(
+        *kernel_rig, body.kernel_markers, body.kernel_normal, np.ascontiguousarray(start.R, dtype=np.float64),
+        np.ascontiguousarray(start.t, dtype=np.float64).reshape(3), float(body.marker_diameter / 2),
+        body.marker_type == "sphere", body.marker_type == "disc", OUTLINE_POINTS, coefficients, float(width),
+        float(height), np.ascontiguousarray(start.covariance, dtype=np.float64), blobs_left.uv, blobs_left.sigma,
+        free_left, blobs_right.uv, blobs_right.sigma, free_right, float(settings.pixel_sigma_scale),
+        float(settings.pixel_sigma_floor), float(gate), _NO_MODEL_SIGMA, int(min_markers),
+        MAX_ITERATIONS if refine else 0)
+    if status == _GATE_LEFT_A_CHOICE:
+        return None
+    if status == _TOO_LITTLE:
+        return Refitted(None, None, None)
+    (_, association_arrays, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, _, _, _, _,
+     _) = frame
+    (blob_left_all, blob_right_all, distance_left, distance_right, in_view_left, in_view_right, shift_left_all,
+     shift_right_all, offsets_all) = association_arrays
+    association = Association(blob_left_all, blob_right_all, distance_left, distance_right, in_view_left,
+                              in_view_right, MarkerCorrections(shift_left_all, shift_right_all, offsets_all, None))
+    fit = PoseFit(R, t, covariance, float(chi2), int(rows) - 6, float(rms))
+    observation = BodyObservation(body, markers, StereoObservations(body.markers[markers], uv_left, uv_right,
+                                                                    sigma_left, sigma_right),
+                                  blob_left, blob_right, shift_left_all[markers], shift_right_all[markers],
+                                  offsets_all[markers], fit, "identified")
+    return Refitted(association, observation, fit)
+
+
+_FITTED, _TOO_LITTLE, _GATE_LEFT_A_CHOICE = 0, 1, 2
+
+
+@numba.njit(cache=True, nogil=True)
+def _too_little(blob_left: np.ndarray, blob_right: np.ndarray, min_markers: int) -> bool:
+    """Whether an association leaves too little to test a pose with: fewer than ``min_markers`` markers seen, or
+    no more detections than markers (a pose needs two cameras' view of at least one)."""
+    seen, claimed = 0, 0
+    for m in range(blob_left.shape[0]):
+        left, right = blob_left[m] >= 0, blob_right[m] >= 0
+        seen += left or right
+        claimed += left + right
+    return seen < min_markers or claimed < seen + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _same_detections(a: np.ndarray, b: np.ndarray) -> bool:
+    if a.shape[0] != b.shape[0]:
+        return False
+    for i in range(a.shape[0]):
+        if a[i] != b[i]:
+            return False
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _associate_and_refit(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse, model,
+                         normal, R, t, radius, sphere, disc, count, row_coefficients, width, height, covariance,
+                         uv_left_all, sigma_left_all, free_left, uv_right_all, sigma_right_all, free_right,
+                         sigma_scale, sigma_floor, gate, model_sigma, min_markers, iterations):
+    """:func:`associate_and_refit`'s loop: (status, the association's frame as :func:`_associate_and_observe`
+    returns it, and the fit's R, t, covariance, chi2, rows and RMS)."""
+    first = _associate_and_observe(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse,
+                                   model, normal, R, t, radius, sphere, disc, count, row_coefficients, width, height,
+                                   covariance, uv_left_all, sigma_left_all, free_left, uv_right_all, sigma_right_all,
+                                   free_right, sigma_scale, sigma_floor, gate, model_sigma, min_markers, False)
+    if first[0]:
+        return _GATE_LEFT_A_CHOICE, first, R, t, covariance, 0.0, 0, 0.0
+    if _too_little(first[1][0], first[1][1], min_markers):
+        return _TOO_LITTLE, first, R, t, covariance, 0.0, 0, 0.0
+    R1, t1, covariance1, chi2_1, rows1, rms1 = camera_kernels.gauss_newton(
+        K_left, D_left, K_right, D_right, R_rig, T_rig, model[first[2]], R, t.copy(), first[9], first[10], first[7],
+        first[8], iterations, 0.0)
+    second = _associate_and_observe(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left, M_right, M_right_inverse,
+                                    model, normal, R1, t1, radius, sphere, disc, count, row_coefficients, width,
+                                    height, covariance1, uv_left_all, sigma_left_all, free_left, uv_right_all,
+                                    sigma_right_all, free_right, sigma_scale, sigma_floor, gate, model_sigma,
+                                    min_markers, False)
+    if second[0]:
+        return _GATE_LEFT_A_CHOICE, second, R1, t1, covariance1, 0.0, 0, 0.0
+    if _same_detections(second[1][0], first[1][0]) and _same_detections(second[1][1], first[1][1]):
+        return _FITTED, first, R1, t1, covariance1, chi2_1, rows1, rms1
+    if _too_little(second[1][0], second[1][1], min_markers):
+        return _TOO_LITTLE, second, R1, t1, covariance1, 0.0, 0, 0.0
+    R2, t2, covariance2, chi2_2, rows2, rms2 = camera_kernels.gauss_newton(
+        K_left, D_left, K_right, D_right, R_rig, T_rig, model[second[2]], R1, t1.copy(), second[9], second[10],
+        second[7], second[8], iterations, 0.0)
+    return _FITTED, second, R2, t2, covariance2, chi2_2, rows2, rms2
 
 
 @numba.njit(cache=True, nogil=True)

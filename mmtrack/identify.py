@@ -34,7 +34,7 @@ import numba
 import numpy as np
 from scipy.stats import chi2
 
-from mmtrack.associate import Association, associate_and_observe
+from mmtrack.associate import Association, associate_and_observe, associate_and_refit
 from mmtrack.bodies import BodyModel, candidate_assignments, identify_bodies, pairwise_distances
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
@@ -266,6 +266,12 @@ class Identifier:
         """Associate every marker at the fitted pose, refit (staying in its minimum), score."""
         rig, refine = self.rig, self.config.pose.refine
         min_markers = self.config.identification.min_markers
+        refitted = associate_and_refit(rig, body, fit, blobs_left, blobs_right, free_left, free_right,
+                                       self.config.smoother, self.marker_gate, row_offset, min_markers, refine)
+        if refitted is not None:
+            if refitted.association is None or refitted.observation is None or refitted.fit is None:
+                return None  # too little left to test a pose with
+            return self._scored(body, markers, chosen, refitted.observation, refitted.association, refitted.fit)
         association = None
         for _ in range(2):  # associate at the fit, refit with what that finds, once more if it changed
             frame = associate_and_observe(rig, body, fit.R, fit.t, fit.covariance, blobs_left, blobs_right,
@@ -284,7 +290,10 @@ class Identifier:
             observation = frame.observation
             fit = fit_observation(rig, observation, fit.R, fit.t, refine, local=True)
         assert association is not None
-        observation = replace(observation, fit=fit)
+        return self._scored(body, markers, chosen, replace(observation, fit=fit), association, fit)
+
+    def _scored(self, body: BodyModel, markers: np.ndarray, chosen: np.ndarray, observation: BodyObservation,
+                association: Association, fit: PoseFit) -> Hypothesis:
         passed = fit.chi2 <= self._test_level(fit.dof)
         score = association.truncated_chi2(self.marker_gate)
         return Hypothesis(body, markers, chosen, observation, association, fit.chi2, fit.dof, score, passed)

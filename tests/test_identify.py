@@ -169,3 +169,45 @@ def test_too_few_free_points_identify_nothing_and_enough_do() -> None:
     free_right[points.right_index[spare]] = False
     result = identifier.identify(blobs_left, blobs_right, points, free_right=free_right)
     assert result.accepted == [] and result.hypotheses == [] and result.ambiguous == []
+
+
+def test_the_compiled_refinement_tests_every_hypothesis_as_the_general_path_does(monkeypatch) -> None:
+    """associate_and_refit is the general association / fit loop in one call: on random bodies, poses and glints
+    every hypothesis comes out the same, bit for bit, with it and without it (and it did the work)."""
+    import mmtrack.identify as identify_module
+
+    compiled = identify_module.associate_and_refit
+    calls = {"fitted": 0}
+
+    def counted(*args, **kwargs):
+        out = compiled(*args, **kwargs)
+        calls["fitted"] += out is not None and out.fit is not None
+        return out
+
+    rng = np.random.default_rng(7)
+    for _ in range(12):
+        bodies = [BodyModel(name, k, rng.uniform(-0.08, 0.08, (int(rng.integers(3, 7)), 3)) * [1, 1, 0.3], 0.02)
+                  for k, name in enumerate(("a", "b")[:int(rng.integers(1, 3))])]
+        poses = [pose(float(rng.uniform(-0.6, 0.6)), [0.3 * k - 0.15, rng.uniform(-0.1, 0.1), rng.uniform(0.8, 2.5)])
+                 for k in range(len(bodies))]
+        glints = int(rng.integers(0, 3))
+        left = rng.uniform([100, 100], [540, 380], (glints, 2))
+        right = left - [rng.uniform(20, 60), 0.0]
+        blobs_left, blobs_right, points = frame(bodies, poses, rng, left, right)
+        identifier = Identifier(RIG, bodies, TrackerConfig())
+        monkeypatch.setattr(identify_module, "associate_and_refit", counted)
+        fused = identifier.identify(blobs_left, blobs_right, points)
+        monkeypatch.setattr(identify_module, "associate_and_refit", lambda *args, **kwargs: None)
+        general = identifier.identify(blobs_left, blobs_right, points)
+        assert len(fused.hypotheses) == len(general.hypotheses)
+        for a, b in zip(fused.hypotheses, general.hypotheses, strict=True):
+            assert (a.score, a.chi2, a.dof, a.passed, a.claims()) == (b.score, b.chi2, b.dof, b.passed, b.claims())
+            for x, y in ((a.fit.R, b.fit.R), (a.fit.t, b.fit.t), (a.fit.covariance, b.fit.covariance),
+                         (a.observation.observations.uv_right, b.observation.observations.uv_right),
+                         (a.observation.observations.sigma_left, b.observation.observations.sigma_left),
+                         (a.observation.shift_left, b.observation.shift_left),
+                         (a.association.distance_right, b.association.distance_right),
+                         (a.association.corrections.row_offset, b.association.corrections.row_offset)):
+                assert np.array_equal(x, y, equal_nan=True)
+        assert [o.body.name for o in fused.accepted] == [o.body.name for o in general.accepted]
+    assert calls["fitted"] > 12
