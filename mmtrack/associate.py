@@ -87,7 +87,7 @@ class Association:
         """
         total = 0.0
         for distance, in_view in ((self.distance_left, self.in_view_left), (self.distance_right, self.in_view_right)):
-            total += float(np.sum(np.minimum(distance[in_view], gate)))
+            total += float(np.minimum(distance[in_view], gate).sum())
         return total
 
 

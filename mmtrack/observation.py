@@ -105,6 +105,13 @@ class BodyObservation:
         # the inverse of the prediction (detection = the projected centre plus its shift, then moved off its
         # rectified row by the offset): the row first, then the shift
         obs = self.observations
+        kernel_rig = rig.kernel_stereo
+        if kernel_rig is not None:
+            uv_left, uv_right = _observed_centres(kernel_rig[2], kernel_rig[3], kernel_rig[7], kernel_rig[8],
+                                                  obs.uv_left, obs.uv_right, self.shift_left, self.shift_right,
+                                                  np.ascontiguousarray(self.row_offset, dtype=np.float64),
+                                                  self.seen_right)
+            return StereoObservations(obs.model, uv_left, uv_right, obs.sigma_left, obs.sigma_right)
         uv_right = obs.uv_right
         seen = self.seen_right
         if seen.any() and np.abs(self.row_offset[seen]).max() > 1e-6:
@@ -112,6 +119,26 @@ class BodyObservation:
             uv_right[seen] = rig.shift_rectified_rows(uv_right[seen], self.row_offset[seen], "right")
         return StereoObservations(obs.model, obs.uv_left - self.shift_left, uv_right - self.shift_right,
                                   obs.sigma_left, obs.sigma_right)
+
+
+@numba.njit(cache=True, nogil=True)
+def _observed_centres(K_right: np.ndarray, D_right: np.ndarray, M_right: np.ndarray, M_right_inverse: np.ndarray,
+                      uv_left: np.ndarray, uv_right: np.ndarray, shift_left: np.ndarray, shift_right: np.ndarray,
+                      row_offset: np.ndarray, seen_right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`BodyObservation.centres`' pixels, compiled (its numpy steps, in their order: the same bits): every
+    identification hypothesis and new track asks for them, and as a dozen numpy calls they cost ~30 us."""
+    left = uv_left - shift_left
+    right = uv_right.copy()
+    seen = np.flatnonzero(seen_right)
+    moved = False
+    for i in seen:
+        moved = moved or abs(row_offset[i]) > 1e-6
+    if moved:
+        shifted = camera_kernels.shift_rectified_rows(K_right, D_right, M_right, M_right_inverse,
+                                                      np.ascontiguousarray(right[seen]), row_offset[seen])
+        for k in range(seen.shape[0]):
+            right[seen[k], 0], right[seen[k], 1] = shifted[k, 0], shifted[k, 1]
+    return left, right - shift_right
 
 
 def predicted_row_offset(rig: StereoRig, row_offset: RowOffsetModel | None, points_left: np.ndarray) -> np.ndarray:

@@ -189,3 +189,36 @@ def test_the_compiled_follow_path_gives_the_general_paths_numbers_bit_for_bit() 
         else:
             assert len(fast.residuals) == 0
     assert compared >= 40 and declined <= 20, (compared, declined)
+
+
+def test_an_observation_s_centres_take_off_the_row_offset_then_the_shift() -> None:
+    """The compiled centres are numpy's steps to the bit: the right camera's learned row offset moved off its
+    seen detections along their rectified row, then each camera's centroid shift subtracted."""
+    from mmtrack.observation import BodyObservation
+    from mmtrack.pose import StereoObservations
+
+    rng = np.random.default_rng(8)
+    for _ in range(50):
+        k = int(rng.integers(3, 8))
+        uv_left, uv_right = rng.uniform([50, 50], [590, 430], (k, 2)), rng.uniform([50, 50], [590, 430], (k, 2))
+        seen_left, seen_right = rng.random(k) < 0.8, rng.random(k) < 0.8
+        uv_left[~seen_left], uv_right[~seen_right] = np.nan, np.nan
+        shift_left, shift_right = rng.normal(0, 0.05, (k, 2)), rng.normal(0, 0.05, (k, 2))
+        row_offset = rng.normal(0, 0.5, k) * (rng.random() < 0.7)
+        observation = BodyObservation(None, np.arange(k), StereoObservations(np.zeros((k, 3)), uv_left, uv_right,
+                                                                              np.ones(k), np.ones(k)),
+                                      np.where(seen_left, np.arange(k), -1), np.where(seen_right, np.arange(k), -1),
+                                      shift_left, shift_right, row_offset)
+        centres = observation.centres(RIG)
+        expected_right = uv_right.copy()
+        if seen_right.any() and np.abs(row_offset[seen_right]).max() > 1e-6:
+            expected_right[seen_right] = RIG.shift_rectified_rows(uv_right[seen_right], row_offset[seen_right],
+                                                                  "right")
+            # the offset moves the detection along its rectified row only (where the lens model inverts well)
+            central = seen_right & (np.abs(uv_right - [320, 240]) < [200, 150]).all(axis=1)
+            moved = RIG.rectify_points(expected_right[central], "right") - RIG.rectify_points(uv_right[central],
+                                                                                               "right")
+            assert np.allclose(moved[:, 1], row_offset[central], atol=1e-6)
+            assert np.allclose(moved[:, 0], 0.0, atol=1e-6)
+        assert np.array_equal(centres.uv_left, uv_left - shift_left, equal_nan=True)
+        assert np.array_equal(centres.uv_right, expected_right - shift_right, equal_nan=True)
