@@ -385,7 +385,7 @@ _FITTED, _TOO_LITTLE, _GATE_LEFT_A_CHOICE = 0, 1, 2
 
 
 @numba.njit(cache=True, nogil=True)
-def _too_little(blob_left: np.ndarray, blob_right: np.ndarray, min_markers: int) -> bool:
+def too_little_to_fit(blob_left: np.ndarray, blob_right: np.ndarray, min_markers: int) -> bool:
     """Whether an association leaves too little to test a pose with: fewer than ``min_markers`` markers seen, or
     no more detections than markers (a pose needs two cameras' view of at least one)."""
     seen, claimed = 0, 0
@@ -394,16 +394,6 @@ def _too_little(blob_left: np.ndarray, blob_right: np.ndarray, min_markers: int)
         seen += left or right
         claimed += left + right
     return seen < min_markers or claimed < seen + 1
-
-
-@numba.njit(cache=True, nogil=True)
-def _same_detections(a: np.ndarray, b: np.ndarray) -> bool:
-    if a.shape[0] != b.shape[0]:
-        return False
-    for i in range(a.shape[0]):
-        if a[i] != b[i]:
-            return False
-    return True
 
 
 @numba.njit(cache=True, nogil=True)
@@ -419,7 +409,7 @@ def _associate_and_refit(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left,
                                    free_right, sigma_scale, sigma_floor, gate, model_sigma, min_markers, False)
     if first[0]:
         return _GATE_LEFT_A_CHOICE, first, R, t, covariance, 0.0, 0, 0.0
-    if _too_little(first[1][0], first[1][1], min_markers):
+    if too_little_to_fit(first[1][0], first[1][1], min_markers):
         return _TOO_LITTLE, first, R, t, covariance, 0.0, 0, 0.0
     R1, t1, covariance1, chi2_1, rows1, rms1 = camera_kernels.gauss_newton(
         K_left, D_left, K_right, D_right, R_rig, T_rig, model[first[2]], R, t.copy(), first[9], first[10], first[7],
@@ -431,9 +421,9 @@ def _associate_and_refit(K_left, D_left, K_right, D_right, R_rig, T_rig, M_left,
                                     min_markers, False)
     if second[0]:
         return _GATE_LEFT_A_CHOICE, second, R1, t1, covariance1, 0.0, 0, 0.0
-    if _same_detections(second[1][0], first[1][0]) and _same_detections(second[1][1], first[1][1]):
+    if np.array_equal(second[1][0], first[1][0]) and np.array_equal(second[1][1], first[1][1]):
         return _FITTED, first, R1, t1, covariance1, chi2_1, rows1, rms1
-    if _too_little(second[1][0], second[1][1], min_markers):
+    if too_little_to_fit(second[1][0], second[1][1], min_markers):
         return _TOO_LITTLE, second, R1, t1, covariance1, 0.0, 0, 0.0
     R2, t2, covariance2, chi2_2, rows2, rms2 = camera_kernels.gauss_newton(
         K_left, D_left, K_right, D_right, R_rig, T_rig, model[second[2]], R1, t1.copy(), second[9], second[10],

@@ -34,7 +34,7 @@ import numba
 import numpy as np
 from scipy.stats import chi2
 
-from mmtrack.associate import Association, associate_and_observe, associate_and_refit
+from mmtrack.associate import Association, associate_and_observe, associate_and_refit, too_little_to_fit
 from mmtrack.bodies import BodyModel, candidate_assignments, identify_bodies, pairwise_distances
 from mmtrack.config import TrackerConfig
 from mmtrack.detect import Blobs
@@ -283,9 +283,8 @@ class Identifier:
                     found.blob_right, association.blob_right):
                 break
             association = found
-            seen = int(np.sum((association.blob_left >= 0) | (association.blob_right >= 0)))
-            if seen < min_markers or association.count < seen + 1:
-                return None  # too little left to test a pose with
+            if too_little_to_fit(association.blob_left, association.blob_right, min_markers):
+                return None
             assert frame.observation is not None  # markers were seen
             observation = frame.observation
             fit = fit_observation(rig, observation, fit.R, fit.t, refine, local=True)

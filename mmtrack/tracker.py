@@ -228,11 +228,14 @@ def _load_rare_kernels(rig: StereoRig, bodies: Sequence[BodyModel]) -> None:
     argument types of their callers, so that their first real call does not load them (15-20 ms each, on
     generated scenes): taking the matcher's learned row offset off a detection (it learns one only from a
     rig's real rectification error, over many frames), and a flat body's mirror pose (fitted only where the
-    body is far enough for the two poses to look alike)."""
+    body is far enough for the two poses to look alike), and identification's general refinement loop's test
+    (where a gate leaves a marker a choice of detections)."""
+    from mmtrack.associate import too_little_to_fit
     from mmtrack.pose import mirrored_start
 
     width, height = rig.image_size
     rig.shift_rectified_rows(np.array([[width / 2, height / 2]]), np.zeros(1), "right")
+    too_little_to_fit(np.zeros(1, np.int64), np.zeros(1, np.int64), 3)
     for body in bodies:
         mirrored_start(np.asarray(body.markers, dtype=np.float64), np.eye(3), np.array([0.0, 0.0, 1.0]))
 
