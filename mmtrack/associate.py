@@ -47,6 +47,7 @@ from mmtrack.observation import (
     observe,
 )
 from mmtrack.pose import MAX_ITERATIONS, PoseFit, StereoObservations, project_body, residuals_and_jacobian
+from mmtrack.records import fast_init
 from mmtrack.rig import StereoRig
 from mmtrack.small_linalg import sandwich, spd_solve
 
@@ -54,6 +55,7 @@ from mmtrack.small_linalg import sandwich, spd_solve
 _OUTSIDE = 1e9
 
 
+@fast_init
 @dataclass(frozen=True)
 class Association:
     """Which detection each of a body's markers is, per camera.
@@ -205,6 +207,7 @@ def associated_observation(rig: StereoRig, body: BodyModel, association: Associa
                    association.blob_right[markers], association.corrections, pixel_sigma, source)
 
 
+@fast_init
 @dataclass(frozen=True)
 class AssociatedFrame:
     """A body's frame as :func:`associate_and_observe` assembles it.
@@ -326,6 +329,7 @@ def _compiled_frame(rig: StereoRig, body: BodyModel, R: np.ndarray, t: np.ndarra
 _NO_MODEL_SIGMA = np.zeros(0)
 
 
+@fast_init
 @dataclass(frozen=True)
 class Refitted:
     """What :func:`associate_and_refit` ends with: the association, its observation and the pose fitted to it;

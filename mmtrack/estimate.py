@@ -7,8 +7,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from mmtrack.geometry import quaternion_xyzw, rotations_from_xyzw, se3
+from mmtrack.records import fast_init
 
 
+@fast_init
 @dataclass(frozen=True)
 class PoseEstimate:
     """One body's pose at one time.

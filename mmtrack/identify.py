@@ -41,6 +41,7 @@ from mmtrack.detect import Blobs
 from mmtrack.geometry import rotation_angle, so3_log
 from mmtrack.observation import BodyObservation, RowOffsetModel, fit_observation, marker_corrections, observe
 from mmtrack.pose import PoseFit, fit_pose_candidates, kabsch
+from mmtrack.records import fast_init
 from mmtrack.rig import StereoRig
 from mmtrack.triangulate import MarkerPoints
 
@@ -48,6 +49,7 @@ from mmtrack.triangulate import MarkerPoints
 POSE_CONFLICT_RADIANS = 0.2
 
 
+@fast_init
 @dataclass(frozen=True)
 class Hypothesis:
     """One tested assignment of points to a body's markers.
@@ -176,6 +178,7 @@ def _with_nearby_minimum(best: Hypothesis, near: Hypothesis) -> BodyObservation:
     return replace(best.observation, fit=replace(fit, covariance=covariance))
 
 
+@fast_init
 @dataclass(frozen=True)
 class Identification:
     """What identification found in one frame.

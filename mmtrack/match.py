@@ -11,12 +11,14 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from mmtrack.detect import Blobs
+from mmtrack.records import fast_init
 from mmtrack.rig import StereoRig
 
 #: the assignment's cost of a pair outside the gates (never chosen while a gated pair is free)
 NOT_A_PAIR = 1e6
 
 
+@fast_init
 @dataclass(frozen=True)
 class StereoMatches:
     """Matched detections of one frame (the boundary type of this stage).

@@ -24,6 +24,7 @@ from mmtrack.bodies import BodyModel
 from mmtrack.marker_image import OUTLINE_POINTS, image_centroid_shift
 from mmtrack.match import LinearRowOffset
 from mmtrack.pose import PoseFit, StereoObservations, fit_pose, gauss_newton
+from mmtrack.records import fast_init
 from mmtrack.rig import StereoRig
 
 #: where the detector should see each of a body's markers in one camera: pixels (M, 2), their Jacobian in the
@@ -38,6 +39,7 @@ def _read_only(array: np.ndarray) -> np.ndarray:
     return array
 
 
+@fast_init
 @dataclass(frozen=True)
 class BodyObservation:
     """The detections of one body's markers in one frame.
@@ -151,6 +153,7 @@ def predicted_row_offset(rig: StereoRig, row_offset: RowOffsetModel | None, poin
     return np.asarray(row_offset(rect_left, disparity), dtype=np.float64)
 
 
+@fast_init
 @dataclass(frozen=True)
 class MarkerCorrections:
     """Each of a body's markers at one pose: image-centroid shifts (M, 2) per camera, right-row offsets (M,),

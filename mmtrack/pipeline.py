@@ -22,10 +22,12 @@ from mmtrack.detect import BlobDetector, Blobs
 from mmtrack.identify import Identification, Identifier
 from mmtrack.match import StereoMatcher, StereoMatches
 from mmtrack.observation import BodyObservation, RowOffsetModel
+from mmtrack.records import fast_init
 from mmtrack.rig import StereoRig
 from mmtrack.triangulate import MarkerPoints, triangulate_matches
 
 
+@fast_init
 @dataclass(frozen=True)
 class FrameMeasurement:
     """What the front end found in one stereo frame.

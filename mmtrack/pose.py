@@ -29,6 +29,7 @@ import numpy as np
 
 from mmtrack import camera_kernels
 from mmtrack.geometry import rotation_angle, skew, so3_exp
+from mmtrack.records import fast_init
 from mmtrack.rig import StereoRig
 
 MAX_ITERATIONS = 15
@@ -74,6 +75,7 @@ def _project_with_jacobian(K: np.ndarray, D: np.ndarray, points: np.ndarray) -> 
     return uv.reshape(-1, 2), jac[:, 3:6].reshape(-1, 2, 3)
 
 
+@fast_init
 @dataclass(frozen=True)
 class StereoObservations:
     """The detections of a body's markers in one frame.
@@ -91,6 +93,7 @@ class StereoObservations:
     sigma_right: np.ndarray
 
 
+@fast_init
 @dataclass(frozen=True)
 class PoseFit:
     """A pose fitted to one frame's detections.

@@ -41,6 +41,7 @@ from mmtrack.identify import Identification, distinct_rotations
 from mmtrack.observation import BodyObservation
 from mmtrack.pipeline import FrameMeasurement, FramePipeline
 from mmtrack.pose import residuals_and_jacobian
+from mmtrack.records import fast_init
 from mmtrack.rig import StereoRig
 from mmtrack.smoother import BodyWindow
 
@@ -48,6 +49,7 @@ from mmtrack.smoother import BodyWindow
 logger = logging.getLogger(__name__)
 
 
+@fast_init
 @dataclass(frozen=True)
 class Followed:
     """A tracked body's frame as association found it, and how it compares with the prediction."""

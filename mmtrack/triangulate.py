@@ -23,6 +23,7 @@ import numpy as np
 
 from mmtrack import camera_kernels
 from mmtrack.match import StereoMatches
+from mmtrack.records import fast_init
 from mmtrack.rig import StereoRig
 
 MAX_ITERATIONS = 10  # Hartley & Sturm found convergence well within 10 steps
@@ -109,6 +110,7 @@ def triangulate_pixels(rig: StereoRig, uv_left: np.ndarray, uv_right: np.ndarray
     return points, error
 
 
+@fast_init
 @dataclass(frozen=True)
 class MarkerPoints:
     """Triangulated markers of one frame (the boundary type of this stage).
