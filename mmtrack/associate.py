@@ -332,12 +332,11 @@ _NO_MODEL_SIGMA = np.zeros(0)
 @fast_init
 @dataclass(frozen=True)
 class Refitted:
-    """What :func:`associate_and_refit` ends with: the association, its observation and the pose fitted to it;
-    all None where too little was associated to test a pose with."""
+    """What :func:`associate_and_refit` ends with: the association and its observation, whose ``fit`` is the
+    pose fitted to it; both None where too little was associated to test a pose with."""
 
     association: Association | None
     observation: BodyObservation | None
-    fit: PoseFit | None
 
 
 def associate_and_refit(rig: StereoRig, body: BodyModel, start: PoseFit, blobs_left: Blobs, blobs_right: Blobs,
@@ -370,7 +369,7 @@ def associate_and_refit(rig: StereoRig, body: BodyModel, start: PoseFit, blobs_l
     if status == _GATE_LEFT_A_CHOICE:
         return None
     if status == _TOO_LITTLE:
-        return Refitted(None, None, None)
+        return Refitted(None, None)
     (_, association_arrays, markers, blob_left, blob_right, uv_left, uv_right, sigma_left, sigma_right, _, _, _, _,
      _) = frame
     (blob_left_all, blob_right_all, distance_left, distance_right, in_view_left, in_view_right, shift_left_all,
@@ -382,7 +381,7 @@ def associate_and_refit(rig: StereoRig, body: BodyModel, start: PoseFit, blobs_l
                                                                     sigma_left, sigma_right),
                                   blob_left, blob_right, shift_left_all[markers], shift_right_all[markers],
                                   offsets_all[markers], fit, "identified")
-    return Refitted(association, observation, fit)
+    return Refitted(association, observation)
 
 
 _FITTED, _TOO_LITTLE, _GATE_LEFT_A_CHOICE = 0, 1, 2

@@ -272,9 +272,11 @@ class Identifier:
         refitted = associate_and_refit(rig, body, fit, blobs_left, blobs_right, free_left, free_right,
                                        self.config.smoother, self.marker_gate, row_offset, min_markers, refine)
         if refitted is not None:
-            if refitted.association is None or refitted.observation is None or refitted.fit is None:
+            if refitted.association is None or refitted.observation is None:
                 return None  # too little left to test a pose with
-            return self._scored(body, markers, chosen, refitted.observation, refitted.association, refitted.fit)
+            assert refitted.observation.fit is not None  # the fitted observation carries its pose
+            return self._scored(body, markers, chosen, refitted.observation, refitted.association,
+                                refitted.observation.fit)
         association = None
         for _ in range(2):  # associate at the fit, refit with what that finds, once more if it changed
             frame = associate_and_observe(rig, body, fit.R, fit.t, fit.covariance, blobs_left, blobs_right,

@@ -181,7 +181,7 @@ def test_the_compiled_refinement_tests_every_hypothesis_as_the_general_path_does
 
     def counted(*args, **kwargs):
         out = compiled(*args, **kwargs)
-        calls["fitted"] += out is not None and out.fit is not None
+        calls["fitted"] += out is not None and out.observation is not None
         return out
 
     rng = np.random.default_rng(7)
