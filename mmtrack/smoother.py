@@ -81,6 +81,20 @@ _RELINEARIZE_MARKER = 1e-4
 #: relinearised 16 of the window's ~22 variables and re-eliminated 18, on generated scenes; with this, 7 and 11
 #: (no velocity at all), and a tracked frame takes a sixth less.
 _RELINEARIZE_VELOCITY = 0.1
+#: A pose is held at its linearisation point (iSAM2's ``noRelinKeys``) once it is this many frames old, where
+#: :func:`holdable`. Each new frame moves the one before it from its start to the window's optimum, and the next
+#: by the smoothing it brings: those two are relinearised as above. Later a pose still drifts past the threshold
+#: as frames accumulate, and each pose relinearised that deep re-eliminates its frame and every newer one: on
+#: the bench's frames X(k-3) was relinearised in 115 updates of 140 and older poses in 45. Held, an update there
+#: relinearises 4.2 poses instead of 7.6 and re-eliminates 8.2 variables instead of 11.1, and a followed frame
+#: takes 0.965x as long (30 alternating pairs in one process). The experiment's tables (3 repetitions) print
+#: every mmtrack cell within 0.52 % of the unheld window's (32 of 60 the same); on 60 generated scenes the
+#: summed filtered error moved by -0.23 %, the smoothed by -1.4 %, the NEES by +0.05 %.
+_HELD_AFTER = 2
+#: ...if the second-order term of its rotation's uncertainty, in pixels, is under this share of its finest
+#: detection's sigma (:func:`holdable`). Held without that test, far bodies' rotations went wrong: the quick
+#: experiment's q_err at 2.23 m head-on rose by 17 %.
+_HELD_NONLINEARITY = 0.25
 #: whitened residual at the prediction below which one iSAM2 step is converged
 _ONE_STEP_RESIDUAL = 3.0
 #: iterations of a frame's robust fit, the start of a frame the prediction misses
@@ -235,6 +249,20 @@ def leaves_of(tree: str, keys: set[str]) -> bool:
     return True
 
 
+def holdable(rotation_covariance_trace: float, focal_px: float, finest_sigma_px: float) -> bool:
+    """Whether a pose's factors stay linear in it, held where it was linearised, to within
+    ``_HELD_NONLINEARITY`` of its finest detection's sigma.
+
+    The factors are linear in X's translation; its rotation omega moves a marker at p in the camera frame by
+    ``omega x p`` to first order and by ``|omega|^2 |p| / 2`` to second, which the image sees as
+    ``f |omega|^2 / 2`` pixels whatever the range. A pose moves after it is held by less than its own sigma,
+    so that term is bounded with ``|omega|^2`` at the trace of the rotation's marginal covariance (the sum of
+    its eigenvalues: an upper bound). On the bench's frames it is 0.17 of the finest sigma (median), 0.08 for the
+    experiment's static body at 0.9 m, 0.39 at 1.34 m and 4.0 at 2.23 m.
+    """
+    return 0.5 * focal_px * rotation_covariance_trace < _HELD_NONLINEARITY * finest_sigma_px
+
+
 def marker_sigmas(body: BodyModel, settings: SmootherConfig) -> np.ndarray:
     """(M, 3) how well the body file knows each marker: its own sigmas where the file gives them, else
     ``landmark_sigma`` along every axis."""
@@ -276,6 +304,10 @@ class BodyWindow:
         self.smoother = gtsam.ISAM2(_isam2_params())
         #: frames past the lag, still in the graph until the next marginalisation
         self._past_lag: deque[int] = deque()
+        #: the poses held at their linearisation point (_HELD_AFTER), and the frames to hold once they are that old
+        self._held = gtsam.KeyList()
+        self._to_hold: deque[int] = deque()
+        self._focal_px = float(factors.rig.left.K[0, 0])
         self.k, self.t, self.t_seen = 0, t, t
         #: the prediction kept for (newest frame, t): its GTSAM form and its contract form
         self._prediction: tuple[tuple[int, float], tuple[tuple[gtsam.Pose3, np.ndarray],
@@ -299,6 +331,7 @@ class BodyWindow:
         self.smoother.update(graph, values)
         self.window.append((0, t, observation.marker_index, consider))
         self._read_back()
+        self._mark_holdable(observation.centres(factors.rig))
 
     def _add_measurements(self, graph: gtsam.NonlinearFactorGraph, observation: BodyObservation, k: int,
                           T_left_body: np.ndarray, centres: StereoObservations | None = None) -> np.ndarray:
@@ -372,7 +405,13 @@ class BodyWindow:
         graph.add(gtsam.WnoaMotionFactorPose3(gtsam.StateData(X(k - 1), V(k - 1), self.t),
                                               gtsam.StateData(X(k), V(k), t), self.q))
         consider = self._add_measurements(graph, observation, k, start.inverse().matrix(), centres)
-        self.smoother.update(graph, values)
+        aged = k - _HELD_AFTER
+        while self._to_hold and self._to_hold[0] < aged:  # marginalised before it was that old
+            self._to_hold.popleft()
+        if self._to_hold and self._to_hold[0] == aged:
+            self._to_hold.popleft()
+            self._held.push_back(X(aged))
+        self.smoother.update(graph, values, noRelinKeys=self._held)
         if k % self._marginalize_every == 0 and self._past_lag:
             self._marginalize(k)
         # iSAM2 takes one Gauss-Newton step per update, linearised where the new pose started. Where even the
@@ -385,11 +424,19 @@ class BodyWindow:
             newest = gtsam.KeyGroupMap()
             newest.insert2(X(k), 1)
             newest.insert2(V(k), 1)
-            self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], newest)
+            self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), [], newest, self._held)
         self.k, self.t, self.t_seen = k, t, t
         self.window.append((k, t, observation.marker_index, consider))
         self._read_back()
+        self._mark_holdable(centres)
         return smoothed
+
+    def _mark_holdable(self, centres: StereoObservations) -> None:
+        """Queue the newest frame to be held once it is ``_HELD_AFTER`` frames old, if :func:`holdable`."""
+        sigmas = [s for s in centres.sigma_left.tolist() + centres.sigma_right.tolist() if s == s]  # NaN: unseen
+        C = self.covariance
+        if sigmas and holdable(float(C[0, 0] + C[1, 1] + C[2, 2]), self._focal_px, min(sigmas)):
+            self._to_hold.append(self.k)
 
     def _marginalize(self, k: int) -> None:
         """Marginalise the frames past the lag out of the graph (newest frame k).
@@ -411,6 +458,7 @@ class BodyWindow:
         while self._past_lag:
             j = self._past_lag.popleft()
             leaving += [X(j), V(j)]
+            self._held.remove(X(j))
         if not leaves_of(self.smoother.dot(), {gtsam.DefaultKeyFormatter(key) for key in leaving}):
             self._eliminate_first(leaving, k)
         keys = gtsam.KeyList()

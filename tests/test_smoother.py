@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import replace
 from pathlib import Path
 
+import gtsam
 import numpy as np
 import pytest
 
@@ -553,8 +554,9 @@ def test_smoothed_estimates_only_when_asked_for() -> None:
     assert all(e.kind == "smoothed" and np.all(np.isfinite(e.covariance)) for e in smoothed.values())
 
 
-def _demo_observations(seed: int):
-    """The demo body swaying 1.3 m ahead, observed directly (detections 0.02 px off): ``observation(k)``."""
+def _demo_observations(seed: int, distance: float = 1.3, noise_px: float = 0.02):
+    """The demo body swaying ``distance`` ahead, observed directly (detections ``noise_px`` off):
+    ``observation(k)``."""
     from mmtrack.observation import MarkerCorrections, observe
     from mmtrack.pose import PoseFit
 
@@ -563,10 +565,10 @@ def _demo_observations(seed: int):
     rng = np.random.default_rng(seed)
 
     def observation(k: int):
-        R, t = np.eye(3), np.array([0.02 * np.sin(k / 50), 0.0, 1.3])
+        R, t = np.eye(3), np.array([0.02 * np.sin(k / 50), 0.0, distance])
         uv_left, uv_right = RIG.project(body.markers @ R.T + t)
-        blobs = [Blobs(uv + rng.normal(0, 0.02, uv.shape), *(np.full(markers, v) for v in (3.0, 20.0, 100.0, 1.0,
-                                                                                               0.02)), 10.0, 2.0)
+        blobs = [Blobs(uv + rng.normal(0, noise_px, uv.shape),
+                       *(np.full(markers, v) for v in (3.0, 20.0, 100.0, 1.0, noise_px)), 10.0, 2.0)
                  for uv in (uv_left, uv_right)]
         zero = np.zeros((markers, 2))
         index = np.arange(markers)
@@ -597,6 +599,83 @@ def test_the_window_holds_a_bounded_graph_over_a_long_stream() -> None:
     assert max(sizes) == min(sizes), sizes
     # the lag (0.3 s: 18 frames) plus up to the frames between marginalisations, two variables each
     assert max(variables) <= 2 * (int(settings.lag * fps) + 1 + window._marginalize_every), variables
+
+
+def _held_stream(fps: float, frames: int, distance: float, noise_px: float):
+    """A window fed the demo's observations; after each frame: (window, frame index, the graph's poses)."""
+    from mmtrack.factors import MeasurementFactors
+    from mmtrack.smoother import BodyWindow
+
+    body, settings, observation = _demo_observations(3, distance, noise_px)
+    window = BodyWindow(body, MeasurementFactors(RIG, settings), settings, observation(0), 0.0)
+    for k in range(1, frames):
+        window.add(observation(k), k / fps)
+        theta = window.smoother.getLinearizationPoint()
+        symbols = [gtsam.Symbol(key) for key in theta.keys()]
+        yield window, k, {s.index(): theta.atPose3(s.key()) for s in symbols if s.chr() == ord("x")}
+
+
+@pytest.mark.parametrize("fps, distance, noise_px, held", [(240.0, 1.3, 0.02, True), (60.0, 0.8, 0.01, True),
+                                                            (4.0, 0.8, 0.01, True), (60.0, 4.0, 0.05, False)])
+def test_old_poses_keep_their_linearisation_point_where_the_factors_stay_linear(fps: float, distance: float,
+                                                                                   noise_px: float, held: bool) -> None:
+    """A pose two frames old is held where it was last linearised (iSAM2's ``noRelinKeys``) when
+    :func:`mmtrack.smoother.holdable`: its point no longer moves, and the window's held keys are exactly such
+    poses still in the graph (none left behind at 4 fps, where the lag holds fewer frames than that). A far
+    body's rotation is too uncertain for that (4 m, 0.05 px: the term is ~4 sigmas): none of its poses is held,
+    and they are relinearised as they move.
+    """
+    from mmtrack.smoother import _HELD_AFTER
+
+    points: dict[int, gtsam.Pose3] = {}
+    old = kept = moved = 0
+    for window, k, poses in _held_stream(fps, 200, distance, noise_px):
+        held_now = [gtsam.Symbol(key).index() for key in window._held]
+        assert held_now == sorted(held_now) and set(held_now) <= set(poses)
+        assert all(j <= k - _HELD_AFTER for j in held_now)
+        for j, pose in poses.items():
+            if j > k - _HELD_AFTER:
+                points[j] = pose  # its point at the last update before it is that old
+            elif j in points:
+                old += 1
+                kept += j in held_now
+                if j in held_now:
+                    assert pose.equals(points[j], 0.0), (k, j)
+                else:
+                    moved += not pose.equals(points[j], 0.0)
+    if held:
+        assert kept >= 0.9 * old > 0
+    else:
+        assert kept == 0 and moved > 0.5 * old
+
+
+def test_holdable_bounds_the_second_order_image_motion_of_a_rotation() -> None:
+    """:func:`mmtrack.smoother.holdable`'s term. A held pose's factors are linear in ``p = X^-1 m`` (the pinhole
+    is linearised at their anchor) and ``p`` is nonlinear in X only through its rotation: ``X exp(omega)`` moves
+    p to ``exp(-omega) p``, whose part beyond ``p - omega x p``, seen through the pinhole's Jacobian, is at most
+    ``f |omega|^2 / 2`` pixels times ``|p| (1 + |p_xy| / z) / z`` (1 on the axis). Checked by sampling omega of
+    random covariances at random points, with ``|omega|^2`` bounded by ``tr(C)`` times omega's own chi-square.
+    """
+    from mmtrack.geometry import so3_exp
+    from mmtrack.smoother import _HELD_NONLINEARITY, holdable
+
+    rng = np.random.default_rng(4)
+    f = 286.0
+    largest = 0.0
+    for _ in range(200):
+        A = rng.normal(size=(3, 3)) * 10 ** rng.uniform(-3.5, -1.5)
+        C = A @ A.T
+        z = rng.uniform(0.5, 5.0)
+        p = np.array([*rng.uniform(-0.8, 0.8, 2) * z, z])
+        J = (f / z) * np.array([[1.0, 0.0, -p[0] / z], [0.0, 1.0, -p[1] / z]])
+        field = np.linalg.norm(p) * (1 + np.linalg.norm(p[:2]) / z) / z
+        for omega in rng.multivariate_normal(np.zeros(3), C, 20):
+            beyond = so3_exp(-omega) @ p - (p - np.cross(omega, p))
+            chi2 = omega @ np.linalg.solve(C, omega)
+            share = np.linalg.norm(J @ beyond) / (0.5 * f * np.trace(C) * chi2 * field)
+            largest = max(largest, share)
+    assert 0.05 < largest <= 1.0 + 1e-6, largest
+    assert holdable(2e-6, f, 0.01) and not holdable(2e-6, f, 0.5 * f * 2e-6 / _HELD_NONLINEARITY * 0.99)
 
 
 def test_leaves_of_reads_the_bayes_tree() -> None:
