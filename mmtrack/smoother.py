@@ -406,8 +406,6 @@ class BodyWindow:
                                               gtsam.StateData(X(k), V(k), t), self.q))
         consider = self._add_measurements(graph, observation, k, start.inverse().matrix(), centres)
         aged = k - _HELD_AFTER
-        while self._to_hold and self._to_hold[0] < aged:  # marginalised before it was that old
-            self._to_hold.popleft()
         if self._to_hold and self._to_hold[0] == aged:
             self._to_hold.popleft()
             self._held.push_back(X(aged))
@@ -459,6 +457,9 @@ class BodyWindow:
             j = self._past_lag.popleft()
             leaving += [X(j), V(j)]
             self._held.remove(X(j))
+            # under 1 / lag frames a second, a frame can leave before it is old enough to be held
+            while self._to_hold and self._to_hold[0] <= j:
+                self._to_hold.popleft()
         if not leaves_of(self.smoother.dot(), {gtsam.DefaultKeyFormatter(key) for key in leaving}):
             self._eliminate_first(leaving, k)
         keys = gtsam.KeyList()

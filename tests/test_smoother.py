@@ -616,12 +616,14 @@ def _held_stream(fps: float, frames: int, distance: float, noise_px: float):
 
 
 @pytest.mark.parametrize("fps, distance, noise_px, held", [(240.0, 1.3, 0.02, True), (60.0, 0.8, 0.01, True),
-                                                            (4.0, 0.8, 0.01, True), (60.0, 4.0, 0.05, False)])
+                                                            (4.0, 0.8, 0.01, True), (2.0, 0.8, 0.01, True),
+                                                            (60.0, 4.0, 0.05, False)])
 def test_old_poses_keep_their_linearisation_point_where_the_factors_stay_linear(fps: float, distance: float,
                                                                                    noise_px: float, held: bool) -> None:
     """A pose two frames old is held where it was last linearised (iSAM2's ``noRelinKeys``) when
     :func:`mmtrack.smoother.holdable`: its point no longer moves, and the window's held keys are exactly such
-    poses still in the graph (none left behind at 4 fps, where the lag holds fewer frames than that). A far
+    poses still in the graph (none left behind at 4 or 2 fps, where the lag holds fewer frames than that, and
+    at 2 fps a frame leaves it before it is old enough to be held). A far
     body's rotation is too uncertain for that (4 m, 0.05 px: the term is ~4 sigmas): none of its poses is held,
     and they are relinearised as they move.
     """
